@@ -1,0 +1,183 @@
+"""Orientation barrier (paper Sec. 3.3, eq. ``R_orientation``) and the exact flip-free step bound.
+
+Per tet ``t = (a, b, c, d)``: ``x_t = det[b - a, c - a, d - a]`` (see :mod:`nvmg_warp.kernels._tet`
+for the sign convention) and ``E_t = w * l(x_t)`` with ``l(x) = -(x - v0)^2 log(x / v0)`` for
+``0 < x < v0``, ``0`` for ``x >= v0`` and ``+inf`` for ``x <= 0``.  ``l`` is C2 at ``x = v0``.
+One thread per tet; vertex gradients are scattered with ``wp.atomic_add``.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from ._tet import (
+    cubic_lower_root,
+    orientation_barrier,
+    orientation_barrier_deriv,
+    tet_det,
+    tet_det_grad_b,
+    tet_det_grad_c,
+    tet_det_grad_d,
+)
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def eval_tet_det(
+    # inputs:
+    points: wp.array[wp.vec3],
+    tets: wp.array2d[wp.int32],
+    # outputs:
+    det_out: wp.array[float],
+):
+    """Write ``det[b - a, c - a, d - a]`` (6 x signed volume) of every tet."""
+    t = wp.tid()
+    det_out[t] = tet_det(points[tets[t, 0]], points[tets[t, 1]], points[tets[t, 2]], points[tets[t, 3]])
+
+
+@wp.kernel
+def eval_tet_barrier_energy(
+    # inputs:
+    points: wp.array[wp.vec3],
+    tets: wp.array2d[wp.int32],
+    v0: float,
+    weight: float,
+    # outputs:
+    energy_out: wp.array[float],
+):
+    """Write the per-tet barrier energy ``weight * l(det)`` (``+inf`` for inverted tets)."""
+    t = wp.tid()
+    x = tet_det(points[tets[t, 0]], points[tets[t, 1]], points[tets[t, 2]], points[tets[t, 3]])
+    energy_out[t] = weight * orientation_barrier(x, v0)
+
+
+@wp.kernel
+def eval_tet_barrier_energy_grad(
+    # inputs:
+    points: wp.array[wp.vec3],
+    tets: wp.array2d[wp.int32],
+    v0: float,
+    weight: float,
+    # outputs:
+    energy_out: wp.array[float],
+    grad_out: wp.array[wp.vec3],
+):
+    """Write the per-tet barrier energy and atomically add its gradient to ``grad_out``."""
+    t = wp.tid()
+    i0 = tets[t, 0]
+    i1 = tets[t, 1]
+    i2 = tets[t, 2]
+    i3 = tets[t, 3]
+    a = points[i0]
+    b = points[i1]
+    c = points[i2]
+    d = points[i3]
+    x = tet_det(a, b, c, d)
+    energy_out[t] = weight * orientation_barrier(x, v0)
+    if x > 0.0 and x < v0:
+        s = weight * orientation_barrier_deriv(x, v0)
+        gb = s * tet_det_grad_b(a, b, c, d)
+        gc = s * tet_det_grad_c(a, b, c, d)
+        gd = s * tet_det_grad_d(a, b, c, d)
+        wp.atomic_add(grad_out, i0, -(gb + gc + gd))
+        wp.atomic_add(grad_out, i1, gb)
+        wp.atomic_add(grad_out, i2, gc)
+        wp.atomic_add(grad_out, i3, gd)
+
+
+@wp.kernel
+def eval_tet_step_bound(
+    # inputs:
+    points: wp.array[wp.vec3],
+    direction: wp.array[wp.vec3],
+    tets: wp.array2d[wp.int32],
+    keep_fraction: float,
+    alpha_max: float,
+    # outputs:
+    alpha_out: wp.array[float],
+):
+    """Lower the scalar ``alpha_out[0]`` to a step that keeps every tet's det above ``keep_fraction * det0``.
+
+    The det along ``points + s * direction`` is a cubic ``c0 + c1 s + c2 s^2 + c3 s^3``; the concave
+    lower bound ``c0 + c1 s - |c2| s^2 - |c3| s^3`` is solved by bisection, so for every ``s`` in
+    ``[0, alpha]`` the det stays ``>= keep_fraction * c0 > 0``: no tet crosses zero anywhere on the
+    segment (not only at its end).  Only threads whose bound is below ``alpha_max`` touch the shared
+    scalar (``wp.atomic_min``), so contention is small.  A tet already at ``det <= 0`` forces 0.
+    """
+    t = wp.tid()
+    i0 = tets[t, 0]
+    a = points[i0]
+    pa = direction[i0]
+    e1 = points[tets[t, 1]] - a
+    e2 = points[tets[t, 2]] - a
+    e3 = points[tets[t, 3]] - a
+    f1 = direction[tets[t, 1]] - pa
+    f2 = direction[tets[t, 2]] - pa
+    f3 = direction[tets[t, 3]] - pa
+    c0 = wp.dot(e1, wp.cross(e2, e3))
+    if c0 <= 0.0:
+        wp.atomic_min(alpha_out, 0, 0.0)
+        return
+    c1 = wp.dot(f1, wp.cross(e2, e3)) + wp.dot(e1, wp.cross(f2, e3)) + wp.dot(e1, wp.cross(e2, f3))
+    c2 = wp.dot(e1, wp.cross(f2, f3)) + wp.dot(f1, wp.cross(e2, f3)) + wp.dot(f1, wp.cross(f2, e3))
+    c3 = wp.dot(f1, wp.cross(f2, f3))
+    s = cubic_lower_root(c0, c1, c2, c3, keep_fraction * c0, alpha_max)
+    if s < alpha_max:
+        wp.atomic_min(alpha_out, 0, s)
+
+
+def launch_tet_det(points: wp.array, tets: wp.array, det_out: wp.array, *, device=None) -> None:
+    """Launch :func:`eval_tet_det`.
+
+    Args:
+        points: Vertex positions, shape (vertex_count,), wp.vec3.
+        tets: Vertex indices, shape (tet_count, 4), wp.int32.
+        det_out: Output 6 x signed volume, shape (tet_count,), float32.
+        device: Warp device; defaults to ``points.device``.
+    """
+    wp.launch(eval_tet_det, dim=tets.shape[0], inputs=[points, tets], outputs=[det_out],
+              device=device or points.device)
+
+
+def launch_tet_barrier_energy(points: wp.array, tets: wp.array, v0: float, weight: float,
+                              energy_out: wp.array, *, device=None) -> None:
+    """Launch :func:`eval_tet_barrier_energy` (per-tet energy, shape (tet_count,), float32)."""
+    wp.launch(eval_tet_barrier_energy, dim=tets.shape[0], inputs=[points, tets, float(v0), float(weight)],
+              outputs=[energy_out], device=device or points.device)
+
+
+def launch_tet_barrier_energy_grad(points: wp.array, tets: wp.array, v0: float, weight: float,
+                                   energy_out: wp.array, grad_out: wp.array, *, device=None) -> None:
+    """Launch :func:`eval_tet_barrier_energy_grad`.
+
+    Args:
+        points: Vertex positions, shape (vertex_count,), wp.vec3.
+        tets: Vertex indices, shape (tet_count, 4), wp.int32.
+        v0: Barrier activation threshold on the det (units of length^3).
+        weight: Multiplier of the energy.
+        energy_out: Per-tet energy, shape (tet_count,), float32 (overwritten).
+        grad_out: Vertex gradient, shape (vertex_count,), wp.vec3 (accumulated: zero it first).
+        device: Warp device; defaults to ``points.device``.
+    """
+    wp.launch(eval_tet_barrier_energy_grad, dim=tets.shape[0], inputs=[points, tets, float(v0), float(weight)],
+              outputs=[energy_out, grad_out], device=device or points.device)
+
+
+def launch_tet_step_bound(points: wp.array, direction: wp.array, tets: wp.array, keep_fraction: float,
+                          alpha_max: float, alpha_out: wp.array, *, device=None) -> None:
+    """Compute the flip-free step bound into ``alpha_out[0]`` (fills it with ``alpha_max`` first).
+
+    Args:
+        points: Vertex positions, shape (vertex_count,), wp.vec3; every det must be > 0.
+        direction: Search direction, shape (vertex_count,), wp.vec3.
+        tets: Vertex indices, shape (tet_count, 4), wp.int32.
+        keep_fraction: In [0, 1): each det stays >= ``keep_fraction`` x its current value on the segment.
+        alpha_max: Largest step considered.
+        alpha_out: Output, shape (1,), float32.
+        device: Warp device; defaults to ``points.device``.
+    """
+    alpha_out.fill_(float(alpha_max))
+    wp.launch(eval_tet_step_bound, dim=tets.shape[0],
+              inputs=[points, direction, tets, float(keep_fraction), float(alpha_max)],
+              outputs=[alpha_out], device=device or points.device)

@@ -1,0 +1,63 @@
+"""Robust projection data term (paper eq. ``L~_proj``).
+
+Per surface vertex ``s``: ``r_s = v_s - h_s + k n_s`` with ``h_s`` the target (closest) point and
+``n_s ~ N(0, I)``, both held fixed during one step; ``E_s = w (sqrt(||r_s||^2 + eps^2) - eps)``.  The
+smoothed norm makes the gradient ``w r_s / sqrt(||r_s||^2 + eps^2)`` defined at ``r_s = 0``; for
+``||r|| >> eps`` it is the paper's ``||r||`` (minus a constant ``eps``, so ``E = 0`` at ``r = 0``).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def eval_projection_energy_grad(
+    # inputs:
+    points: wp.array[wp.vec3],
+    surface_vertices: wp.array[wp.int32],
+    targets: wp.array[wp.vec3],
+    noise: wp.array[wp.vec3],
+    noise_scale: float,
+    eps: float,
+    weight: float,
+    compute_grad: int,
+    # outputs:
+    energy_out: wp.array[float],
+    grad_out: wp.array[wp.vec3],
+):
+    """Per surface vertex energy ``weight * (sqrt(||v - h + k n||^2 + eps^2) - eps)``."""
+    s = wp.tid()
+    i = surface_vertices[s]
+    r = points[i] - targets[s] + noise_scale * noise[s]
+    q = wp.sqrt(wp.dot(r, r) + eps * eps)
+    energy_out[s] = weight * (q - eps)
+    if compute_grad != 0:
+        wp.atomic_add(grad_out, i, (weight / q) * r)
+
+
+def launch_projection_energy_grad(points: wp.array, surface_vertices: wp.array, targets: wp.array,
+                                  noise: wp.array, noise_scale: float, eps: float, weight: float,
+                                  energy_out: wp.array, grad_out: wp.array | None = None, *,
+                                  device=None) -> None:
+    """Launch :func:`eval_projection_energy_grad`.
+
+    Args:
+        points: Vertex positions, shape (vertex_count,), wp.vec3.
+        surface_vertices: Surface vertex ids, shape (surface_count,), wp.int32.
+        targets: Target points ``h(v)``, shape (surface_count,), wp.vec3.
+        noise: Standard normal samples, shape (surface_count,), wp.vec3.
+        noise_scale: ``k`` (length units).
+        eps: Smoothing length of the norm (length units), > 0.
+        weight: Multiplier of the term.
+        energy_out: Per surface vertex energy, shape (surface_count,), float32 (overwritten).
+        grad_out: Vertex gradient, shape (vertex_count,), wp.vec3, accumulated; ``None`` skips it.
+        device: Warp device; defaults to ``points.device``.
+    """
+    g = grad_out if grad_out is not None else points
+    wp.launch(eval_projection_energy_grad, dim=surface_vertices.shape[0],
+              inputs=[points, surface_vertices, targets, noise, float(noise_scale), float(eps), float(weight),
+                      int(grad_out is not None)],
+              outputs=[energy_out, g], device=device or points.device)

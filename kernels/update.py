@@ -1,0 +1,68 @@
+"""Optimiser update kernels: Adam moments/direction and the step application ``x + alpha d``."""
+
+from __future__ import annotations
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def eval_adam_direction(
+    # inputs:
+    grad: wp.array[wp.vec3],
+    beta1: float,
+    beta2: float,
+    bias1: float,
+    bias2: float,
+    lr: float,
+    eps: float,
+    # outputs:
+    m_out: wp.array[wp.vec3],
+    v_out: wp.array[wp.vec3],
+    direction_out: wp.array[wp.vec3],
+):
+    """Update the Adam moments in place and write the (unclamped) step ``-lr m^ / (sqrt(v^) + eps)``."""
+    i = wp.tid()
+    g = grad[i]
+    m = beta1 * m_out[i] + (1.0 - beta1) * g
+    v = beta2 * v_out[i] + (1.0 - beta2) * wp.cw_mul(g, g)
+    m_out[i] = m
+    v_out[i] = v
+    mh = m / bias1
+    vh = v / bias2
+    direction_out[i] = wp.vec3(
+        -lr * mh[0] / (wp.sqrt(vh[0]) + eps),
+        -lr * mh[1] / (wp.sqrt(vh[1]) + eps),
+        -lr * mh[2] / (wp.sqrt(vh[2]) + eps),
+    )
+
+
+@wp.kernel
+def eval_axpy(
+    # inputs:
+    x: wp.array[wp.vec3],
+    direction: wp.array[wp.vec3],
+    alpha: wp.array[float],
+    # outputs:
+    y_out: wp.array[wp.vec3],
+):
+    """Write ``y = x + alpha[0] * direction`` (``alpha`` stays on the device: no host round trip)."""
+    i = wp.tid()
+    y_out[i] = x[i] + alpha[0] * direction[i]
+
+
+def launch_adam_direction(grad: wp.array, step: int, lr: float, m_out: wp.array, v_out: wp.array,
+                          direction_out: wp.array, *, beta1: float = 0.9, beta2: float = 0.999,
+                          eps: float = 1e-8, device=None) -> None:
+    """Launch :func:`eval_adam_direction` for 1-based ``step`` (bias corrections computed here)."""
+    wp.launch(eval_adam_direction, dim=grad.shape[0],
+              inputs=[grad, float(beta1), float(beta2), float(1.0 - beta1**step), float(1.0 - beta2**step),
+                      float(lr), float(eps)],
+              outputs=[m_out, v_out, direction_out], device=device or grad.device)
+
+
+def launch_axpy(x: wp.array, direction: wp.array, alpha: wp.array, y_out: wp.array, *, device=None) -> None:
+    """Launch :func:`eval_axpy`: ``y_out = x + alpha[0] * direction`` (all (vertex_count,) vec3)."""
+    wp.launch(eval_axpy, dim=x.shape[0], inputs=[x, direction, alpha], outputs=[y_out],
+              device=device or x.device)

@@ -1,0 +1,106 @@
+"""Exact closest points on a triangle mesh through a Warp BVH (``wp.Mesh`` + ``wp.mesh_query_point_no_sign``).
+
+The query is unsigned, so open, multi-part and self-intersecting surfaces are fine.  Coordinates are
+shifted to the mesh's bounding-box centre before the float32 BVH is built, so large offsets in the
+input frame do not cost precision; the returned points are mapped back in float64.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .errors import InvalidMeshError
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def eval_closest_point(
+    # inputs:
+    mesh: wp.uint64,
+    queries: wp.array[wp.vec3],
+    max_dist: float,
+    # outputs:
+    closest_out: wp.array[wp.vec3],
+    found_out: wp.array[wp.int32],
+):
+    """Closest point on the mesh to every query (``found_out = 0`` beyond ``max_dist``)."""
+    i = wp.tid()
+    q = queries[i]
+    res = wp.mesh_query_point_no_sign(mesh, q, max_dist)
+    if res.result:
+        closest_out[i] = wp.mesh_eval_position(mesh, res.face, res.u, res.v)
+        found_out[i] = 1
+    else:
+        closest_out[i] = q
+        found_out[i] = 0
+
+
+class SurfaceClosestPoint:
+    """Callable ``(N, 3) float64 -> (N, 3) float64`` returning the exact closest point on a triangle mesh.
+
+    Args:
+        vertices: Surface vertices [m], shape (n, 3), float.
+        faces: Triangles, shape (m, 3), integer; any orientation, may be open or self-intersecting.
+        device: Warp device (``None``: Warp's default).
+
+    Example:
+        >>> import numpy as np
+        >>> cp = SurfaceClosestPoint(np.eye(3), np.array([[0, 1, 2]]), device="cpu")
+        >>> np.round(cp(np.array([[1.0, 1.0, 1.0]])), 6).tolist()
+        [[0.333333, 0.333333, 0.333333]]
+    """
+
+    def __init__(self, vertices, faces, *, device=None):
+        v = np.asarray(vertices, dtype=np.float64)
+        f = np.asarray(faces)
+        if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+            raise InvalidMeshError(f"vertices: expected (n, 3), got {v.shape}")
+        if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+            raise InvalidMeshError(f"faces: expected (m, 3), got {f.shape}")
+        if not np.isfinite(v).all():
+            raise InvalidMeshError("vertices contain NaN/inf")
+        if f.min() < 0 or f.max() >= len(v):
+            raise InvalidMeshError("faces index out of range")
+        wp.init()
+        self.device = wp.get_device(device)
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        self.center = 0.5 * (lo + hi)
+        self.extent = float(max(np.max(hi - lo), 1e-30))
+        self._points = wp.array((v - self.center).astype(np.float32), dtype=wp.vec3, device=self.device)
+        self._indices = wp.array(f.astype(np.int32).ravel(), dtype=wp.int32, device=self.device)
+        self.mesh = wp.Mesh(points=self._points, indices=self._indices)
+        self._cap = 0
+        self._q = self._c = self._found = None
+
+    def _ensure(self, n: int) -> None:
+        if n > self._cap:
+            self._cap = max(n, 2 * self._cap)
+            self._q = wp.zeros(self._cap, dtype=wp.vec3, device=self.device)
+            self._c = wp.zeros(self._cap, dtype=wp.vec3, device=self.device)
+            self._found = wp.zeros(self._cap, dtype=wp.int32, device=self.device)
+
+    def query_warp(self, queries: wp.array, closest_out: wp.array, *, max_dist: float | None = None) -> None:
+        """Device-side query in the *centred* frame (``x - self.center``): ``(n,) vec3 -> (n,) vec3``."""
+        n = queries.shape[0]
+        self._ensure(n)
+        md = float(max_dist) if max_dist is not None else 1e30
+        wp.launch(eval_closest_point, dim=n, inputs=[self.mesh.id, queries, md],
+                  outputs=[closest_out, self._found], device=self.device)
+
+    def __call__(self, points) -> np.ndarray:
+        """Closest points to ``points`` [m], shape (N, 3), float64 -> (N, 3), float64."""
+        p = np.asarray(points, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"expected (N, 3) points, got {p.shape}")
+        n = len(p)
+        if n == 0:
+            return np.zeros((0, 3), dtype=np.float64)
+        self._ensure(n)
+        q = self._q[:n]
+        q.assign((p - self.center).astype(np.float32))
+        c = self._c[:n]
+        wp.launch(eval_closest_point, dim=n, inputs=[self.mesh.id, q, 1e30],
+                  outputs=[c, self._found[:n]], device=self.device)
+        return c.numpy().astype(np.float64) + self.center

@@ -1,0 +1,221 @@
+"""Frozen configuration dataclasses and their TOML round trip (stdlib only).
+
+Every config is a frozen dataclass of plain scalars (bool, int, float, str).  A TOML file holds one
+table per config, named by the class's ``SECTION`` (``[deform]`` for :class:`DeformConfig`)::
+
+    [deform]
+    steps = 80
+    weight_edge = 0.05
+
+Unknown keys and wrongly typed values raise :class:`~nvmg_warp.errors.ConfigError`.  To add a config,
+define a frozen dataclass with a ``SECTION`` class variable and a ``validate()`` method; the helpers
+here (``config_from_dict``, ``load_config``, ``dumps_toml``) work on any of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
+
+from .errors import ConfigError
+
+try:  # Python >= 3.11
+    import tomllib as _toml
+except ModuleNotFoundError:  # pragma: no cover - 3.10
+    try:
+        import tomli as _toml  # type: ignore[no-redef]
+    except ModuleNotFoundError:
+        _toml = None
+
+C = TypeVar("C")
+
+
+@dataclass(frozen=True)
+class DeformConfig:
+    """Parameters of the physically robust deformation (paper Sec. 3.3, appendix A).
+
+    Lengths are in units of the template's cell size (the optimiser works in that frame, so the
+    weights do not depend on the resolution or on the input's scale), except ``noise_k0`` which, like
+    the paper's ``k0 = 0.1``, is a fraction of the shape's longest bounding-box side (unit cube).
+
+    Attributes:
+        steps: Optimisation steps (paper: 80).
+        learning_rate: Adam step size at step 0 [cells].
+        learning_rate_final: Adam step size at the last step [cells]; geometric decay in between.
+        weight_projection: Weight of the robust projection data term ``sum ||v - h(v) + k n||``.
+        weight_edge: lambda_a, weight of ``sum ||v_i - v_j||^2`` over the unique volume edges.
+        weight_laplacian: lambda_b, weight of the graph Laplacian term.
+        laplacian_alpha: alpha, weight of the volume-graph Laplacian inside lambda_b (paper: 1).
+        laplacian_beta: beta, weight of the surface-graph Laplacian inside lambda_b (paper: 0.5).
+        weight_normal: lambda_c, weight of the normal consistency ``sum 1 - cos(n_i, n_j)``.
+        weight_orientation: Weight of the orientation barrier.
+        barrier_v0_ratio: v0 as a fraction of a template tet's det (= cell_size^3, i.e. 6 x volume).
+        noise_k0: Initial noise scale k0 of the robust projection [fraction of the bbox longest side].
+        noise_halving_steps: k is halved every this many steps (paper: 10).
+        noise_free_steps: The last this many steps use k = 0 (0 = paper schedule).
+        projection_eps: Smoothing length of the data-term norm ``sqrt(||r||^2 + eps^2)`` [cells].
+        keep_fraction: Line-search safeguard: a step never lowers any tet's det below this fraction of
+            its value at the start of the step, anywhere along the step (exact, so no tet can flip).
+        snap_final: After the last step, move the surface vertices onto their closest points as far as
+            the flip-free bound allows (one guarded step).
+        check_gradient_eps: Finite-difference step of ``deform(check_gradients=True)`` [cells].
+    """
+
+    SECTION: ClassVar[str] = "deform"
+
+    steps: int = 80
+    learning_rate: float = 0.1
+    learning_rate_final: float = 0.003
+    weight_projection: float = 1.0
+    weight_edge: float = 0.05
+    weight_laplacian: float = 0.5
+    laplacian_alpha: float = 1.0
+    laplacian_beta: float = 0.5
+    weight_normal: float = 0.05
+    weight_orientation: float = 10.0
+    barrier_v0_ratio: float = 0.3
+    noise_k0: float = 0.1
+    noise_halving_steps: int = 10
+    noise_free_steps: int = 0
+    projection_eps: float = 1e-3
+    keep_fraction: float = 0.1
+    snap_final: bool = True
+    check_gradient_eps: float = 1e-3
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` for values outside their domain."""
+        if self.steps < 0:
+            raise ConfigError(f"deform.steps must be >= 0, got {self.steps}")
+        if self.noise_halving_steps < 1:
+            raise ConfigError(f"deform.noise_halving_steps must be >= 1, got {self.noise_halving_steps}")
+        if self.noise_free_steps < 0:
+            raise ConfigError(f"deform.noise_free_steps must be >= 0, got {self.noise_free_steps}")
+        for name in ("learning_rate", "learning_rate_final", "barrier_v0_ratio", "projection_eps",
+                     "check_gradient_eps"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"deform.{name} must be finite and > 0, got {v}")
+        for name in ("weight_projection", "weight_edge", "weight_laplacian", "laplacian_alpha", "laplacian_beta",
+                     "weight_normal", "weight_orientation", "noise_k0"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"deform.{name} must be finite and >= 0, got {v}")
+        if not (0.0 < self.keep_fraction < 1.0):
+            raise ConfigError(f"deform.keep_fraction must be in (0, 1), got {self.keep_fraction}")
+
+    def replace(self, **changes: Any) -> DeformConfig:
+        """Return a copy with ``changes`` applied (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def noise_scale(self, step: int) -> float:
+        """Noise scale ``k`` at 0-based ``step`` [fraction of the bbox longest side]."""
+        if step >= self.steps - self.noise_free_steps:
+            return 0.0
+        return self.noise_k0 * 0.5 ** (step // self.noise_halving_steps)
+
+    def learning_rate_at(self, step: int) -> float:
+        """Adam step size at 0-based ``step`` [cells] (geometric from ``learning_rate`` to ``learning_rate_final``)."""
+        if self.steps <= 1:
+            return self.learning_rate
+        t = step / (self.steps - 1)
+        return self.learning_rate * (self.learning_rate_final / self.learning_rate) ** t
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """Return the fields of a config dataclass as a plain dict."""
+    return {f.name: getattr(cfg, f.name) for f in fields(cfg)}
+
+
+def config_from_dict(cls: type[C], data: dict[str, Any], *, base: C | None = None) -> C:
+    """Build ``cls`` from ``data`` (a TOML table), on top of ``base`` or the defaults.
+
+    Raises:
+        ConfigError: for an unknown key or a value whose type does not match the field.
+    """
+    known = {f.name: f for f in fields(cls)}
+    current = config_to_dict(base) if base is not None else {}
+    for key, value in data.items():
+        name = key.replace("-", "_")
+        if name not in known:
+            raise ConfigError(f"unknown key {cls.SECTION}.{key} (known: {', '.join(sorted(known))})")
+        default = getattr(base, name) if base is not None else known[name].default
+        current[name] = _coerce(f"{cls.SECTION}.{key}", value, type(default))
+    try:
+        return cls(**current)
+    except TypeError as exc:  # pragma: no cover - defensive
+        raise ConfigError(str(exc)) from exc
+
+
+def _coerce(name: str, value: Any, kind: type) -> Any:
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name}: expected a boolean, got {value!r}")
+        return value
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name}: expected an integer, got {value!r}")
+        return value
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name}: expected a number, got {value!r}")
+        return float(value)
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{name}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def loads_toml(text: str) -> dict[str, Any]:
+    """Parse TOML text into a dict (raises :class:`ConfigError` on a syntax error)."""
+    if _toml is None:  # pragma: no cover
+        raise ConfigError("reading TOML needs Python >= 3.11 or the 'tomli' package")
+    try:
+        return _toml.loads(text)
+    except Exception as exc:  # tomllib.TOMLDecodeError
+        raise ConfigError(f"invalid TOML: {exc}") from exc
+
+
+def load_config(path: str | Path, cls: type[C] = DeformConfig, *, base: C | None = None) -> C:
+    """Read the ``[cls.SECTION]`` table of a TOML file into ``cls`` (missing table: defaults/``base``)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read config {p}: {exc}") from exc
+    table = loads_toml(text).get(cls.SECTION, {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{p}: [{cls.SECTION}] must be a table")
+    return config_from_dict(cls, table, base=base)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    raise ConfigError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps_toml(*configs: Any) -> str:
+    """Write configs as TOML, one ``[SECTION]`` table each (round-trips through :func:`load_config`)."""
+    out: list[str] = []
+    for cfg in configs:
+        out.append(f"[{cfg.SECTION}]")
+        out.extend(f"{k} = {_toml_value(v)}" for k, v in config_to_dict(cfg).items())
+        out.append("")
+    return "\n".join(out)

@@ -1,0 +1,377 @@
+"""MuJoCo MJCF for a tet mesh: a ``<flexcomp dim="3">`` soft body and a stand-alone drop scene.
+
+Facts about MuJoCo 4.0.1 this module respects (measured, see issue 4):
+
+* ``type="gmsh"`` reads MSH 4.1 (ascii/binary) and 2.2 ascii only; 4.1 needs one node block and one
+  element block with node tags 1..N (:func:`check_msh_for_mujoco` enforces it before a file is
+  referenced). meshio's 2.2 binary output fails to load.
+* Flex elasticity needs ``integrator="discrete"`` (``implicit``/``implicitfast`` are compile errors,
+  ``Euler``/``RK4`` go unstable at 2 ms); the CG solver is 2-30x faster than Newton.
+* ``mass`` is spread uniformly over the vertices; we pass ``mass = density * volume``.
+* ``damping="0"`` triggers the warning "flex is not rigid and has no ... passive forces"; the
+  default damping is positive.
+
+The body XML (:func:`body_mjcf`) has no ``<option>``: it is meant to be included in a user's model
+(``<include file="NAME.body.xml"/>`` at the top level of their ``<mujoco>``), which must use
+``integrator="discrete"``. The scene (:func:`scene_mjcf`) adds option, floor, light and camera.
+"""
+
+from __future__ import annotations
+
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ExportError
+
+__all__ = ["FlexMaterial", "SceneOptions", "flexcomp_element", "body_mjcf", "scene_mjcf",
+           "check_msh_for_mujoco", "write_mjcf", "register_builtin", "DIRECT_MAX_TETS"]
+
+#: Above this many tets, :func:`write_mjcf` with ``mode="auto"`` references a .msh file instead of
+#: writing the points and elements inline.
+DIRECT_MAX_TETS = 2000
+
+
+@dataclass(frozen=True)
+class FlexMaterial:
+    """Material and contact parameters of a flexcomp soft body (SI units).
+
+    Defaults chosen by measurement (benchmarks/bench_sim.py, tests/test_sim.py): a 0.1 m body at
+    1000 kg/m^3 with ``young=2e5`` sags about 1 % under its own weight, never inverts a tet when
+    dropped from 5 cm, and its rest volume stays within 2 % of the exported volume.
+
+    Attributes:
+        young: Young's modulus [Pa]. Higher: stiffer, less sag; past ~1e7 Pa at a 2 ms step the
+            discrete integrator needs a smaller timestep. Lower (< 2e4 Pa for 0.1 m bodies):
+            visible sag and, with sharp features, inverted tets on impact.
+        poisson: Poisson ratio [-], in [0, 0.5). Near 0.5 (incompressible) stiffens the volumetric
+            response and needs a smaller timestep; 0.3 is rubber-like-but-compressible.
+        damping: Rayleigh damping coefficient of the elasticity [s]. Kills elastic ringing after
+            impact; must be > 0 (0 makes MuJoCo warn). Too high (> ~0.01) makes the body sluggish.
+        density: Density [kg/m^3]; ``mass = density * volume`` unless ``mass`` is given.
+        mass: Total mass [kg], overrides ``density``. MuJoCo spreads it uniformly per vertex.
+        friction: Sliding friction coefficient [-] against other geoms.
+        condim: Contact dimensionality (3: sliding friction).
+        solref: Contact solver reference ``(timeconst [s], dampratio)``; timeconst must be >= 2x the
+            timestep. Smaller: stiffer contact, less floor penetration.
+        radius: Collision radius of the flex vertices/elements [m]; ``None``: 2 % of the body's
+            bounding-box diagonal, capped at 5 mm. The body rests ``radius`` above the floor.
+        selfcollide: Flex self-collision mode; ``"none"`` (fast; a solid tet body does not need it).
+        rgba: Colour.
+    """
+
+    young: float = 2e5
+    poisson: float = 0.3
+    damping: float = 2e-3
+    density: float = 1000.0
+    mass: float | None = None
+    friction: float = 0.8
+    condim: int = 3
+    solref: tuple[float, float] = (0.01, 1.0)
+    radius: float | None = None
+    selfcollide: str = "none"
+    rgba: tuple[float, float, float, float] = (0.85, 0.45, 0.2, 1.0)
+
+    def validate(self) -> FlexMaterial:
+        """Raise ``ValueError`` naming the first out-of-range parameter; return ``self``."""
+        if not self.young > 0:
+            raise ValueError(f"young must be > 0 Pa, got {self.young}")
+        if not 0.0 <= self.poisson < 0.5:
+            raise ValueError(f"poisson must be in [0, 0.5), got {self.poisson}")
+        if not self.damping >= 0:
+            raise ValueError(f"damping must be >= 0, got {self.damping}")
+        if self.mass is None and not self.density > 0:
+            raise ValueError(f"density must be > 0 kg/m^3, got {self.density}")
+        if self.mass is not None and not self.mass > 0:
+            raise ValueError(f"mass must be > 0 kg, got {self.mass}")
+        if self.radius is not None and not self.radius > 0:
+            raise ValueError(f"radius must be > 0 m, got {self.radius}")
+        return self
+
+    def to_dict(self) -> dict:
+        """Plain dict (JSON-ready)."""
+        return asdict(self)
+
+    def with_(self, **kwargs) -> FlexMaterial:
+        """Copy with fields replaced (``None`` values are ignored)."""
+        return replace(self, **{k: v for k, v in kwargs.items() if v is not None})
+
+
+@dataclass(frozen=True)
+class SceneOptions:
+    """Stand-alone scene settings.
+
+    Attributes:
+        timestep: Simulation step [s].
+        integrator: Must be ``"discrete"`` for flex elasticity in MuJoCo 4.0.
+        solver: ``"CG"`` (2-30x faster than Newton on flex bodies).
+        gravity: Gravity vector [m/s^2].
+        drop_height: Gap between the lowest vertex (minus radius) and the floor at t=0 [m].
+        floor_size: Half-size of the floor plane [m]; ``None``: 5x the body size, at least 1 m.
+    """
+
+    timestep: float = 0.002
+    integrator: str = "discrete"
+    solver: str = "CG"
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
+    drop_height: float = 0.05
+    floor_size: float | None = None
+
+
+def _fmt(x: float) -> str:
+    return format(float(x), ".9g")
+
+
+def _vec(v) -> str:
+    return " ".join(_fmt(x) for x in np.asarray(v, dtype=np.float64).ravel())
+
+
+def auto_radius(points: np.ndarray) -> float:
+    """Default collision radius [m]: 2 % of the bounding-box diagonal, capped at 5 mm."""
+    p = np.asarray(points, dtype=np.float64)
+    diag = float(np.linalg.norm(p.max(0) - p.min(0)))
+    return float(min(0.005, max(0.02 * diag, 1e-5)))
+
+
+def tet_mesh_volume(points: np.ndarray, tets: np.ndarray) -> float:
+    """Total signed volume [m^3]."""
+    from ..mesh import signed_volumes
+
+    return float(signed_volumes(points, tets).sum())
+
+
+def flexcomp_element(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | None = None,
+                     material: FlexMaterial | None = None, pos=(0.0, 0.0, 0.0)) -> ET.Element:
+    """The ``<flexcomp dim="3">`` element of a soft body.
+
+    Args:
+        name: Flexcomp name (unique in the model).
+        points: Rest vertex positions [m] in the flexcomp frame, shape (V,3), float64.
+        tets: Tets, shape (T,4), integer, 0-based.
+        file: Path of a MuJoCo-loadable .msh (as written in the XML, relative to the model file);
+            ``None`` writes ``type="direct"`` with inline ``point`` / ``element``.
+        material: Material and contact parameters.
+        pos: Position of the flexcomp frame [m].
+
+    Returns:
+        An ``xml.etree.ElementTree.Element``.
+    """
+    mat = (material or FlexMaterial()).validate()
+    points = np.asarray(points, dtype=np.float64)
+    tets = np.asarray(tets)
+    mass = mat.mass if mat.mass is not None else mat.density * tet_mesh_volume(points, tets)
+    if not mass > 0:
+        raise ExportError(f"flexcomp {name}: non-positive mass {mass} (volume <= 0?)")
+    radius = mat.radius if mat.radius is not None else auto_radius(points)
+    attrs = {"name": name, "dim": "3", "pos": _vec(pos), "mass": _fmt(mass), "radius": _fmt(radius),
+             "rgba": _vec(mat.rgba)}
+    if file is None:
+        attrs["type"] = "direct"
+        attrs["point"] = " ".join(format(float(x), ".17g") for x in points.ravel())
+        attrs["element"] = " ".join(str(int(i)) for i in tets.ravel())
+    else:
+        attrs["type"] = "gmsh"
+        attrs["file"] = str(file)
+    el = ET.Element("flexcomp", attrs)
+    ET.SubElement(el, "elasticity", {"young": _fmt(mat.young), "poisson": _fmt(mat.poisson),
+                                     "damping": _fmt(mat.damping)})
+    ET.SubElement(el, "contact", {"condim": str(int(mat.condim)), "friction": _fmt(mat.friction),
+                                  "solref": _vec(mat.solref), "selfcollide": mat.selfcollide})
+    return el
+
+
+def _tostring(root: ET.Element) -> str:
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="unicode") + "\n"
+
+
+def body_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | None = None,
+              material: FlexMaterial | None = None, pos=(0.0, 0.0, 0.0)) -> str:
+    """MJCF with the flexcomp alone (``<mujoco><worldbody><flexcomp/></worldbody></mujoco>``).
+
+    No ``<option>``: include it in a model that sets ``integrator="discrete"``. Arguments as in
+    :func:`flexcomp_element`.
+    """
+    root = ET.Element("mujoco", {"model": f"{name}_body"})
+    wb = ET.SubElement(root, "worldbody")
+    wb.append(flexcomp_element(name, points, tets, file=file, material=material, pos=pos))
+    return _tostring(root)
+
+
+def rest_position(points: np.ndarray, *, radius: float, drop_height: float) -> np.ndarray:
+    """Flexcomp ``pos`` [m] that centres the body over the origin with its lowest point (minus the
+    collision radius) ``drop_height`` above the floor z=0, shape (3,), float64."""
+    p = np.asarray(points, dtype=np.float64)
+    lo, hi = p.min(0), p.max(0)
+    c = 0.5 * (lo + hi)
+    return np.array([-c[0], -c[1], -lo[2] + radius + drop_height])
+
+
+def scene_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | None = None,
+               material: FlexMaterial | None = None, options: SceneOptions | None = None,
+               extra_bodies: list[ET.Element] | None = None, pos=None) -> str:
+    """A complete scene: discrete integrator + CG, floor plane, light, camera, the body dropped.
+
+    Args:
+        name: Model and flexcomp name.
+        points, tets, file, material: See :func:`flexcomp_element`.
+        options: Scene settings (timestep, drop height, ...).
+        extra_bodies: More worldbody children (rigid bodies, other flexcomps).
+        pos: Flexcomp position [m]; default :func:`rest_position` with ``options.drop_height``.
+
+    Returns:
+        MJCF text that ``mujoco.MjModel.from_xml_string`` (or ``from_xml_path`` beside ``file``) loads.
+    """
+    mat = (material or FlexMaterial()).validate()
+    opt = options or SceneOptions()
+    if opt.integrator != "discrete":
+        raise ExportError(f"integrator {opt.integrator!r}: MuJoCo 4.0 flex elasticity needs 'discrete'")
+    points = np.asarray(points, dtype=np.float64)
+    radius = mat.radius if mat.radius is not None else auto_radius(points)
+    if pos is None:
+        pos = rest_position(points, radius=radius, drop_height=opt.drop_height)
+    size = float(np.linalg.norm(points.max(0) - points.min(0)))
+    floor = opt.floor_size if opt.floor_size is not None else max(1.0, 5 * size)
+    root = ET.Element("mujoco", {"model": name})
+    ET.SubElement(root, "option", {"timestep": _fmt(opt.timestep), "integrator": opt.integrator,
+                                   "solver": opt.solver, "gravity": _vec(opt.gravity)})
+    ET.SubElement(root, "visual").append(ET.Element("global", {"offwidth": "1280", "offheight": "960"}))
+    asset = ET.SubElement(root, "asset")
+    ET.SubElement(asset, "texture", {"name": "grid", "type": "2d", "builtin": "checker", "width": "512",
+                                     "height": "512", "rgb1": ".2 .3 .4", "rgb2": ".3 .4 .5"})
+    ET.SubElement(asset, "material", {"name": "grid", "texture": "grid", "texrepeat": "8 8",
+                                      "reflectance": "0.1"})
+    wb = ET.SubElement(root, "worldbody")
+    ET.SubElement(wb, "light", {"pos": _vec([0, 0, 3 * max(size, 0.3)]), "dir": "0 0 -1",
+                                "directional": "true"})
+    ET.SubElement(wb, "geom", {"name": "floor", "type": "plane", "size": _vec([floor, floor, 0.1]),
+                               "material": "grid", "friction": _fmt(mat.friction)})
+    d = max(size, 0.05)
+    ET.SubElement(wb, "camera", {"name": "side", "pos": _vec([0, -2.2 * d, 1.0 * d]),
+                                 "xyaxes": "1 0 0 0 0.42 0.91"})
+    wb.append(flexcomp_element(name, points, tets, file=file, material=mat, pos=pos))
+    for b in extra_bodies or []:
+        wb.append(b)
+    return _tostring(root)
+
+
+def check_msh_for_mujoco(path: str | os.PathLike) -> None:
+    """Refuse a .msh that MuJoCo 4.0's gmsh reader would reject or misread.
+
+    Accepted: MSH 4.1 ascii or binary with one node block and one element block of tets and node tags
+    1..N; MSH 2.2 ascii. Refused: MSH 2.2 binary (meshio's fails to load), other versions, several
+    4.1 blocks.
+
+    Raises:
+        ExportError: With the reason.
+    """
+    path = Path(path)
+    with open(path, "rb") as fh:
+        head = fh.read(256)
+    lines = head.split(b"\n")
+    if not lines or lines[0].strip() != b"$MeshFormat" or len(lines) < 2:
+        raise ExportError(f"{path}: not a gmsh file")
+    fields = lines[1].split()
+    version, ftype = fields[0].decode(), int(fields[1])
+    if version.startswith("2.2"):
+        if ftype != 0:
+            raise ExportError(f"{path}: MSH 2.2 binary does not load in MuJoCo 4.0; write MSH 4.1 (default)")
+        return
+    if not version.startswith("4.1"):
+        raise ExportError(f"{path}: MSH {version} is not read by MuJoCo (4.1 or 2.2 ascii only)")
+    if ftype != 0:
+        return  # binary 4.1 loads; block structure not parsed here
+    text = path.read_text(encoding="ascii", errors="replace").split("\n")
+    try:
+        i = text.index("$Nodes")
+        n_blocks, n_nodes, tmin, tmax = (int(x) for x in text[i + 1].split())
+        j = text.index("$Elements")
+        e_blocks = int(text[j + 1].split()[0])
+        e_dim, e_type = (int(x) for x in text[j + 2].split()[:3:2])
+    except (ValueError, IndexError) as exc:
+        raise ExportError(f"{path}: malformed MSH 4.1 ($Nodes/$Elements)") from exc
+    if n_blocks != 1 or e_blocks != 1:
+        raise ExportError(f"{path}: MuJoCo needs exactly one node block and one element block "
+                          f"(found {n_blocks} and {e_blocks})")
+    if (tmin, tmax) != (1, n_nodes):
+        raise ExportError(f"{path}: node tags must be 1..{n_nodes}, found {tmin}..{tmax}")
+    if (e_dim, e_type) != (3, 4):
+        raise ExportError(f"{path}: the element block must hold 4-node tets (dim 3, type 4), "
+                          f"found dim {e_dim} type {e_type}")
+
+
+def write_mjcf(mesh, path: str | os.PathLike, *, name: str | None = None, mode: str = "auto",
+               scene: bool = True, material: FlexMaterial | None = None,
+               options: SceneOptions | None = None, msh_file: str | None = None) -> Path:
+    """Write an MJCF (scene or body) for ``mesh``; in ``gmsh`` mode it references ``msh_file``.
+
+    Args:
+        mesh: TetMesh-like (points [m], tets).
+        path: Destination .xml.
+        name: Flexcomp/model name; default the file stem.
+        mode: ``"direct"`` (inline), ``"gmsh"`` (reference ``msh_file``, which must exist beside
+            ``path`` or be absolute and pass :func:`check_msh_for_mujoco`) or ``"auto"``
+            (gmsh when ``msh_file`` is given, else direct).
+        scene: Stand-alone scene (True) or flexcomp alone (False).
+        material, options: See :class:`FlexMaterial`, :class:`SceneOptions`.
+        msh_file: The .msh reference for gmsh mode, as written into the XML.
+
+    Returns:
+        ``Path(path)``.
+    """
+    from .._io import write_text_atomic
+    from .meshio_io import as_tetmesh
+
+    tm = as_tetmesh(mesh)
+    path = Path(path)
+    name = name or path.name.split(".")[0]
+    if mode == "auto":
+        mode = "gmsh" if msh_file is not None else "direct"
+    if mode == "gmsh":
+        if msh_file is None:
+            raise ExportError("mode='gmsh' needs msh_file")
+        target = Path(msh_file) if Path(msh_file).is_absolute() else path.parent / msh_file
+        check_msh_for_mujoco(target)
+        file = msh_file
+    elif mode == "direct":
+        file = None
+    else:
+        raise ExportError(f"unknown MJCF mode {mode!r}: use 'auto', 'direct' or 'gmsh'")
+    if scene:
+        text = scene_mjcf(name, tm.points, tm.tets, file=file, material=material, options=options)
+    else:
+        text = body_mjcf(name, tm.points, tm.tets, file=file, material=material)
+    return write_text_atomic(path, text)
+
+
+def _write_mjcf_registry(mesh, path: Path, **kwargs) -> None:
+    name = kwargs.pop("name", None) or "body"
+    text = scene_mjcf(name, mesh.points, mesh.tets, file=None, material=kwargs.get("material"),
+                      options=kwargs.get("options"))
+    Path(path).write_text(text, encoding="utf-8")
+
+
+def _check_mjcf(mesh, path, **_):
+    try:
+        import mujoco
+    except ModuleNotFoundError:
+        return
+    try:
+        model = mujoco.MjModel.from_xml_path(str(path))
+    except ValueError as exc:
+        raise ExportError(f"MuJoCo rejects {path}: {exc}") from exc
+    if model.nflex != 1 or int(model.flex_elemnum[0]) != len(mesh.tets):
+        raise ExportError(f"MuJoCo model from {path} has {model.nflex} flexes / wrong element count")
+    if not np.isfinite(model.flex_stiffness).all():
+        raise ExportError(f"{path}: non-finite flex stiffness (degenerate tets)")
+
+
+def register_builtin() -> None:
+    """Register ``mjcf`` (.xml, stand-alone scene with the mesh inline) with :mod:`nvmg_warp.export`."""
+    from . import register_exporter
+
+    register_exporter("mjcf", ".xml", _write_mjcf_registry, check=_check_mjcf,
+                      description="MuJoCo scene, flexcomp type=direct (compiled as a check)")

@@ -1,0 +1,414 @@
+"""Physically robust deformation of a voxel template onto a target surface (paper Sec. 3.3, appendix A).
+
+Energy (all lengths in units of the template's cell size, positions centred on the template)::
+
+    E = w_p sum_s (sqrt(||v_s - h(v_s) + k n_s||^2 + eps^2) - eps)          robust projection
+      + lambda_a sum_(i,j) ||v_i - v_j||^2                                   edge
+      + lambda_b (alpha sum_i ||delta_i - v_i||^2 + beta sum_s ||delta^s_s - v_s||^2)   Laplacian
+      + lambda_c sum_(f,g) (1 - cos(n_f, n_g))                               normal consistency
+      + w_o sum_t l(det_t)                                                    orientation barrier
+
+``h`` (the closest points) and ``n ~ N(0, I)`` are held fixed within a step and refreshed at the next.
+Each step takes an Adam direction ``d`` and moves by ``alpha d`` with ``alpha <= 1`` the largest step
+for which *every* tet's det stays above ``keep_fraction`` x its current value along the whole
+segment (exact concave lower bound of the cubic det(alpha), :func:`kernels.barrier.eval_tet_step_bound`),
+so no tet ever flips, whatever the weights, the noise or the learning rate.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .config import DeformConfig
+from .errors import InvalidMeshError, InvertedTetError
+from .kernels import barrier, projection, smoothness, update
+
+TERMS = ("projection", "edge", "laplacian_volume", "laplacian_surface", "normal", "orientation")
+
+
+@dataclass
+class IterLog:
+    """Progress of one deformation step (values before the step is applied, except ``step_size``).
+
+    Attributes:
+        step: 0-based step index.
+        energy: Total energy (cell units).
+        terms: Energy of each term (keys of :data:`TERMS`), weighted, cell units.
+        max_distance: Largest ``||v_s - h(v_s)||`` over surface vertices [input length units].
+        mean_distance: Mean of the same [input length units].
+        min_det_ratio: Smallest tet det divided by the template cell det (``cell_size^3``), > 0.
+        step_size: Fraction ``alpha`` of the Adam step taken (1 unless the flip-free bound cut it).
+        noise_scale: Noise ``k`` used in this step [input length units].
+        learning_rate: Adam step size [cells].
+        seconds: Wall time since the start of :func:`deform` [s].
+    """
+
+    step: int
+    energy: float
+    terms: dict[str, float]
+    max_distance: float
+    mean_distance: float
+    min_det_ratio: float
+    step_size: float
+    noise_scale: float
+    learning_rate: float
+    seconds: float
+
+
+@dataclass
+class DeformResult:
+    """Output of :func:`deform`.
+
+    Attributes:
+        points: Deformed vertex positions [input length units], shape (V, 3), float64.
+        history: One :class:`IterLog` per step.
+        min_det_ratio: Smallest final det / ``cell_size^3`` (float64 check on ``points``), > 0.
+        gradient_check: ``{term: relative error}`` of the runtime finite-difference check, or None.
+        seconds: Wall time [s].
+    """
+
+    points: np.ndarray
+    history: list[IterLog] = field(default_factory=list)
+    min_det_ratio: float = float("nan")
+    gradient_check: dict[str, float] | None = None
+    seconds: float = 0.0
+
+
+# ----------------------------------------------------------------------------------------------------
+# topology (numpy, once per template)
+
+
+def unique_edges(tets: np.ndarray) -> np.ndarray:
+    """Unique undirected edges ``(i < j)`` of the tets, shape (E, 2), int64."""
+    pairs = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+    e = np.sort(tets[:, pairs].reshape(-1, 2), axis=1).astype(np.int64)
+    n = int(tets.max()) + 1 if tets.size else 0
+    key = np.unique(e[:, 0] * n + e[:, 1])
+    return np.stack([key // n, key % n], axis=1)
+
+
+def neighbor_csr(edges: np.ndarray, rows: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR neighbour lists of ``rows`` over undirected ``edges``: (offsets (R+1,), neighbors (nnz,)), int32."""
+    src = np.concatenate([edges[:, 0], edges[:, 1]])
+    dst = np.concatenate([edges[:, 1], edges[:, 0]])
+    row_of = np.full(vertex_count, -1, dtype=np.int64)
+    row_of[rows] = np.arange(len(rows))
+    r = row_of[src]
+    keep = r >= 0
+    r, dst = r[keep], dst[keep]
+    order = np.lexsort((dst, r))
+    r, dst = r[order], dst[order]
+    counts = np.bincount(r, minlength=len(rows))
+    offsets = np.zeros(len(rows) + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    return offsets.astype(np.int32), dst.astype(np.int32)
+
+
+def face_edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges of triangles, shape (E, 2), int64."""
+    e = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1).astype(np.int64)
+    return np.unique(e, axis=0)
+
+
+def adjacent_face_pairs(faces: np.ndarray) -> np.ndarray:
+    """Pairs of triangles sharing an edge, shape (P, 2), int64; edges with != 2 faces are skipped."""
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    e = np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+    fid = np.repeat(np.arange(len(f)), 3)
+    n = int(f.max()) + 1
+    key = e[:, 0] * n + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    key, fid = key[order], fid[order]
+    _, start, counts = np.unique(key, return_index=True, return_counts=True)
+    two = start[counts == 2]
+    return np.stack([fid[two], fid[two + 1]], axis=1)
+
+
+# ----------------------------------------------------------------------------------------------------
+
+
+class DeformProblem:
+    """Warp arrays of one template and the energy/gradient evaluation (topology uploaded once).
+
+    Args:
+        points: Template vertex positions [m], shape (V, 3), float.
+        tets: Tets, shape (T, 4), integer, all ``det > 0``.
+        surface_faces: Outward surface triangles, shape (F, 3), integer.
+        surface_vertices: Vertices carrying the data term, shape (S,), integer.
+        cell_size: Template cell size [m] (length unit of the optimisation).
+        config: Weights and schedule.
+        device: Warp device.
+    """
+
+    def __init__(self, points, tets, surface_faces, surface_vertices, cell_size: float, config: DeformConfig,
+                 device=None):
+        wp.init()
+        self.device = wp.get_device(device)
+        self.config = config
+        p = np.asarray(points, dtype=np.float64)
+        t = np.asarray(tets, dtype=np.int64)
+        f = np.asarray(surface_faces, dtype=np.int64)
+        s = np.asarray(surface_vertices, dtype=np.int64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise InvalidMeshError(f"points: expected (V, 3), got {p.shape}")
+        if t.ndim != 2 or t.shape[1] != 4 or len(t) == 0:
+            raise InvalidMeshError(f"tets: expected (T, 4) with T > 0, got {t.shape}")
+        if not (cell_size > 0 and math.isfinite(cell_size)):
+            raise InvalidMeshError(f"cell_size must be > 0, got {cell_size}")
+        self.cell_size = float(cell_size)
+        self.center = 0.5 * (p.min(axis=0) + p.max(axis=0))
+        self.extent = float(np.max(p.max(axis=0) - p.min(axis=0))) / self.cell_size  # cells
+        x = (p - self.center) / self.cell_size
+        d0 = _dets64(x, t)
+        if not (d0 > 0).all():
+            bad = np.flatnonzero(~(d0 > 0))
+            raise InvertedTetError(f"template has {bad.size} non-positive tets (first {int(bad[0])})", indices=bad)
+        self.vertex_count, self.tet_count = len(p), len(t)
+        self.surface_vertices_np = s
+        edges = unique_edges(t)
+        off_v, nb_v = neighbor_csr(edges, np.arange(len(p)), len(p))
+        off_s, nb_s = neighbor_csr(face_edges(f), s, len(p)) if len(f) else (np.zeros(len(s) + 1, np.int32),
+                                                                           np.zeros(0, np.int32))
+        pairs = adjacent_face_pairs(f)
+        dev = self.device
+        i32 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=wp.int32, device=dev)  # noqa: E731
+        i32_2d = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.int32).reshape(-1, a.shape[1] if a.ndim == 2 else 1),  # noqa: E731
+                                    dtype=wp.int32, device=dev)
+        self.tets = i32_2d(t)
+        self.edges = i32_2d(edges)
+        self.faces = i32_2d(f.reshape(-1, 3))
+        self.pairs = i32_2d(pairs.reshape(-1, 2))
+        self.rows_v = i32(np.arange(len(p)))
+        self.off_v, self.nb_v = i32(off_v), i32(nb_v)
+        self.rows_s, self.off_s, self.nb_s = i32(s), i32(off_s), i32(nb_s)
+        self.surface_vertices = i32(s)
+        # state
+        self.x = wp.array(x.astype(np.float32), dtype=wp.vec3, device=dev)
+        self.x_trial = wp.zeros_like(self.x)
+        self.grad = wp.zeros_like(self.x)
+        self.direction = wp.zeros_like(self.x)
+        self.m = wp.zeros_like(self.x)
+        self.v = wp.zeros_like(self.x)
+        self.targets = wp.zeros(len(s), dtype=wp.vec3, device=dev)
+        self.noise = wp.zeros(len(s), dtype=wp.vec3, device=dev)
+        self.alpha = wp.zeros(1, dtype=float, device=dev)
+        self.det = wp.zeros(len(t), dtype=float, device=dev)
+        self.e = {
+            "projection": wp.zeros(len(s), dtype=float, device=dev),
+            "edge": wp.zeros(len(edges), dtype=float, device=dev),
+            "laplacian_volume": wp.zeros(len(p), dtype=float, device=dev),
+            "laplacian_surface": wp.zeros(len(s), dtype=float, device=dev),
+            "normal": wp.zeros(len(pairs), dtype=float, device=dev),
+            "orientation": wp.zeros(len(t), dtype=float, device=dev),
+        }
+        self.v0 = config.barrier_v0_ratio  # the template's cell det is 1 in cell units
+        self.noise_k = 0.0
+
+    # -- frames -------------------------------------------------------------------------------------
+    def to_world(self, x_local: np.ndarray) -> np.ndarray:
+        """Cell-unit centred coordinates -> input frame (float64)."""
+        return np.asarray(x_local, dtype=np.float64) * self.cell_size + self.center
+
+    def to_local(self, x_world: np.ndarray) -> np.ndarray:
+        """Input frame -> cell-unit centred coordinates (float64)."""
+        return (np.asarray(x_world, dtype=np.float64) - self.center) / self.cell_size
+
+    def points_world(self) -> np.ndarray:
+        """Current vertex positions in the input frame, shape (V, 3), float64."""
+        return self.to_world(self.x.numpy())
+
+    def surface_points_world(self) -> np.ndarray:
+        """Current surface vertex positions in the input frame, shape (S, 3), float64."""
+        return self.to_world(self.x.numpy()[self.surface_vertices_np])
+
+    def set_targets(self, targets_world: np.ndarray) -> None:
+        """Upload the closest points ``h(v_s)`` [input frame], shape (S, 3)."""
+        self.targets.assign(self.to_local(targets_world).astype(np.float32))
+
+    def set_noise(self, noise: np.ndarray, k_cells: float) -> None:
+        """Upload ``n ~ N(0, I)`` (shape (S, 3)) and its scale ``k`` [cells]."""
+        self.noise.assign(np.asarray(noise, dtype=np.float32))
+        self.noise_k = float(k_cells)
+
+    # -- energy -------------------------------------------------------------------------------------
+    def evaluate(self, x: wp.array, *, grad: bool) -> dict[str, float]:
+        """Evaluate every term at ``x`` (per-element energies into ``self.e``); gradient into ``self.grad``.
+
+        Returns:
+            ``{term: weighted energy}`` (float64 sums of the float32 per-element energies).
+        """
+        c = self.config
+        g = self.grad if grad else None
+        if grad:
+            self.grad.zero_()
+        projection.launch_projection_energy_grad(x, self.surface_vertices, self.targets, self.noise, self.noise_k,
+                                                 c.projection_eps, c.weight_projection, self.e["projection"], g)
+        smoothness.launch_edge_energy_grad(x, self.edges, c.weight_edge, self.e["edge"], g)
+        smoothness.launch_laplacian_energy_grad(x, self.rows_v, self.off_v, self.nb_v,
+                                                c.weight_laplacian * c.laplacian_alpha, self.e["laplacian_volume"], g)
+        smoothness.launch_laplacian_energy_grad(x, self.rows_s, self.off_s, self.nb_s,
+                                                c.weight_laplacian * c.laplacian_beta, self.e["laplacian_surface"], g)
+        smoothness.launch_normal_energy_grad(x, self.faces, self.pairs, c.weight_normal, self.e["normal"], g)
+        if grad:
+            barrier.launch_tet_barrier_energy_grad(x, self.tets, self.v0, c.weight_orientation,
+                                                   self.e["orientation"], self.grad)
+        else:
+            barrier.launch_tet_barrier_energy(x, self.tets, self.v0, c.weight_orientation, self.e["orientation"])
+        return {k: _sum(a) for k, a in self.e.items()}
+
+    def min_det(self, x: wp.array) -> float:
+        """Smallest tet det at ``x`` [cells^3]."""
+        barrier.launch_tet_det(x, self.tets, self.det)
+        return float(np.min(self.det.numpy()))
+
+    def flip_free_step(self, direction: wp.array, alpha_max: float = 1.0) -> float:
+        """Move ``self.x`` by ``alpha direction``, ``alpha <= alpha_max`` the exact flip-free bound; return alpha."""
+        barrier.launch_tet_step_bound(self.x, direction, self.tets, self.config.keep_fraction, alpha_max, self.alpha)
+        update.launch_axpy(self.x, direction, self.alpha, self.x_trial)
+        self.x, self.x_trial = self.x_trial, self.x
+        return float(self.alpha.numpy()[0])
+
+
+def _sum(a: wp.array) -> float:
+    if a.shape[0] == 0:
+        return 0.0
+    if a.device.is_cpu:
+        return float(np.sum(a.numpy(), dtype=np.float64))
+    return float(wp.utils.array_sum(a))
+
+
+def _dets64(x: np.ndarray, t: np.ndarray) -> np.ndarray:
+    a = x[t[:, 0]]
+    return np.einsum("ij,ij->i", x[t[:, 1]] - a, np.cross(x[t[:, 2]] - a, x[t[:, 3]] - a))
+
+
+def _template_arrays(template):
+    mesh = template.mesh
+    return mesh.points, mesh.tets, template.surface_faces, template.surface_vertices, float(template.cell_size)
+
+
+_ONLY = {
+    "projection": {"weight_projection"},
+    "edge": {"weight_edge"},
+    "laplacian_volume": {"weight_laplacian", "laplacian_alpha"},
+    "laplacian_surface": {"weight_laplacian", "laplacian_beta"},
+    "normal": {"weight_normal"},
+    "orientation": {"weight_orientation"},
+}
+_WEIGHTS = ("weight_projection", "weight_edge", "weight_laplacian", "laplacian_alpha", "laplacian_beta",
+            "weight_normal", "weight_orientation")
+
+
+def gradient_check(problem: DeformProblem, *, eps: float = 1e-3, seed: int = 0) -> dict[str, float]:
+    """Central finite-difference check of every term's analytic gradient along a random unit direction.
+
+    Each term is checked alone (the other weights set to 0) at ``problem.x`` with the current targets
+    and noise.  Energies are float32 per element (summed in float64), so expect ~1e-3 agreement.
+
+    Returns:
+        ``{term: |fd - analytic| / max(|fd|, |analytic|, 1e-6)}``.
+    """
+    rng = np.random.default_rng(seed)
+    x0 = problem.x.numpy().copy()
+    u = rng.standard_normal(x0.shape)
+    u /= np.linalg.norm(u)
+    saved = problem.config
+    out: dict[str, float] = {}
+    try:
+        for term, keep in _ONLY.items():
+            problem.config = saved.replace(**{w: (getattr(saved, w) if w in keep else 0.0) for w in _WEIGHTS})
+            problem.x.assign(x0)
+            problem.evaluate(problem.x, grad=True)
+            ana = float(np.sum(problem.grad.numpy().astype(np.float64) * u))
+            problem.x.assign((x0 + eps * u).astype(np.float32))
+            ep = sum(problem.evaluate(problem.x, grad=False).values())
+            problem.x.assign((x0 - eps * u).astype(np.float32))
+            em = sum(problem.evaluate(problem.x, grad=False).values())
+            fd = (ep - em) / (2 * eps)
+            out[term] = abs(fd - ana) / max(abs(ana), abs(fd), 1e-6)
+    finally:
+        problem.config = saved
+        problem.x.assign(x0)
+    return out
+
+
+def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, config: DeformConfig | None = None,
+           device=None, seed: int = 0, callback: Callable[[IterLog], None] | None = None,
+           check_gradients: bool = False) -> DeformResult:
+    """Deform a voxel template so its surface vertices reach the target surface without any flip.
+
+    Args:
+        template: A ``nvmg_warp.tetra.Template`` (``mesh.points`` (V, 3), ``mesh.tets`` (T, 4),
+            ``surface_faces`` (F, 3), ``surface_vertices`` (S,), ``cell_size``), or any object with
+            those attributes.
+        closest_point: Callable ``(S, 3) float64 -> (S, 3) float64``: target point of each surface
+            vertex in the input frame (exact BVH :class:`~nvmg_warp.closest.SurfaceClosestPoint`, or a
+            neural predictor); called once per step at the current positions.
+        config: Weights and schedule (defaults: :class:`DeformConfig`).
+        device: Warp device (``None``: Warp's default device).
+        seed: Seed of the projection noise.
+        callback: Called with an :class:`IterLog` after every step.
+        check_gradients: Run a finite-difference check of every term's gradient at the first step and
+            raise ``RuntimeError`` if a relative error exceeds 5e-2 (float32 energies).
+
+    Returns:
+        :class:`DeformResult` with the deformed points [input frame], float64, every tet det > 0.
+
+    Raises:
+        InvertedTetError: if the template already has a non-positive tet.
+    """
+    cfg = config if config is not None else DeformConfig()
+    t_start = time.perf_counter()
+    points, tets, sfaces, svert, cell = _template_arrays(template)
+    prob = DeformProblem(points, tets, sfaces, svert, cell, cfg, device)
+    rng = np.random.default_rng(seed)
+    S = len(prob.surface_vertices_np)
+    history: list[IterLog] = []
+    grad_report = None
+    for step in range(cfg.steps):
+        xs = prob.surface_points_world()
+        h = np.asarray(closest_point(xs), dtype=np.float64)
+        prob.set_targets(h)
+        k_cells = cfg.noise_scale(step) * prob.extent
+        prob.set_noise(rng.standard_normal((S, 3)) if k_cells > 0 else np.zeros((S, 3)), k_cells)
+        if check_gradients and step == 0:
+            grad_report = gradient_check(prob, eps=cfg.check_gradient_eps, seed=seed)
+            bad = {k: v for k, v in grad_report.items() if v > 5e-2}
+            if bad:
+                raise RuntimeError(f"gradient check failed (relative errors {bad})")
+        terms = prob.evaluate(prob.x, grad=True)
+        lr = cfg.learning_rate_at(step)
+        update.launch_adam_direction(prob.grad, step + 1, lr, prob.m, prob.v, prob.direction)
+        min_det = prob.min_det(prob.x) if callback is not None else float("nan")
+        alpha = prob.flip_free_step(prob.direction)
+        if callback is not None:
+            dist = np.linalg.norm(xs - h, axis=1)
+            log = IterLog(step=step, energy=float(sum(terms.values())), terms=terms,
+                          max_distance=float(dist.max()) if S else 0.0,
+                          mean_distance=float(dist.mean()) if S else 0.0,
+                          min_det_ratio=min_det, step_size=alpha, noise_scale=k_cells * prob.cell_size,
+                          learning_rate=lr, seconds=time.perf_counter() - t_start)
+            history.append(log)
+            callback(log)
+    if cfg.snap_final and S:
+        xs = prob.surface_points_world()
+        h = np.asarray(closest_point(xs), dtype=np.float64)
+        dloc = np.zeros((prob.vertex_count, 3), dtype=np.float32)
+        dloc[prob.surface_vertices_np] = (prob.to_local(h) - prob.to_local(xs)).astype(np.float32)
+        prob.direction.assign(dloc)
+        prob.flip_free_step(prob.direction)
+    out = prob.points_world()
+    d = _dets64(prob.to_local(out), np.asarray(tets, dtype=np.int64))
+    if not (d > 0).all():  # pragma: no cover - guarded by the step bound; float32 -> float64 round-off only
+        bad = np.flatnonzero(~(d > 0))
+        raise InvertedTetError(f"{bad.size} tets inverted after deformation", indices=bad)
+    return DeformResult(points=out, history=history, min_det_ratio=float(d.min()), gradient_check=grad_report,
+                        seconds=time.perf_counter() - t_start)

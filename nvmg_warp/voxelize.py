@@ -1,0 +1,249 @@
+"""Occupancy grids: robust voxelization of triangle meshes, and .npy/.binvox grid files.
+
+A :class:`VoxelGrid` places an ``(r, r, r)`` bool array in space: voxel ``(i, j, k)`` spans
+``origin + pitch * ([i, i+1] x [j, j+1] x [k, k+1])``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ._io import write_atomic
+from .errors import InvalidVoxelError
+from .surface import orient_consistently, validate_surface
+
+
+@dataclass
+class VoxelGrid:
+    """An occupancy grid placed in space.
+
+    Attributes:
+        occupancy: Filled voxels, shape (rx, ry, rz), bool; index order x, y, z.
+        origin: Min corner of voxel (0, 0, 0) [m], shape (3,), float64.
+        pitch: Edge length of one voxel [m].
+    """
+
+    occupancy: np.ndarray
+    origin: np.ndarray
+    pitch: float
+
+    def __post_init__(self):
+        occ = np.asarray(self.occupancy)
+        if occ.ndim != 3:
+            raise InvalidVoxelError(f"occupancy: expected a 3-D grid, got shape {occ.shape}")
+        if occ.dtype != bool:
+            if not (np.issubdtype(occ.dtype, np.number)):
+                raise InvalidVoxelError(f"occupancy: expected bool or 0/1 numbers, got {occ.dtype}")
+            if not np.isfinite(occ).all():
+                raise InvalidVoxelError("occupancy: grid contains NaN/inf")
+            if not np.isin(occ, (0, 1)).all():
+                raise InvalidVoxelError("occupancy: numeric grid must hold only 0 and 1")
+            occ = occ.astype(bool)
+        self.occupancy = occ
+        self.origin = np.asarray(self.origin, dtype=np.float64).reshape(3)
+        self.pitch = float(self.pitch)
+        if not np.isfinite(self.origin).all() or not (np.isfinite(self.pitch) and self.pitch > 0):
+            raise InvalidVoxelError(f"grid placement must be finite with pitch > 0 (origin {self.origin}, "
+                                    f"pitch {self.pitch})")
+
+    @property
+    def resolution(self) -> tuple[int, int, int]:
+        """Grid shape (rx, ry, rz)."""
+        return tuple(int(s) for s in self.occupancy.shape)
+
+    @property
+    def filled_count(self) -> int:
+        """Number of filled voxels."""
+        return int(self.occupancy.sum())
+
+    def centers(self) -> np.ndarray:
+        """World positions of all voxel centres [m], shape (rx*ry*rz, 3), float64, C order."""
+        idx = np.indices(self.occupancy.shape).reshape(3, -1).T
+        return self.origin + (idx + 0.5) * self.pitch
+
+    @classmethod
+    def unit(cls, occupancy: np.ndarray) -> VoxelGrid:
+        """Place a grid in the unit cube [0, 1]^3 (pitch = 1 / longest side)."""
+        occ = np.asarray(occupancy)
+        if occ.ndim != 3:
+            raise InvalidVoxelError(f"occupancy: expected a 3-D grid, got shape {occ.shape}")
+        return cls(occ, np.zeros(3), 1.0 / max(occ.shape))
+
+
+def normalize_unit_cube(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Map the bounding box into [0, 1]^3, centred, longest side 1.
+
+    Returns:
+        ``(vertices01, center, scale)`` with ``vertices01 = (vertices - center) / scale + 0.5``.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    center = (lo + hi) / 2
+    scale = float((hi - lo).max())
+    if not scale > 0:
+        raise InvalidVoxelError("cannot normalise a mesh of zero extent")
+    return (v - center) / scale + 0.5, center, scale
+
+
+def grid_placement(vertices: np.ndarray, resolution: int, padding: int = 1) -> tuple[np.ndarray, float]:
+    """Origin and pitch that fit the bounding box in ``resolution - 2*padding`` voxels, centred."""
+    if resolution - 2 * padding < 1:
+        raise InvalidVoxelError(f"resolution {resolution} too small for padding {padding}")
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    extent = float((hi - lo).max())
+    pitch = extent / (resolution - 2 * padding)
+    center = (lo + hi) / 2
+    origin = center - pitch * resolution / 2
+    return origin, pitch
+
+
+def voxelize_mesh(vertices, faces, resolution: int = 32, *, padding: int = 1, band: float = 0.5,
+                  device: str | None = None) -> VoxelGrid:
+    """Solid voxelization of a triangle mesh, robust to holes, self-intersections and overlaps.
+
+    A voxel is filled when its centre is inside by the generalized winding number (>= 0.5), or when
+    the surface passes within ``band * pitch`` of its centre: the band keeps open sheets and parts
+    thinner than a voxel, which a pure inside test would drop.
+
+    Args:
+        vertices: Surface vertices [m], (V, 3) float.
+        faces: Triangles, (F, 3) int.
+        resolution: Voxels along each axis r; the longest bbox side spans ``r - 2*padding`` voxels.
+        padding: Empty voxels kept around the shape on the longest axis.
+        band: Distance threshold in voxels for the thin-part band (0 disables it).
+        device: Warp device for the BVH queries (default: Warp's default device).
+
+    Returns:
+        The grid, ``(r, r, r)`` bool, placed in the input's frame.
+    """
+    import warp as wp
+
+    from .kernels.winding import launch_point_occupancy
+
+    v, f = validate_surface(vertices, faces)
+    r = int(resolution)
+    if r < 2:
+        raise InvalidVoxelError(f"resolution must be >= 2, got {resolution}")
+    used = v[np.unique(f)]
+    origin, pitch = grid_placement(used, r, padding)
+    f = orient_consistently(v, f)
+    wp.init()
+    with wp.ScopedDevice(device):
+        mesh = wp.Mesh(points=wp.array(v, dtype=wp.vec3), indices=wp.array(f.astype(np.int32).ravel(),
+                       dtype=wp.int32), support_winding_number=True)
+        grid = VoxelGrid(np.zeros((r, r, r), dtype=bool), origin, pitch)
+        pts = wp.array(grid.centers().astype(np.float32), dtype=wp.vec3)
+        inside = wp.zeros(pts.shape[0], dtype=wp.int32)
+        dist = wp.zeros(pts.shape[0], dtype=float)
+        launch_point_occupancy(mesh, pts, float(pitch * r * 4.0), inside, dist, accuracy=1.0)
+        occ = inside.numpy().astype(bool) | (dist.numpy() <= band * pitch)
+    grid.occupancy = occ.reshape(r, r, r)
+    if not grid.occupancy.any():
+        raise InvalidVoxelError("voxelization produced an empty grid")
+    return grid
+
+
+# ----------------------------------------------------------------------------------------- files
+
+
+def load_voxels(path: str | os.PathLike) -> VoxelGrid:
+    """Read a solid occupancy grid from ``.npy`` (bool or 0/1 numbers, placed in the unit cube) or ``.binvox``.
+
+    Raises:
+        InvalidVoxelError: unreadable file, wrong shape or values, or an empty grid.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InvalidVoxelError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".npy":
+            arr = np.load(path, allow_pickle=False)
+            grid = VoxelGrid.unit(arr) if arr.ndim == 3 else None
+            if grid is None:
+                raise InvalidVoxelError(f"expected a 3-D grid, got shape {arr.shape}")
+        elif suffix == ".binvox":
+            grid = _read_binvox(path.read_bytes())
+        else:
+            raise InvalidVoxelError(f"unsupported voxel format {suffix!r} (expected .npy or .binvox)")
+    except InvalidVoxelError as exc:
+        raise InvalidVoxelError(f"{path}: {exc}") from None
+    except (ValueError, OSError, EOFError) as exc:
+        raise InvalidVoxelError(f"{path}: cannot read voxel grid ({exc})") from exc
+    if not grid.occupancy.any():
+        raise InvalidVoxelError(f"{path}: voxel grid is empty")
+    return grid
+
+
+def save_voxels(path: str | os.PathLike, grid: VoxelGrid) -> Path:
+    """Write ``grid`` as ``.npy`` (occupancy only) or ``.binvox`` (with placement), atomically."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        return write_atomic(path, lambda p: np.save(p, grid.occupancy.astype(bool), allow_pickle=False))
+    if suffix == ".binvox":
+        return write_atomic(path, lambda p: p.write_bytes(_write_binvox(grid)))
+    raise InvalidVoxelError(f"unsupported voxel format {suffix!r} (expected .npy or .binvox)")
+
+
+def _read_binvox(data: bytes) -> VoxelGrid:
+    # binvox stores voxels run-length encoded in x-z-y order (y fastest), with the cube's
+    # translation and scale (the side length of the whole grid).
+    lines = []
+    pos = 0
+    while len(lines) < 32:
+        end = data.find(b"\n", pos)
+        if end < 0:
+            raise InvalidVoxelError("truncated binvox header")
+        line = data[pos:end].decode("ascii", errors="replace").strip()
+        pos = end + 1
+        lines.append(line)
+        if line == "data":
+            break
+    if not lines or not lines[0].startswith("#binvox") or lines[-1] != "data":
+        raise InvalidVoxelError("not a binvox file (bad header)")
+    hdr = {ln.split()[0]: ln.split()[1:] for ln in lines[1:-1] if ln}
+    try:
+        dims = [int(x) for x in hdr["dim"]]
+        translate = np.array([float(x) for x in hdr.get("translate", ["0", "0", "0"])])
+        scale = float(hdr.get("scale", ["1"])[0])
+    except (KeyError, ValueError, IndexError) as exc:
+        raise InvalidVoxelError(f"bad binvox header ({exc})") from None
+    if len(dims) != 3 or min(dims) < 1:
+        raise InvalidVoxelError(f"bad binvox dims {dims}")
+    rle = np.frombuffer(data[pos:], dtype=np.uint8)
+    if rle.size % 2:
+        raise InvalidVoxelError("truncated binvox data")
+    values, counts = rle[0::2], rle[1::2].astype(np.int64)
+    total = int(np.prod(dims))
+    if counts.sum() != total:
+        raise InvalidVoxelError(f"binvox data holds {int(counts.sum())} voxels, header says {total}")
+    flat = np.repeat(values > 0, counts)
+    occ = flat.reshape(dims[0], dims[2], dims[1]).transpose(0, 2, 1)  # x, z, y -> x, y, z
+    return VoxelGrid(occ, translate, scale / max(dims))
+
+
+def _write_binvox(grid: VoxelGrid) -> bytes:
+    occ = grid.occupancy
+    dims = occ.shape
+    flat = occ.transpose(0, 2, 1).ravel().astype(np.uint8)  # x, y, z -> x, z, y
+    # run-length encode with runs of at most 255
+    change = np.flatnonzero(np.diff(flat)) + 1
+    starts = np.concatenate([[0], change])
+    lengths = np.diff(np.concatenate([starts, [flat.size]]))
+    vals, cnts = [], []
+    for s, n in zip(starts, lengths):
+        while n > 0:
+            k = min(int(n), 255)
+            vals.append(flat[s])
+            cnts.append(k)
+            n -= k
+    body = np.stack([np.array(vals, np.uint8), np.array(cnts, np.uint8)], axis=1).ravel().tobytes()
+    t = grid.origin
+    header = (f"#binvox 1\ndim {dims[0]} {dims[1]} {dims[2]}\ntranslate {t[0]!r} {t[1]!r} {t[2]!r}\n"
+              f"scale {grid.pitch * max(dims)!r}\ndata\n").encode("ascii")
+    return header + body
