@@ -51,10 +51,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _quiet_warp() -> None:
+    # Warp prints its banner and per-module load lines on stdout, which would corrupt --json output.
+    try:
+        import warp
+    except ImportError:  # pragma: no cover - warp is a core dependency
+        return
+    warp.config.quiet = True
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the process exit code (0 ok, 1 failure, 2 bad input)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    _quiet_warp()
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 1

@@ -53,6 +53,10 @@ class DeformConfig:
         weight_normal: lambda_c, weight of the normal consistency ``sum 1 - cos(n_i, n_j)``.
         weight_orientation: Weight of the orientation barrier.
         barrier_v0_ratio: v0 as a fraction of a template tet's det (= cell_size^3, i.e. 6 x volume).
+        barrier_v0_ratio_final: v0 ratio at the last step (geometric schedule from ``barrier_v0_ratio``):
+            a large v0 early keeps the tets well shaped while the surface moves, a small v0 late lets
+            the surface reach the target.
+        weight_projection_final: Data-term weight at the last step (geometric schedule).
         noise_k0: Initial noise scale k0 of the robust projection [fraction of the bbox longest side].
         noise_halving_steps: k is halved every this many steps (paper: 10).
         noise_free_steps: The last this many steps use k = 0 (0 = paper schedule).
@@ -62,6 +66,8 @@ class DeformConfig:
         snap_final: After the last step, move the surface vertices onto their closest points as far as
             the flip-free bound allows (one guarded step).
         check_gradient_eps: Finite-difference step of ``deform(check_gradients=True)`` [cells].
+        flip_guard: Apply the exact flip-free step bound.  ``False`` only for ablations (paper table 3):
+            tets may then invert and :func:`~nvmg_warp.optim.deform` returns them as they are.
     """
 
     SECTION: ClassVar[str] = "deform"
@@ -77,13 +83,16 @@ class DeformConfig:
     weight_normal: float = 0.05
     weight_orientation: float = 10.0
     barrier_v0_ratio: float = 0.3
+    barrier_v0_ratio_final: float = 0.3
+    weight_projection_final: float = 1.0
     noise_k0: float = 0.1
     noise_halving_steps: int = 10
     noise_free_steps: int = 0
     projection_eps: float = 1e-3
     keep_fraction: float = 0.1
     snap_final: bool = True
-    check_gradient_eps: float = 1e-3
+    check_gradient_eps: float = 1e-2
+    flip_guard: bool = True
 
     def __post_init__(self):
         self.validate()
@@ -96,12 +105,13 @@ class DeformConfig:
             raise ConfigError(f"deform.noise_halving_steps must be >= 1, got {self.noise_halving_steps}")
         if self.noise_free_steps < 0:
             raise ConfigError(f"deform.noise_free_steps must be >= 0, got {self.noise_free_steps}")
-        for name in ("learning_rate", "learning_rate_final", "barrier_v0_ratio", "projection_eps",
+        for name in ("learning_rate", "learning_rate_final", "barrier_v0_ratio", "barrier_v0_ratio_final",
+                     "projection_eps",
                      "check_gradient_eps"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"deform.{name} must be finite and > 0, got {v}")
-        for name in ("weight_projection", "weight_edge", "weight_laplacian", "laplacian_alpha", "laplacian_beta",
+        for name in ("weight_projection", "weight_projection_final", "weight_edge", "weight_laplacian", "laplacian_alpha", "laplacian_beta",
                      "weight_normal", "weight_orientation", "noise_k0"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -119,12 +129,23 @@ class DeformConfig:
             return 0.0
         return self.noise_k0 * 0.5 ** (step // self.noise_halving_steps)
 
+    def _geometric(self, step: int, first: float, last: float) -> float:
+        if self.steps <= 1 or first == last or first <= 0.0 or last <= 0.0:
+            return first if step < self.steps - 1 or self.steps <= 1 else last
+        t = min(max(step / (self.steps - 1), 0.0), 1.0)
+        return first * (last / first) ** t
+
     def learning_rate_at(self, step: int) -> float:
         """Adam step size at 0-based ``step`` [cells] (geometric from ``learning_rate`` to ``learning_rate_final``)."""
-        if self.steps <= 1:
-            return self.learning_rate
-        t = step / (self.steps - 1)
-        return self.learning_rate * (self.learning_rate_final / self.learning_rate) ** t
+        return self._geometric(step, self.learning_rate, self.learning_rate_final)
+
+    def barrier_v0_ratio_at(self, step: int) -> float:
+        """Barrier threshold ratio at 0-based ``step`` (geometric schedule)."""
+        return self._geometric(step, self.barrier_v0_ratio, self.barrier_v0_ratio_final)
+
+    def weight_projection_at(self, step: int) -> float:
+        """Data-term weight at 0-based ``step`` (geometric schedule)."""
+        return self._geometric(step, self.weight_projection, self.weight_projection_final)
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:

@@ -138,14 +138,29 @@ def boundary_faces(tets: np.ndarray) -> np.ndarray:
     """Faces held by exactly one tet, wound outward, shape (F, 3), int32."""
     tets = np.asarray(tets, dtype=np.int64)
     faces = tets[:, TET_FACES].reshape(-1, 3)
-    key = np.sort(faces, axis=1)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
+    key = row_keys(np.sort(faces, axis=1))
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
     return faces[counts[inv] == 1].astype(np.int32)
+
+
+def row_keys(rows: np.ndarray) -> np.ndarray:
+    """One int64 per row of a (K, m) non-negative int array (m <= 3), equal iff the rows are equal.
+
+    ``np.unique`` on 1-D keys is several times faster than on rows (``axis=0``).
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    base = int(rows.max()) + 1 if rows.size else 1
+    if base ** rows.shape[1] >= 2**63:
+        raise InvalidMeshError(f"too many vertices ({base}) to key {rows.shape[1]}-tuples in int64")
+    key = np.zeros(len(rows), dtype=np.int64)
+    for k in range(rows.shape[1]):
+        key = key * base + rows[:, k]
+    return key
 
 
 def unique_edges(tets: np.ndarray) -> np.ndarray:
     """Unique undirected edges of a tet mesh, shape (E, 2), int64, each row sorted ascending."""
     tets = np.asarray(tets, dtype=np.int64)
     e = np.sort(tets[:, TET_EDGES].reshape(-1, 2), axis=1)
-    return np.unique(e, axis=0)
+    _, first = np.unique(row_keys(e), return_index=True)
+    return e[first]

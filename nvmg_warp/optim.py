@@ -209,7 +209,8 @@ class DeformProblem:
             "normal": wp.zeros(len(pairs), dtype=float, device=dev),
             "orientation": wp.zeros(len(t), dtype=float, device=dev),
         }
-        self.v0 = config.barrier_v0_ratio  # the template's cell det is 1 in cell units
+        self.v0 = config.barrier_v0_ratio  # the template's cell det is 1 in cell units; scheduled by deform()
+        self.weight_projection = config.weight_projection
         self.noise_k = 0.0
 
     # -- frames -------------------------------------------------------------------------------------
@@ -250,7 +251,7 @@ class DeformProblem:
         if grad:
             self.grad.zero_()
         projection.launch_projection_energy_grad(x, self.surface_vertices, self.targets, self.noise, self.noise_k,
-                                                 c.projection_eps, c.weight_projection, self.e["projection"], g)
+                                                 c.projection_eps, self.weight_projection, self.e["projection"], g)
         smoothness.launch_edge_energy_grad(x, self.edges, c.weight_edge, self.e["edge"], g)
         smoothness.launch_laplacian_energy_grad(x, self.rows_v, self.off_v, self.nb_v,
                                                 c.weight_laplacian * c.laplacian_alpha, self.e["laplacian_volume"], g)
@@ -271,7 +272,11 @@ class DeformProblem:
 
     def flip_free_step(self, direction: wp.array, alpha_max: float = 1.0) -> float:
         """Move ``self.x`` by ``alpha direction``, ``alpha <= alpha_max`` the exact flip-free bound; return alpha."""
-        barrier.launch_tet_step_bound(self.x, direction, self.tets, self.config.keep_fraction, alpha_max, self.alpha)
+        if self.config.flip_guard:
+            barrier.launch_tet_step_bound(self.x, direction, self.tets, self.config.keep_fraction, alpha_max,
+                                          self.alpha)
+        else:
+            self.alpha.fill_(float(alpha_max))
         update.launch_axpy(self.x, direction, self.alpha, self.x_trial)
         self.x, self.x_trial = self.x_trial, self.x
         return float(self.alpha.numpy()[0])
@@ -325,6 +330,8 @@ def gradient_check(problem: DeformProblem, *, eps: float = 1e-3, seed: int = 0) 
     try:
         for term, keep in _ONLY.items():
             problem.config = saved.replace(**{w: (getattr(saved, w) if w in keep else 0.0) for w in _WEIGHTS})
+            wp_saved = problem.weight_projection
+            problem.weight_projection = wp_saved if "weight_projection" in keep else 0.0
             problem.x.assign(x0)
             problem.evaluate(problem.x, grad=True)
             ana = float(np.sum(problem.grad.numpy().astype(np.float64) * u))
@@ -334,6 +341,7 @@ def gradient_check(problem: DeformProblem, *, eps: float = 1e-3, seed: int = 0) 
             em = sum(problem.evaluate(problem.x, grad=False).values())
             fd = (ep - em) / (2 * eps)
             out[term] = abs(fd - ana) / max(abs(ana), abs(fd), 1e-6)
+            problem.weight_projection = wp_saved
     finally:
         problem.config = saved
         problem.x.assign(x0)
@@ -384,6 +392,8 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
             bad = {k: v for k, v in grad_report.items() if v > 5e-2}
             if bad:
                 raise RuntimeError(f"gradient check failed (relative errors {bad})")
+        prob.v0 = cfg.barrier_v0_ratio_at(step)
+        prob.weight_projection = cfg.weight_projection_at(step)
         terms = prob.evaluate(prob.x, grad=True)
         lr = cfg.learning_rate_at(step)
         update.launch_adam_direction(prob.grad, step + 1, lr, prob.m, prob.v, prob.direction)
@@ -407,7 +417,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         prob.flip_free_step(prob.direction)
     out = prob.points_world()
     d = _dets64(prob.to_local(out), np.asarray(tets, dtype=np.int64))
-    if not (d > 0).all():  # pragma: no cover - guarded by the step bound; float32 -> float64 round-off only
+    if cfg.flip_guard and not (d > 0).all():  # pragma: no cover - guarded by the step bound; float32 -> float64 round-off only
         bad = np.flatnonzero(~(d > 0))
         raise InvertedTetError(f"{bad.size} tets inverted after deformation", indices=bad)
     return DeformResult(points=out, history=history, min_det_ratio=float(d.min()), gradient_check=grad_report,

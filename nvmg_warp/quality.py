@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .mesh import TET_EDGES, TET_FACES, TetMesh, signed_volumes
+from .mesh import TET_EDGES, TET_FACES, TetMesh, row_keys, signed_volumes
 
 #: |volume| below ``DEGENERATE_REL * h_max^3`` counts as degenerate (a regular tet has 0.118 h^3).
 DEGENERATE_REL = 1e-6
@@ -108,8 +108,9 @@ def edge_face_incidence(faces: np.ndarray):
     f = np.asarray(faces, dtype=np.int64)
     he = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     key = np.sort(he, axis=1)
-    edges, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return edges, counts, inverse.ravel()
+    _, first, inverse, counts = np.unique(row_keys(key), return_index=True, return_inverse=True,
+                                          return_counts=True)
+    return key[first], counts, inverse.ravel()
 
 
 def surface_topology(faces: np.ndarray, vertex_count: int | None = None) -> dict:
@@ -137,24 +138,22 @@ def surface_topology(faces: np.ndarray, vertex_count: int | None = None) -> dict
     oriented = bool(np.all(fwd_count[two] == 1))
     used = np.unique(f)
     # vertex manifoldness: nodes are (vertex, face) incidences; faces sharing an edge at a vertex link
+    # pair every half-edge with the first half-edge of its edge group (vectorised)
     order = np.argsort(inv, kind="stable")
     inv_s = inv[order]
-    starts = np.flatnonzero(np.r_[True, inv_s[1:] != inv_s[:-1]])
-    pair_a, pair_b = [], []
-    for lo, hi in zip(starts, np.r_[starts[1:], len(inv_s)]):
-        if hi - lo >= 2:
-            hs = order[lo:hi]
-            for a in hs[1:]:
-                pair_a.append(hs[0])
-                pair_b.append(a)
+    is_start = np.r_[True, inv_s[1:] != inv_s[:-1]]
+    starts = np.flatnonzero(is_start)
+    group = np.cumsum(is_start) - 1
+    first = order[starts[group]]
+    pair_a, pair_b = first[~is_start], order[~is_start]
     # node id for (vertex, face): index into corners array (3F)
     corners_v = f.ravel()
     corners_f = np.repeat(np.arange(nf), 3)
-    node_key = corners_f * 0 + corners_v * nf + corners_f
+    node_key = corners_v * nf + corners_f
     uniq_nodes, node_inv = np.unique(node_key, return_inverse=True)
     rows, cols = [], []
-    if pair_a:
-        pa, pb = np.array(pair_a), np.array(pair_b)
+    if len(pair_a):
+        pa, pb = pair_a, pair_b
         for endpoint in (0, 1):
             v = he[pa, endpoint]
             na = np.searchsorted(uniq_nodes, v * nf + face_of[pa])
@@ -170,16 +169,12 @@ def surface_topology(faces: np.ndarray, vertex_count: int | None = None) -> dict
         g = coo_matrix((n_nodes, n_nodes))
     _, labels = connected_components(g, directed=False)
     node_vertex = uniq_nodes // nf
-    fans = np.unique(np.stack([node_vertex, labels], axis=1), axis=0)
-    fans_per_vertex = np.bincount(fans[:, 0], minlength=int(node_vertex.max()) + 1)[used]
+    fan_keys = np.unique(node_vertex * (int(labels.max()) + 1) + labels)
+    fans_per_vertex = np.bincount(fan_keys // (int(labels.max()) + 1),
+                                  minlength=int(node_vertex.max()) + 1)[used]
     nonmanifold_v = int((fans_per_vertex > 1).sum())
     # connected components of faces via shared edges
-    fa = face_of[order]
-    comp_rows, comp_cols = [], []
-    for lo, hi in zip(starts, np.r_[starts[1:], len(inv_s)]):
-        if hi - lo >= 2:
-            comp_rows.extend([fa[lo]] * (hi - lo - 1))
-            comp_cols.extend(fa[lo + 1:hi])
+    comp_rows, comp_cols = face_of[pair_a], face_of[pair_b]
     if nf:
         gf = coo_matrix((np.ones(len(comp_rows)), (comp_rows, comp_cols)), shape=(nf, nf))
         ncomp, _ = connected_components(gf, directed=False)
@@ -264,6 +259,30 @@ def _tri_tri_intersect(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return hit
 
 
+def _candidate_pairs(cen: np.ndarray, rad: np.ndarray, cKDTree) -> np.ndarray:
+    # Bounding-sphere overlaps. Small triangles (radius <= 2x median) pair through one fixed-radius
+    # query; the few large ones query individually, so one big triangle cannot blow the radius up.
+    small = np.flatnonzero(rad <= 1.5 * float(np.median(rad)))
+    large = np.flatnonzero(rad > 1.5 * float(np.median(rad)))
+    r0 = float(rad[small].max()) + 1e-15 if len(small) else 0.0
+    out = []
+    if len(small) > 1:
+        tree = cKDTree(cen[small])
+        ps = tree.query_pairs(r=2.0 * r0, output_type="ndarray")
+        out.append(small[ps])
+        for li in large:
+            hits = tree.query_ball_point(cen[li], r=float(rad[li]) + r0)
+            if hits:
+                h = small[np.asarray(hits, dtype=np.int64)]
+                out.append(np.stack([np.minimum(h, li), np.maximum(h, li)], axis=1))
+    if len(large) > 1:
+        a, b = np.triu_indices(len(large), 1)
+        out.append(np.stack([large[a], large[b]], axis=1))
+    if not out:
+        return np.zeros((0, 2), dtype=np.int64)
+    return np.concatenate(out).astype(np.int64)
+
+
 def self_intersections(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Pairs of surface triangles that intersect or touch, other than at what they share.
 
@@ -283,15 +302,12 @@ def self_intersections(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     tri = p[f]
     cen = tri.mean(axis=1)
     rad = np.linalg.norm(tri - cen[:, None], axis=2).max(axis=1)
-    tree = cKDTree(cen)
-    pairs = tree.query_pairs(r=2.0 * float(rad.max()) + 1e-12, output_type="ndarray")
-    if len(pairs) == 0:
-        return np.zeros((0, 2), dtype=np.int64)
+    pairs = _candidate_pairs(cen, rad, cKDTree)
     i, j = pairs[:, 0], pairs[:, 1]
     near = np.linalg.norm(cen[i] - cen[j], axis=1) <= rad[i] + rad[j] + 1e-12
-    lo = np.maximum(tri[i].min(1), tri[j].min(1))
-    hi = np.minimum(tri[i].max(1), tri[j].max(1))
-    near &= (lo <= hi + 1e-12).all(1)
+    i, j = i[near], j[near]
+    tlo, thi = tri.min(axis=1), tri.max(axis=1)
+    near = ((tlo[i] <= thi[j] + 1e-12) & (tlo[j] <= thi[i] + 1e-12)).all(axis=1)
     i, j = i[near], j[near]
     fi, fj = f[i], f[j]
     shared = (fi[:, :, None] == fj[:, None, :])  # (N, 3, 3)

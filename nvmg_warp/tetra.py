@@ -151,6 +151,11 @@ def voxels_to_tets(grid: VoxelGrid, *, clean: bool = True) -> Template:
     occ = grid.occupancy
     if not occ.any():
         raise InvalidVoxelError("voxel grid is empty: nothing to mesh")
+    origin = grid.origin
+    if clean and (occ[[0, -1]].any() or occ[:, [0, -1]].any() or occ[:, :, [0, -1]].any()):
+        # the cleanup may need to fill outside a full border: give it one empty layer
+        occ = np.pad(occ, 1)
+        origin = origin - grid.pitch
     if clean:
         occ = make_manifold(occ)
     else:
@@ -166,7 +171,7 @@ def voxels_to_tets(grid: VoxelGrid, *, clean: bool = True) -> Template:
     local = inverse.reshape(-1, 8)
     tets = local[:, KUHN_TETS].reshape(-1, 4)
     gi = np.stack(np.unravel_index(used, tuple(r + 1)), axis=1)
-    points = grid.origin + gi * grid.pitch
+    points = origin + gi * grid.pitch
     faces = boundary_faces(tets)
     mesh = TetMesh(points, tets, faces)
     return Template(
@@ -175,5 +180,5 @@ def voxels_to_tets(grid: VoxelGrid, *, clean: bool = True) -> Template:
         surface_faces=mesh.surface_faces,
         cell_size=grid.pitch,
         voxel_index=np.repeat(vox, 6, axis=0).astype(np.int32),
-        grid=VoxelGrid(occ, grid.origin, grid.pitch),
+        grid=VoxelGrid(occ, origin, grid.pitch),
     )

@@ -98,6 +98,9 @@ def grid_placement(vertices: np.ndarray, resolution: int, padding: int = 1) -> t
     pitch = extent / (resolution - 2 * padding)
     center = (lo + hi) / 2
     origin = center - pitch * resolution / 2
+    # A flat part thinner than a voxel, centred in the grid, would sit exactly half-way between two
+    # layers of voxel centres and fall on neither side of the band test: shift such axes a quarter voxel.
+    origin = origin + np.where(hi - lo < pitch, 0.25 * pitch, 0.0)
     return origin, pitch
 
 
@@ -140,7 +143,9 @@ def voxelize_mesh(vertices, faces, resolution: int = 32, *, padding: int = 1, ba
         inside = wp.zeros(pts.shape[0], dtype=wp.int32)
         dist = wp.zeros(pts.shape[0], dtype=float)
         launch_point_occupancy(mesh, pts, float(pitch * r * 4.0), inside, dist, accuracy=1.0)
-        occ = inside.numpy().astype(bool) | (dist.numpy() <= band * pitch)
+        # strict, with a margin: a flat face on the padding boundary is exactly 0.5 voxel from the
+        # outer layer's centres and must not fill it through round-off
+        occ = inside.numpy().astype(bool) | (dist.numpy() < band * pitch * (1.0 - 1e-3))
     grid.occupancy = occ.reshape(r, r, r)
     if not grid.occupancy.any():
         raise InvalidVoxelError("voxelization produced an empty grid")
@@ -244,6 +249,6 @@ def _write_binvox(grid: VoxelGrid) -> bytes:
             n -= k
     body = np.stack([np.array(vals, np.uint8), np.array(cnts, np.uint8)], axis=1).ravel().tobytes()
     t = grid.origin
-    header = (f"#binvox 1\ndim {dims[0]} {dims[1]} {dims[2]}\ntranslate {t[0]!r} {t[1]!r} {t[2]!r}\n"
-              f"scale {grid.pitch * max(dims)!r}\ndata\n").encode("ascii")
+    header = (f"#binvox 1\ndim {dims[0]} {dims[1]} {dims[2]}\ntranslate {float(t[0])!r} {float(t[1])!r} {float(t[2])!r}\n"
+              f"scale {float(grid.pitch * max(dims))!r}\ndata\n").encode("ascii")
     return header + body

@@ -49,9 +49,12 @@ def grid_frame(vertices: np.ndarray, resolution: int, padding: int = 1) -> tuple
 
 
 def parity_voxelize(
-    vertices: np.ndarray, faces: np.ndarray, resolution: int = 32, *, padding: int = 1
+    vertices: np.ndarray, faces: np.ndarray, resolution: int = 32, *, padding: int = 1, band: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Occupancy of voxel centres inside a closed mesh, by ray-crossing parity along +z.
+
+    With ``band > 0`` a voxel is also filled when the surface passes within ``band * pitch`` of its
+    centre, as ``nvmg_warp.voxelize.voxelize_mesh(..., band=band)`` does (keeps thin parts).
 
     Args:
         vertices: Vertex positions, shape (V, 3), float64.
@@ -59,6 +62,7 @@ def parity_voxelize(
             orientation does not matter.
         resolution: Grid size r.
         padding: See :func:`grid_frame`.
+        band: Surface band half-width in voxels (0: pure inside test).
 
     Returns:
         ``(occupancy, origin, pitch)``: occupancy shape (r, r, r) bool indexed [i, j, k] = (x, y, z);
@@ -105,7 +109,56 @@ def parity_voxelize(
         k = np.clip(np.ceil(z), 0, r).astype(np.int64)
         np.add.at(crossings, (ci[sel], cj[sel], k), 1)
     occupancy = (np.cumsum(crossings[:, :, :r], axis=2) % 2).astype(bool)
+    if band > 0:
+        occupancy |= _surface_band(g, faces, r, float(band))
     return occupancy, origin, pitch
+
+
+def _surface_band(g: np.ndarray, faces: np.ndarray, r: int, band: float) -> np.ndarray:
+    """Voxels whose centre lies within ``band`` (grid units) of a triangle; ``g`` in grid units (V, 3)."""
+    out = np.zeros((r, r, r), dtype=bool)
+    tri = g[faces] - 0.5  # voxel centre (i, j, k) at integer coordinates
+    lo = np.clip(np.ceil(tri.min(axis=1) - band - 1e-6), 0, r).astype(np.int64)
+    hi = np.clip(np.floor(tri.max(axis=1) + band + 1e-6), -1, r - 1).astype(np.int64)
+    ext = np.maximum(hi - lo + 1, 0)
+    counts = ext[:, 0] * ext[:, 1] * ext[:, 2]
+    total = int(counts.sum())
+    if total == 0:
+        return out
+    tid = np.repeat(np.arange(len(faces)), counts)
+    local = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    ey, ez = ext[tid, 1], ext[tid, 2]
+    idx = np.stack([local // (ey * ez), (local // ez) % ey, local % ez], axis=1) + lo[tid]
+    d2 = point_triangle_distance_sq(idx.astype(np.float64), tri[tid])
+    # exact ties (the bbox-extreme faces lie exactly half a voxel from the padding layer) do not count,
+    # so the padding stays empty; float32 Warp resolves these ties either way
+    hit = d2 <= band * band * (1.0 - 1e-6)
+    out[tuple(idx[hit].T)] = True
+    return out
+
+
+def point_triangle_distance_sq(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Squared distance from each point (N, 3) to its triangle (N, 3, 3); float64, vectorised."""
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+
+    def seg(p, s0, s1):
+        d = s1 - s0
+        t = np.einsum("ij,ij->i", p - s0, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
+        q = s0 + np.clip(t, 0.0, 1.0)[:, None] * d
+        return np.einsum("ij,ij->i", p - q, p - q)
+
+    best = np.minimum(np.minimum(seg(points, a, b), seg(points, b, c)), seg(points, c, a))
+    n = np.cross(b - a, c - a)
+    nn = np.einsum("ij,ij->i", n, n)
+    ok = nn > 1e-300
+    h = np.einsum("ij,ij->i", points - a, n)
+    proj = points - (h / np.where(ok, nn, 1.0))[:, None] * n
+    s0 = np.einsum("ij,ij->i", np.cross(b - a, proj - a), n)
+    s1 = np.einsum("ij,ij->i", np.cross(c - b, proj - b), n)
+    s2 = np.einsum("ij,ij->i", np.cross(a - c, proj - c), n)
+    inside = ok & (s0 >= 0) & (s1 >= 0) & (s2 >= 0)
+    plane = np.where(inside, h * h / np.where(ok, nn, 1.0), np.inf)
+    return np.minimum(best, plane)
 
 
 def generate_voxel_dataset(
@@ -115,14 +168,17 @@ def generate_voxel_dataset(
     resolution: int = 32,
     *,
     padding: int = 1,
+    band: float = 0.5,
     workers: int = 1,
 ) -> np.ndarray:
     """Occupancy grids of ``n`` procedural shapes per category, for training the voxel diffusion model.
 
     Shape ``i`` of a category is ``generate_shape(category, seed + i)``; the grid follows the
-    foundation's voxelizer convention (bounding box fitted in ``resolution - 2*padding`` voxels along
-    its longest side, centred), voxel centres tested by crossing parity (exact for these watertight
-    shapes). About 10-60 ms per shape at 32^3 on one core.
+    foundation's voxelizer convention and fill rule (``voxelize_mesh``: bounding box fitted in
+    ``resolution - 2*padding`` voxels along its longest side, centred; a voxel is filled when its
+    centre is inside, or within ``band`` voxels of the surface), computed by crossing parity plus an
+    exact point-triangle band test (exact for these watertight shapes, no Warp needed). About
+    10-60 ms per shape at 32^3 on one core, mostly shape generation.
 
     Args:
         category: A category name, ``"all"``, a comma list, or a list of names; with several
@@ -131,6 +187,7 @@ def generate_voxel_dataset(
         seed: First seed.
         resolution: Grid size r (32 in the paper; 64 optional).
         padding: Empty voxels per side along the longest axis.
+        band: Surface band in voxels (0.5 = ``voxelize_mesh`` default; 0 = pure inside test).
         workers: Processes to use (1 = in this process).
 
     Returns:
@@ -143,7 +200,7 @@ def generate_voxel_dataset(
 
     cats = resolve_categories(category)
     check_count(n)
-    jobs = [(c, seed + i, int(resolution), int(padding)) for c in cats for i in range(n)]
+    jobs = [(c, seed + i, int(resolution), int(padding), float(band)) for c in cats for i in range(n)]
     if workers > 1:
         import multiprocessing as mp
 
@@ -154,9 +211,9 @@ def generate_voxel_dataset(
     return np.stack(grids).astype(bool)
 
 
-def _voxel_job(category: str, seed: int, resolution: int, padding: int) -> np.ndarray:
+def _voxel_job(category: str, seed: int, resolution: int, padding: int, band: float) -> np.ndarray:
     from .procedural import generate_shape
 
     mesh = generate_shape(category, seed)
-    occ, _, _ = parity_voxelize(mesh.vertices, mesh.faces, resolution, padding=padding)
+    occ, _, _ = parity_voxelize(mesh.vertices, mesh.faces, resolution, padding=padding, band=band)
     return occ

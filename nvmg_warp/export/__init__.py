@@ -12,7 +12,8 @@ name       suffixes     content
 gmsh       .msh         Gmsh MSH 4.1 ascii, one node block, one ``tetra`` block, node tags 1..N,
                         physical group ``volume`` (tag 1). Loads in MuJoCo's flexcomp gmsh reader.
 gmsh22     .msh         Gmsh MSH 2.2 ascii, tets (physical ``volume`` = 1) + boundary triangles
-                        (physical ``surface`` = 2). Also loads in MuJoCo (it ignores the triangles).
+                        (physical ``surface`` = 2). FEM only: MuJoCo rejects 2.2 files holding
+                        triangles (``surface=False`` writes a MuJoCo-loadable tets-only 2.2).
 vtu        .vtu         VTK XML unstructured grid, tets + boundary triangles, cell data ``region``.
 abaqus     .inp         Abaqus input: C3D4 tets, ELSET ``VOLUME``, NSET ``SURFACE``.
 medit      .mesh        MEDIT: tets (ref 1) + boundary triangles (ref 2).

@@ -100,8 +100,12 @@ def write_gmsh41(mesh: TetMesh, path: Path, *, binary: bool = False) -> None:
     meshio.write(str(path), m, file_format="gmsh", binary=binary)
 
 
-def write_gmsh22(mesh: TetMesh, path: Path, *, binary: bool = False, allow_binary: bool = False) -> None:
+def write_gmsh22(mesh: TetMesh, path: Path, *, binary: bool = False, allow_binary: bool = False,
+                 surface: bool = True) -> None:
     """Gmsh MSH 2.2 ascii: tets (physical 1 ``volume``) and boundary triangles (physical 2 ``surface``).
+
+    MuJoCo 4.0 rejects a 2.2 file holding triangles ("Invalid node tag"); pass ``surface=False`` for
+    a MuJoCo-loadable 2.2 file with the tets only.
 
     Raises:
         ExportError: ``binary=True`` without ``allow_binary=True`` (MuJoCo 4.0 cannot read meshio's
@@ -111,7 +115,7 @@ def write_gmsh22(mesh: TetMesh, path: Path, *, binary: bool = False, allow_binar
         raise ExportError("gmsh 2.2 binary is refused: MuJoCo 4.0 cannot load meshio's 2.2 binary output "
                           "(use the default gmsh 4.1, or pass allow_binary=True for other tools)")
     meshio = _meshio()
-    meshio.write(str(path), to_meshio(mesh), file_format="gmsh22", binary=binary)
+    meshio.write(str(path), to_meshio(mesh, surface=surface), file_format="gmsh22", binary=binary)
 
 
 def write_vtu(mesh: TetMesh, path: Path) -> None:

@@ -262,7 +262,7 @@ def check_msh_for_mujoco(path: str | os.PathLike) -> None:
     """Refuse a .msh that MuJoCo 4.0's gmsh reader would reject or misread.
 
     Accepted: MSH 4.1 ascii or binary with one node block and one element block of tets and node tags
-    1..N; MSH 2.2 ascii. Refused: MSH 2.2 binary (meshio's fails to load), other versions, several
+    1..N; MSH 2.2 ascii holding tets only. Refused: 2.2 with triangles ("Invalid node tag" in MuJoCo), MSH 2.2 binary (meshio's fails to load), other versions, several
     4.1 blocks.
 
     Raises:
@@ -279,6 +279,16 @@ def check_msh_for_mujoco(path: str | os.PathLike) -> None:
     if version.startswith("2.2"):
         if ftype != 0:
             raise ExportError(f"{path}: MSH 2.2 binary does not load in MuJoCo 4.0; write MSH 4.1 (default)")
+        text = path.read_text(encoding="ascii", errors="replace").split("\n")
+        try:
+            j = text.index("$Elements")
+            n = int(text[j + 1])
+            types = {int(line.split()[1]) for line in text[j + 2: j + 2 + n]}
+        except (ValueError, IndexError) as exc:
+            raise ExportError(f"{path}: malformed MSH 2.2 $Elements") from exc
+        if types != {4}:
+            raise ExportError(f"{path}: MuJoCo reads only 4-node tets from MSH 2.2 (element types {sorted(types)}); "
+                              "write it with surface=False")
         return
     if not version.startswith("4.1"):
         raise ExportError(f"{path}: MSH {version} is not read by MuJoCo (4.1 or 2.2 ascii only)")

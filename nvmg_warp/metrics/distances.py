@@ -14,12 +14,12 @@ Two EMDs are implemented, and **their numbers are not interchangeable** (report 
   :func:`scipy.optimize.linear_sum_assignment` (CPU, float64). About 0.2-1 s per pair of
   2048-point clouds: fine for tests and small sets, slow for 500 x 500 matrices.
 * ``"approx"``: :func:`emd_approx`, entropic optimal transport (log-domain Sinkhorn with
-  epsilon-scaling) in torch, batched, on CPU or GPU. The Sinkhorn plan is *rounded onto the
-  transport polytope* (Altschuler et al. 2017) before its cost is taken, so the value is the cost of
-  a feasible (fractional) transport plan: always ``>= emd_exact`` up to round-off, and within ~1 %
-  of it at the default settings on unit-scale clouds (tested: <= 3 %). PointFlow/PVD use a third
-  one (the CUDA ``approxmatch`` of Fan et al. 2017), itself an upper bound that is usually a few
-  percent above exact; none of the three give identical numbers.
+  epsilon-scaling) in torch, batched, on CPU or GPU (meant for the GPU: a 2048-point pair costs
+  ~250 sweeps over a 2048 x 2048 matrix). The final potentials are c-transformed into a feasible
+  dual solution of the *unregularised* problem, so the value is a certified **lower bound**:
+  ``emd_approx <= emd_exact`` up to round-off, typically 0.2-1 % below at the default settings
+  (tested: within 2 %). PointFlow/PVD use a third one (the CUDA ``approxmatch`` of Fan et al. 2017),
+  an *upper* bound usually a few percent above exact; none of the three give identical numbers.
 """
 
 from __future__ import annotations
@@ -142,13 +142,14 @@ def _torch_device(device):
 
 
 def emd_approx_batch(a, b, *, eps: float = 1e-3, scaling: float = 0.7, iters_per_eps: int = 10,
-                     final_iters: int = 50, device=None, dtype=None):
+                     final_iters: int = 50, device=None, dtype=None, bounds: bool = False):
     """Approximate EMD of B cloud pairs at once (entropic OT, log-domain Sinkhorn, rounded plan).
 
     Uniform weights ``1/N`` on both sides. The regularisation starts at the cloud diameter and is
     multiplied by ``scaling`` down to ``eps * diameter`` (epsilon-scaling), with ``iters_per_eps``
-    Sinkhorn sweeps per level and ``final_iters`` at the last one. The plan is then rounded onto the
-    transport polytope, so the returned cost is that of a feasible plan (``>= exact EMD``).
+    Sinkhorn sweeps per level and ``final_iters`` at the last one. The final potentials are
+    c-transformed into a feasible solution of the *unregularised* dual, whose value is returned: a
+    certified lower bound of the exact EMD (``<= emd_exact``), typically 0.2-1 % below it.
 
     Args:
         a: Points [m], shape (B, N, 3), torch tensor or array.
@@ -159,9 +160,12 @@ def emd_approx_batch(a, b, *, eps: float = 1e-3, scaling: float = 0.7, iters_per
         final_iters: Sinkhorn sweeps at the final level.
         device: torch device (``"cpu"``, ``"cuda"``, ...); default cpu.
         dtype: torch dtype; default float64 on CPU, float32 on CUDA.
+        bounds: Also return an upper bound: the cost of the Sinkhorn plan rounded onto the
+            transport polytope (a feasible plan, so ``>= emd_exact``; looser, a few percent).
 
     Returns:
-        Approximate EMD [m] per pair, torch tensor of shape (B,), on ``device``.
+        Approximate EMD [m] per pair (the dual lower bound), torch tensor of shape (B,), on
+        ``device``; with ``bounds=True`` the pair ``(lower, upper)``.
     """
     import torch
 
@@ -193,9 +197,17 @@ def emd_approx_batch(a, b, *, eps: float = 1e-3, scaling: float = 0.7, iters_per
         for _ in range(sweeps):
             f = -ee[..., 0] * torch.logsumexp((g[:, None, :] - cost) / ee + log_w, dim=2)
             g = -ee[..., 0] * torch.logsumexp((f[:, :, None] - cost) / ee + log_w, dim=1)
+    # c-transform the potentials into a feasible pair of the unregularised dual (f_i + g_j <= C_ij):
+    # its value is a lower bound of the exact EMD (weak duality) and tight as Sinkhorn converges.
+    g = (cost - f[:, :, None]).amin(1)
+    f = (cost - g[:, None, :]).amin(2)
+    lower = f.mean(1) + g.mean(1)
+    if not bounds:
+        return lower
+    # the Sinkhorn plan rounded onto {P >= 0, P 1 = 1/N, P^T 1 = 1/N} (Altschuler, Weed, Rigollet
+    # 2017, Alg. 2) is feasible, so its cost is an upper bound of the exact EMD.
     ee = levels[-1] * diam
-    plan = torch.exp((f[:, :, None] + g[:, None, :] - cost) / ee + 2 * log_w)  # (B, N, N)
-    # rounding onto {P >= 0, P 1 = r, P^T 1 = c} (Altschuler, Weed, Rigollet 2017, Alg. 2)
+    plan = torch.exp((f[:, :, None] + g[:, None, :] - cost) / ee + 2 * log_w)
     r = 1.0 / n
     plan = plan * torch.clamp(r / plan.sum(2, keepdim=True).clamp_min(1e-300), max=1.0)
     plan = plan * torch.clamp(r / plan.sum(1, keepdim=True).clamp_min(1e-300), max=1.0)
@@ -203,7 +215,7 @@ def emd_approx_batch(a, b, *, eps: float = 1e-3, scaling: float = 0.7, iters_per
     err_c = r - plan.sum(1)
     mass = err_r.sum(1).clamp_min(1e-300)[:, None, None]
     plan = plan + err_r[:, :, None] * err_c[:, None, :] / mass
-    return (plan * cost).sum(dim=(1, 2))
+    return lower, (plan * cost).sum(dim=(1, 2))
 
 
 def emd_approx(a, b, **kwargs) -> float:
@@ -215,7 +227,7 @@ def emd_approx(a, b, **kwargs) -> float:
         **kwargs: Passed to :func:`emd_approx_batch` (``eps``, ``device``, ...).
 
     Returns:
-        Approximate EMD [m], float; ``>= emd_exact(a, b)`` up to round-off.
+        Approximate EMD [m], float; ``<= emd_exact(a, b)`` up to round-off.
     """
     a, b = _as_cloud(a, "a"), _as_cloud(b, "b")
     if len(a) != len(b):
@@ -255,7 +267,7 @@ def pairwise_distances(a, b, *, metric: str = "cd", batch_size: int = 32, device
         b: Second set, shape (L, N, 3).
         metric: ``"cd"`` (:func:`chamfer_distance`), ``"emd_exact"`` (:func:`emd_exact`) or
             ``"emd_approx"`` (:func:`emd_approx_batch`).
-        batch_size: Clouds of ``b`` processed per torch call (CD, approximate EMD).
+        batch_size: Clouds of ``b`` per torch call (CD), cloud pairs per call (EMD).
         device: torch device for CD and approximate EMD (default cpu); exact EMD is always CPU.
         cache_dir: If given, the matrix is loaded from / saved to
             ``cache_dir/<metric>-<sha256[:20]>.npz`` keyed by :func:`cache_key`.
@@ -290,30 +302,39 @@ def pairwise_distances(a, b, *, metric: str = "cd", batch_size: int = 32, device
 
     k, l = len(a), len(b)
     out = np.full((k, l), np.nan)
-    total = k * (k + 1) // 2 if symmetric else k * l
-    done = 0
+    if symmetric:
+        ii, jj = np.triu_indices(k)
+    else:
+        ii, jj = np.divmod(np.arange(k * l), l)
+    total = len(ii)
     dev = _torch_device(device)
     dtype = torch.float32 if dev.type == "cuda" else torch.float64
-    if metric != "emd_exact":
+    if metric == "cd":  # one cloud of a against a batch of b: rows, then columns
         bt = torch.as_tensor(b, dtype=dtype, device=dev)
-    for i in range(k):
-        start = i if symmetric else 0
-        for s in range(start, l, batch_size):
-            e = min(s + batch_size, l)
+        done = 0
+        for i in range(k):
+            xi = torch.as_tensor(a[i], dtype=dtype, device=dev)
+            start = i if symmetric else 0
+            for s in range(start, l, batch_size):
+                e = min(s + batch_size, l)
+                out[i, s:e] = _chamfer_batch(xi, bt[s:e]).double().cpu().numpy()
+                done += e - s
+                if progress is not None:
+                    progress(done, total)
+    else:  # EMD: any batch of (i, j) pairs at once
+        if metric == "emd_approx":
+            at = torch.as_tensor(a, dtype=dtype, device=dev)
+            bt = at if symmetric else torch.as_tensor(b, dtype=dtype, device=dev)
+        for s in range(0, total, batch_size):
+            bi, bj = ii[s:s + batch_size], jj[s:s + batch_size]
             if metric == "emd_exact":
-                vals = np.array([emd_exact(a[i], b[j]) for j in range(s, e)])
+                vals = np.array([emd_exact(a[i], b[j]) for i, j in zip(bi, bj)])
             else:
-                xi = torch.as_tensor(a[i], dtype=dtype, device=dev)
-                if metric == "cd":
-                    vals = _chamfer_batch(xi, bt[s:e])
-                else:
-                    vals = emd_approx_batch(xi[None].expand(e - s, -1, -1), bt[s:e], device=dev,
-                                            dtype=dtype, **emd_kwargs)
-                vals = vals.double().cpu().numpy()
-            out[i, s:e] = vals
-            done += e - s
+                vals = emd_approx_batch(at[torch.as_tensor(bi, device=dev)], bt[torch.as_tensor(bj, device=dev)],
+                                        device=dev, dtype=dtype, **emd_kwargs).double().cpu().numpy()
+            out[bi, bj] = vals
             if progress is not None:
-                progress(done, total)
+                progress(s + len(bi), total)
     if symmetric:
         iu = np.triu_indices(k, 1)
         out[iu[1], iu[0]] = out[iu]

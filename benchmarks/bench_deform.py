@@ -1,0 +1,239 @@
+"""Deformation benchmark: Warp kernels vs a torch-autograd implementation of the same energy (CPU).
+
+Prints one table: per resolution (filled ball in an r^3 grid, Kuhn template, BVH closest points to an
+icosphere), the time of one energy+gradient evaluation and of the full deformation (``--steps``,
+default 80), for Warp and for torch autograd.  Where ``--max-steps-at`` limits the steps actually run
+at a resolution, the full time is extrapolated linearly from the measured steps (marked ``*``).
+
+    /work/venv/bin/python benchmarks/bench_deform.py [--res 32 64 128] [--device cpu] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tests.reference.grid import ball_occupancy, icosphere, kuhn_template  # noqa: E402
+
+from nvmg_warp.closest import SurfaceClosestPoint  # noqa: E402
+from nvmg_warp.config import DeformConfig  # noqa: E402
+from nvmg_warp.optim import DeformProblem, adjacent_face_pairs, deform, face_edges, neighbor_csr, unique_edges  # noqa: E402
+
+
+# ------------------------------------------------------------------------------------------ torch
+class TorchEnergy:
+    """The same energy as :class:`nvmg_warp.optim.DeformProblem`, in torch (autograd gradients)."""
+
+    def __init__(self, prob: DeformProblem, tets, faces, svert, cfg: DeformConfig):
+        import torch
+
+        self.torch = torch
+        self.cfg = cfg
+        t = torch.as_tensor(np.asarray(tets, dtype=np.int64))
+        self.tets = t
+        V = prob.vertex_count
+        e = unique_edges(np.asarray(tets, dtype=np.int64))
+        self.edges = torch.as_tensor(e)
+        self.s = torch.as_tensor(np.asarray(svert, dtype=np.int64))
+        self.faces = torch.as_tensor(np.asarray(faces, dtype=np.int64))
+        self.pairs = torch.as_tensor(adjacent_face_pairs(np.asarray(faces)))
+        self.lap_v = self._mean_matrix(*neighbor_csr(e, np.arange(V), V), V, V)
+        off_s, nb_s = neighbor_csr(face_edges(np.asarray(faces, dtype=np.int64)), np.asarray(svert), V)
+        self.lap_s = self._mean_matrix(off_s, nb_s, len(svert), V)
+        self.v0 = cfg.barrier_v0_ratio
+
+    def _mean_matrix(self, off, nb, rows, cols):
+        torch = self.torch
+        cnt = np.diff(off).astype(np.float64)
+        val = np.repeat(1.0 / np.maximum(cnt, 1), cnt.astype(np.int64))
+        return torch.sparse_csr_tensor(torch.as_tensor(off.astype(np.int64)), torch.as_tensor(nb.astype(np.int64)),
+                                       torch.as_tensor(val, dtype=torch.float32), size=(rows, cols))
+
+    def __call__(self, x, targets, noise, k):
+        torch = self.torch
+        c = self.cfg
+        r = x[self.s] - targets + k * noise
+        e_proj = c.weight_projection * (torch.sqrt((r * r).sum(1) + c.projection_eps**2) - c.projection_eps).sum()
+        d = x[self.edges[:, 0]] - x[self.edges[:, 1]]
+        e_edge = c.weight_edge * (d * d).sum()
+        rv = self.lap_v @ x - x
+        rs = self.lap_s @ x - x[self.s]
+        e_lap = c.weight_laplacian * (c.laplacian_alpha * (rv * rv).sum() + c.laplacian_beta * (rs * rs).sum())
+        f = self.faces
+        m = torch.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]], dim=1)
+        n = m / m.norm(dim=1, keepdim=True).clamp_min(1e-30)
+        e_nrm = c.weight_normal * (1 - (n[self.pairs[:, 0]] * n[self.pairs[:, 1]]).sum(1)).sum()
+        a = x[self.tets[:, 0]]
+        det = ((x[self.tets[:, 1]] - a) * torch.cross(x[self.tets[:, 2]] - a, x[self.tets[:, 3]] - a, dim=1)).sum(1)
+        act = det < self.v0
+        dd = det[act]
+        e_bar = c.weight_orientation * (-(dd - self.v0) ** 2 * torch.log(dd / self.v0)).sum()
+        return e_proj + e_edge + e_lap + e_nrm + e_bar
+
+    def step_bound(self, x, p, keep, alpha_max=1.0):
+        """Vectorised version of the Warp flip-free bound (same concave lower bound + bisection)."""
+        torch = self.torch
+        t = self.tets
+        a, pa = x[t[:, 0]], p[t[:, 0]]
+        e1, e2, e3 = (x[t[:, i]] - a for i in (1, 2, 3))
+        f1, f2, f3 = (p[t[:, i]] - pa for i in (1, 2, 3))
+
+        def dot(u, v):
+            return (u * v).sum(1)
+
+        cr = torch.cross
+        c0 = dot(e1, cr(e2, e3, dim=1))
+        c1 = dot(f1, cr(e2, e3, dim=1)) + dot(e1, cr(f2, e3, dim=1)) + dot(e1, cr(e2, f3, dim=1))
+        c2 = (dot(e1, cr(f2, f3, dim=1)) + dot(f1, cr(e2, f3, dim=1)) + dot(f1, cr(f2, e3, dim=1))).abs()
+        c3 = dot(f1, cr(f2, f3, dim=1)).abs()
+        tgt = keep * c0
+
+        def g(s):
+            return c0 + c1 * s - c2 * s * s - c3 * s * s * s
+
+        bad = g(torch.full_like(c0, alpha_max)) < tgt
+        if not bool(bad.any()):
+            return alpha_max
+        c0, c1, c2, c3, tgt = c0[bad], c1[bad], c2[bad], c3[bad], tgt[bad]
+        lo, hi = torch.zeros_like(c0), torch.full_like(c0, alpha_max)
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            ok = g(mid) >= tgt
+            lo = torch.where(ok, mid, lo)
+            hi = torch.where(ok, hi, mid)
+        return float(lo.min())
+
+
+def torch_deform(prob: DeformProblem, te: TorchEnergy, cp, cfg: DeformConfig, steps: int, seed=0):
+    """Adam + the same flip-free bound, energy/gradient by torch autograd; returns seconds."""
+    torch = te.torch
+    rng = np.random.default_rng(seed)
+    x = torch.tensor(prob.x.numpy().copy(), requires_grad=True)
+    opt_m = torch.zeros_like(x)
+    opt_v = torch.zeros_like(x)
+    S = len(prob.surface_vertices_np)
+    s_idx = te.s
+    t0 = time.perf_counter()
+    for step in range(steps):
+        xs = prob.to_world(x.detach().numpy()[prob.surface_vertices_np])
+        h = torch.as_tensor(prob.to_local(cp(xs)).astype(np.float32))
+        k = cfg.noise_scale(step) * prob.extent
+        n = torch.as_tensor(rng.standard_normal((S, 3)).astype(np.float32))
+        x.grad = None
+        e = te(x, h, n, k)
+        e.backward()
+        with torch.no_grad():
+            g = x.grad
+            b1, b2 = 0.9, 0.999
+            opt_m.mul_(b1).add_((1 - b1) * g)
+            opt_v.mul_(b2).add_((1 - b2) * g * g)
+            lr = cfg.learning_rate_at(step)
+            d = -lr * (opt_m / (1 - b1 ** (step + 1))) / ((opt_v / (1 - b2 ** (step + 1))).sqrt() + 1e-8)
+            alpha = te.step_bound(x, d, cfg.keep_fraction)
+            x.add_(alpha * d)
+    del s_idx
+    return time.perf_counter() - t0
+
+
+def timed(fn, repeat=3):
+    best = float("inf")
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--res", type=int, nargs="+", default=[32, 64, 128])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--steps", type=int, default=80)
+    ap.add_argument("--max-steps-at", type=str, default="64:20,128:4",
+                    help="res:steps pairs; the full-run time is extrapolated from this many steps")
+    ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    ap.add_argument("--no-torch", action="store_true")
+    args = ap.parse_args(argv)
+    import torch
+    import warp as wp
+
+    torch.set_num_threads(args.threads)
+    wp.config.quiet = True
+    wp.init()
+    limits = {int(a): int(b) for a, b in (p.split(":") for p in args.max_steps_at.split(",") if p)}
+    cfg = DeformConfig(steps=args.steps)
+    rows = []
+    for r in args.res:
+        occ = ball_occupancy(r, 0.45)
+        tpl = kuhn_template(occ, origin=(-r / 2,) * 3, pitch=1.0)
+        v, f = icosphere(5, radius=0.45 * r)
+        cp = SurfaceClosestPoint(v, f, device=args.device)
+        prob = DeformProblem(tpl.mesh.points, tpl.mesh.tets, tpl.surface_faces, tpl.surface_vertices, 1.0, cfg,
+                             args.device)
+        S = len(tpl.surface_vertices)
+        prob.set_targets(cp(prob.surface_points_world()))
+        prob.set_noise(np.random.default_rng(0).standard_normal((S, 3)), 0.1)
+        prob.evaluate(prob.x, grad=True)
+        wp.synchronize()
+
+        def warp_eval():
+            prob.evaluate(prob.x, grad=True)
+            wp.synchronize()
+
+        t_w_eval = timed(warp_eval)
+        n_steps = min(args.steps, limits.get(r, args.steps))
+        t = time.perf_counter()
+        deform(tpl, cp, config=cfg.replace(steps=n_steps, snap_final=False), device=args.device)
+        wp.synchronize()
+        t_w_full = (time.perf_counter() - t) * args.steps / n_steps
+        row = dict(res=r, V=prob.vertex_count, T=prob.tet_count, S=S, w_eval=t_w_eval, w_full=t_w_full,
+                   extrap=n_steps < args.steps)
+        if not args.no_torch:
+            te = TorchEnergy(prob, tpl.mesh.tets, tpl.surface_faces, tpl.surface_vertices, cfg)
+            x = torch.tensor(prob.x.numpy().copy(), requires_grad=True)
+            h = torch.as_tensor(prob.targets.numpy().copy())
+            nz = torch.as_tensor(prob.noise.numpy().copy())
+            e_t = te(x, h, nz, 0.1)
+            e_w = sum(prob.evaluate(prob.x, grad=True).values())
+            e_t.backward()
+            gdiff = float((x.grad - torch.as_tensor(prob.grad.numpy())).abs().max() / x.grad.abs().max())
+            row["energy_rel_diff"] = abs(float(e_t) - e_w) / abs(e_w)
+            row["grad_rel_diff"] = gdiff
+
+            def torch_eval():
+                x.grad = None
+                te(x, h, nz, 0.1).backward()
+
+            row["t_eval"] = timed(torch_eval)
+            row["t_full"] = torch_deform(prob, te, cp, cfg, n_steps) * args.steps / n_steps
+        rows.append(row)
+        print(_fmt_row(row), flush=True) if len(rows) == 1 else None
+    print()
+    print(f"device={args.device} steps={args.steps} torch_threads={args.threads} (* = extrapolated from fewer steps)")
+    hdr = f"{'res':>4} {'V':>8} {'T':>9} {'S':>7} | {'warp eval':>10} {'torch eval':>10} {'x':>5} | " \
+          f"{'warp 80-step':>12} {'torch 80-step':>13} {'x':>5} | {'E/grad rel diff':>16}"
+    print(hdr)
+    print("-" * len(hdr))
+    for row in rows:
+        print(_fmt_row(row))
+
+
+def _fmt_row(row):
+    star = "*" if row["extrap"] else " "
+    te = row.get("t_eval", float("nan"))
+    tf = row.get("t_full", float("nan"))
+    return (f"{row['res']:>4} {row['V']:>8} {row['T']:>9} {row['S']:>7} | {row['w_eval'] * 1e3:>8.1f}ms "
+            f"{te * 1e3:>8.1f}ms {te / row['w_eval']:>5.1f} | {row['w_full']:>10.2f}s{star} {tf:>11.2f}s{star} "
+            f"{tf / row['w_full']:>5.1f} | {row.get('energy_rel_diff', float('nan')):.1e}/"
+            f"{row.get('grad_rel_diff', float('nan')):.1e}")
+
+
+if __name__ == "__main__":
+    main()

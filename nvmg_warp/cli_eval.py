@@ -1,0 +1,230 @@
+"""``nvmg-warp eval``: generation metrics (1-NN, MMD, COV under CD/EMD) and mesh-quality tables.
+
+Usage::
+
+    nvmg-warp eval generation --samples A --reference B [--json] [--points 2048] [--emd exact|approx|none]
+    nvmg-warp eval quality DIR [--json] [--reference-dir SURFACES]
+
+``A`` and ``B`` are folders of meshes, of ``.npy`` clouds (N, 3), of ``.npz`` batches, or single
+``.npz`` files. ``eval quality`` tabulates the ``*.quality.json`` reports the mesher writes, or
+measures the tet mesh files (``.vtu .msh .mesh``) of ``DIR`` with :func:`nvmg_warp.quality.quality_report`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .cli import add_common_args
+from .errors import NvmgError
+
+
+class EvalInputError(NvmgError, ValueError):
+    """Bad input to ``nvmg-warp eval`` (missing folder, nothing to evaluate, unreadable report)."""
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    """Register ``eval generation`` and ``eval quality``."""
+    sub = parser.add_subparsers(dest="eval_command", metavar="WHAT")
+    g = sub.add_parser("generation", help="1-NN accuracy, MMD and COV under CD and EMD",
+                       description="1-NN accuracy, MMD and COV of generated vs reference shapes "
+                                   "(PointFlow/PVD conventions; see nvmg_warp.metrics.generation).")
+    g.add_argument("--samples", required=True, help="generated shapes: folder or .npz")
+    g.add_argument("--reference", required=True, help="reference shapes: folder or .npz")
+    g.add_argument("--points", type=int, default=2048, help="points per shape (default 2048)")
+    g.add_argument("--emd", choices=("approx", "exact", "none"), default="approx",
+                   help="EMD: approx (Sinkhorn dual bound, torch, GPU-capable), exact (scipy Hungarian, "
+                        "slow), none (default approx); the two give different numbers")
+    g.add_argument("--batch-size", type=int, default=32, help="clouds per torch call (default 32)")
+    g.add_argument("--cache-dir", default=None, help="cache distance matrices here (.npz, content-hashed)")
+    g.add_argument("--ties", choices=("fractional", "first"), default="fractional",
+                   help="1-NN tie rule (default fractional = expected value of a random tie-break)")
+    g.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    add_common_args(g)
+    g.set_defaults(_eval=run_generation)
+
+    q = sub.add_parser("quality", help="table of mesh-quality reports of a folder",
+                       description="Tabulate *.quality.json reports, or measure tet mesh files.")
+    q.add_argument("dir", help="folder of *.quality.json reports or tet meshes (.vtu .msh .mesh)")
+    q.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
+    add_common_args(q)
+    q.set_defaults(_eval=run_quality)
+    parser.set_defaults(_eval_parser=parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Dispatch to the chosen ``eval`` subcommand."""
+    fn = getattr(args, "_eval", None)
+    if fn is None:
+        args._eval_parser.print_help()
+        return 1
+    return fn(args)
+
+
+# --------------------------------------------------------------------------- generation
+
+
+def _fmt(x, spec: str) -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def generation_table(d: dict) -> str:
+    """Markdown table of the six generation metrics (MMD-CD x 10^3, MMD-EMD x 10^2, as the papers)."""
+    rows = [
+        "| metric | CD | EMD |",
+        "|---|---|---|",
+        f"| 1-NN accuracy [%] (50 ideal) | {_fmt(d['1nn_cd'], '.2f')} | {_fmt(d['1nn_emd'], '.2f')} |",
+        f"| MMD (CD x 10^3, EMD x 10^2) | {_fmt(None if d['mmd_cd'] is None else 1e3 * d['mmd_cd'], '.3f')} "
+        f"| {_fmt(None if d['mmd_emd'] is None else 1e2 * d['mmd_emd'], '.3f')} |",
+        f"| COV [%] | {_fmt(d['cov_cd'], '.2f')} | {_fmt(d['cov_emd'], '.2f')} |",
+    ]
+    return "\n".join(rows)
+
+
+def run_generation(args: argparse.Namespace) -> int:
+    """``eval generation``: load both sets, compute, print."""
+    from .metrics.generation import evaluate_generation
+    from .metrics.io import REFERENCE_SEED_OFFSET, load_point_sets
+
+    if args.points <= 0:
+        raise EvalInputError(f"--points must be positive, got {args.points}")
+    samples = load_point_sets(args.samples, points=args.points, seed=args.seed)
+    reference = load_point_sets(args.reference, points=args.points, seed=args.seed + REFERENCE_SEED_OFFSET)
+    bar = None
+    progress = None
+    if not args.quiet and sys.stderr.isatty():
+        from tqdm.auto import tqdm
+
+        state = {}
+
+        def progress(stage, done, total):
+            nonlocal bar
+            if state.get("stage") != (stage, total):
+                if bar is not None:
+                    bar.close()
+                bar = tqdm(total=total, desc=stage, leave=False)
+                state["stage"], state["done"] = (stage, total), 0
+            bar.update(done - state["done"])
+            state["done"] = done
+
+    res = evaluate_generation(samples, reference, emd=None if args.emd == "none" else args.emd,
+                              device=args.device, batch_size=args.batch_size, cache_dir=args.cache_dir,
+                              ties=args.ties, progress=progress)
+    if bar is not None:
+        bar.close()
+    d = res.to_dict()
+    if args.json:
+        print(json.dumps(d))
+    else:
+        m = res.meta
+        print(f"{m['samples']} samples vs {m['references']} references, {m['points']} points each, "
+              f"EMD: {m['emd'] or 'none'}, 1-NN ties: {m['ties']}\n")
+        print(generation_table(d))
+    return 0
+
+
+# --------------------------------------------------------------------------- quality
+
+QUALITY_COLUMNS = ("file", "V", "T", "inverted", "tetAR mean", "tetAR median", "tetAR max",
+                   "triAR mean", "triAR max", "dihedral min", "dihedral max", "self-int", "watertight",
+                   "manifold", "chamfer")
+
+TET_SUFFIXES = (".vtu", ".msh", ".mesh", ".vtk")
+
+
+def _get(d: dict, *keys):
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def quality_row(name: str, r: dict) -> dict:
+    """One table row (flat dict keyed by :data:`QUALITY_COLUMNS`) from a quality-report dict."""
+    return {"file": name, "V": r.get("vertex_count"), "T": r.get("tet_count"),
+            "inverted": r.get("inverted_tets"),
+            "tetAR mean": _get(r, "tet_aspect_ratio", "mean"), "tetAR median": _get(r, "tet_aspect_ratio", "median"),
+            "tetAR max": _get(r, "tet_aspect_ratio", "max"),
+            "triAR mean": _get(r, "tri_aspect_ratio", "mean"), "triAR max": _get(r, "tri_aspect_ratio", "max"),
+            "dihedral min": _get(r, "dihedral_deg", "min"), "dihedral max": _get(r, "dihedral_deg", "max"),
+            "self-int": r.get("self_intersections"), "watertight": r.get("watertight"),
+            "manifold": r.get("manifold"), "chamfer": r.get("chamfer")}
+
+
+def _cell(x) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, float):
+        return f"{x:.4g}"
+    return str(x)
+
+
+def markdown_table(rows: list[dict], columns: tuple[str, ...]) -> str:
+    """Markdown table of ``rows`` (dicts) with the given column order."""
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(_cell(r.get(c)) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _read_tet_file(path: Path):
+    import meshio
+    import numpy as np
+
+    from .mesh import TetMesh
+
+    try:
+        m = meshio.read(path)
+    except Exception as exc:
+        raise EvalInputError(f"{path}: cannot read ({exc})") from None
+    tets = [c.data for c in m.cells if c.type == "tetra"]
+    if not tets:
+        raise EvalInputError(f"{path}: no tetra cells")
+    return TetMesh(np.asarray(m.points, np.float64)[:, :3], np.concatenate(tets).astype(np.int32))
+
+
+def collect_quality(folder: str | Path) -> list[dict]:
+    """Quality rows of a folder: its ``*.quality.json`` reports, else its tet mesh files measured.
+
+    A tet mesh with a report beside it (``name.quality.json`` for ``name.vtu``) is not measured again.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise EvalInputError(f"{folder}: not a folder")
+    rows = []
+    reported = set()
+    for p in sorted(folder.glob("*.quality.json")):
+        try:
+            r = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise EvalInputError(f"{p}: unreadable quality report ({exc})") from None
+        if not isinstance(r, dict):
+            raise EvalInputError(f"{p}: expected a JSON object")
+        stem = p.name[: -len(".quality.json")]
+        reported.add(stem)
+        rows.append(quality_row(stem, r))
+    meshes = [p for p in sorted(folder.iterdir())
+              if p.is_file() and p.suffix.lower() in TET_SUFFIXES and p.stem not in reported]
+    if meshes:
+        from .quality import quality_report
+
+        for p in meshes:
+            rows.append(quality_row(p.name, quality_report(_read_tet_file(p)).to_dict()))
+    if not rows:
+        raise EvalInputError(f"{folder}: no *.quality.json reports or tet meshes ({', '.join(TET_SUFFIXES)})")
+    rows.sort(key=lambda r: r["file"])
+    return rows
+
+
+def run_quality(args: argparse.Namespace) -> int:
+    """``eval quality DIR``: print the table (or JSON list) of the folder's quality reports."""
+    rows = collect_quality(args.dir)
+    if args.json:
+        print(json.dumps(rows))
+    else:
+        print(markdown_table(rows, QUALITY_COLUMNS))
+    return 0

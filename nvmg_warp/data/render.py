@@ -1,0 +1,80 @@
+"""Picture grids of meshes: flat-shaded ``Poly3DCollection`` renders with matplotlib's Agg backend.
+
+matplotlib is imported on first use, so importing :mod:`nvmg_warp.data` does not load it.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .._io import write_atomic
+
+
+def render_grid(
+    meshes: Sequence,
+    path: str | os.PathLike,
+    *,
+    columns: int = 4,
+    titles: Sequence[str] | None = None,
+    cell_inches: float = 2.4,
+    elev: float = 22.0,
+    azim: float = 35.0,
+    dpi: int = 110,
+) -> Path:
+    """Render meshes (objects with ``vertices`` (V, 3) and ``faces`` (F, 3), y-up) into a PNG grid.
+
+    Faces are shaded by a fixed directional light (Lambert + ambient); written atomically.
+
+    Returns:
+        The written path.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    count = len(meshes)
+    rows = max(1, int(np.ceil(count / columns)))
+    fig = plt.figure(figsize=(columns * cell_inches, rows * cell_inches))
+    light = np.array([0.4, 0.8, 0.45])
+    light /= np.linalg.norm(light)
+    base = np.array([0.55, 0.68, 0.85])
+    for idx, mesh in enumerate(meshes):
+        ax = fig.add_subplot(rows, columns, idx + 1, projection="3d")
+        v = np.asarray(mesh.vertices, dtype=float)
+        f = np.asarray(mesh.faces)
+        # y-up model -> matplotlib z-up: (x, y, z) -> (x, -z, y)
+        v = np.stack([v[:, 0], -v[:, 2], v[:, 1]], axis=1)
+        tri = v[f]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        light_m = np.array([light[0], -light[2], light[1]])
+        shade = 0.3 + 0.7 * np.clip(n @ light_m, 0.0, 1.0)
+        colors = np.clip(shade[:, None] * base[None, :], 0, 1)
+        coll = Poly3DCollection(tri, facecolors=colors, edgecolors="none", linewidths=0)
+        ax.add_collection3d(coll)
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        c = 0.5 * (lo + hi)
+        h = 0.5 * float((hi - lo).max())
+        ax.set_xlim(c[0] - h, c[0] + h)
+        ax.set_ylim(c[1] - h, c[1] + h)
+        ax.set_zlim(c[2] - h, c[2] + h)
+        ax.set_box_aspect((1, 1, 1))
+        ax.view_init(elev=elev, azim=azim)
+        ax.set_axis_off()
+        if titles is not None:
+            ax.set_title(titles[idx], fontsize=8)
+    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.95 if titles else 1, wspace=0, hspace=0.05)
+
+    def _save(tmp: Path) -> None:
+        fig.savefig(tmp, dpi=dpi, format="png")
+
+    try:
+        return write_atomic(path, _save)
+    finally:
+        plt.close(fig)

@@ -1,0 +1,45 @@
+"""Reading tet meshes from any file meshio reads (.vtu, .msh, .mesh, .inp, ...)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InvalidMeshError
+from .mesh import TetMesh
+
+
+def load_tet_mesh(path: str | os.PathLike) -> TetMesh:
+    """Read the tetrahedra of a volume mesh file; orientation is kept as stored (not validated).
+
+    Returns:
+        A :class:`TetMesh` with every ``tetra`` cell block concatenated (higher-order ``tetra10``
+        cells contribute their corner nodes).
+
+    Raises:
+        InvalidMeshError: missing/unreadable/corrupt file, or a file without tetrahedra.
+    """
+    import meshio
+
+    path = Path(path)
+    if not path.is_file():
+        raise InvalidMeshError(f"{path}: no such file")
+    try:
+        m = meshio.read(str(path))
+    except Exception as exc:  # meshio raises ReadError, ValueError, KeyError, ... on corrupt files
+        raise InvalidMeshError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from exc
+    blocks = [c.data[:, :4] for c in m.cells if c.type in ("tetra", "tetra10")]
+    if not blocks:
+        kinds = sorted({c.type for c in m.cells}) or ["none"]
+        raise InvalidMeshError(f"{path}: no tetrahedra in the file (cell types: {', '.join(kinds)})")
+    try:
+        tets = np.concatenate(blocks).astype(np.int64)
+        pts = np.asarray(m.points, dtype=np.float64)
+        if pts.ndim == 2 and pts.shape[1] == 2:
+            raise InvalidMeshError("points are 2-D")
+        tri = [c.data for c in m.cells if c.type == "triangle"]
+        return TetMesh(pts, tets, None if not tri else np.concatenate(tri).astype(np.int64))
+    except InvalidMeshError as exc:
+        raise InvalidMeshError(f"{path}: {exc}") from None

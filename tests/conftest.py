@@ -1,0 +1,27 @@
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DATA = Path(__file__).parent / "data"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _quiet_warp():
+    try:
+        import warp as wp
+    except ImportError:
+        return
+    wp.config.quiet = True
+
+
+@pytest.fixture
+def data_dir() -> Path:
+    return DATA
+
+
+def box_grid(shape=(8, 8, 8), lo=(2, 2, 2), hi=(5, 6, 4)) -> np.ndarray:
+    occ = np.zeros(shape, dtype=bool)
+    occ[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = True
+    return occ

@@ -1,0 +1,64 @@
+"""SurfaceClosestPoint (Warp BVH) vs brute force and trimesh.proximity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+import warp as wp
+
+from nvmg_warp.closest import SurfaceClosestPoint
+from nvmg_warp.errors import InvalidMeshError
+
+wp.init()
+DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+
+
+def _brute_force(points, v, f):
+    """Closest point on every triangle (trimesh's vectorised per-triangle routine), then the min."""
+    tris = v[f]
+    best = np.zeros_like(points)
+    for i, p in enumerate(points):
+        c = trimesh.triangles.closest_point(tris, np.repeat(p[None], len(tris), 0))
+        best[i] = c[np.argmin(np.linalg.norm(c - p, axis=1))]
+    return best
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_matches_trimesh_on_icosphere_far_offset(device):
+    """Exact closest points on a sphere placed far from the origin (float32 BVH in a centred frame)."""
+    s = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
+    v = np.asarray(s.vertices) + np.array([1000.0, -500.0, 20.0])
+    cp = SurfaceClosestPoint(v, s.faces, device=device)
+    rng = np.random.default_rng(0)
+    q = v.mean(0) + rng.normal(0, 0.4, (200, 3))
+    got = cp(q)
+    want, dist, _ = trimesh.proximity.closest_point(trimesh.Trimesh(v, s.faces, process=False), q)
+    np.testing.assert_allclose(np.linalg.norm(got - q, axis=1), dist, atol=1e-5)
+    np.testing.assert_allclose(got, want, atol=1e-4)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_open_multipart_surface_vs_brute_force(device):
+    """An open, self-intersecting, two-part surface: unsigned query still exact."""
+    rng = np.random.default_rng(1)
+    box = trimesh.creation.box()
+    v1, f1 = np.asarray(box.vertices), np.asarray(box.faces)[:-2]  # open box
+    v2 = v1 * 0.7 + 0.3  # overlapping second part
+    v = np.vstack([v1, v2])
+    f = np.vstack([f1, np.asarray(box.faces) + len(v1)])
+    q = rng.uniform(-1.5, 1.5, (60, 3))
+    got = SurfaceClosestPoint(v, f, device=device)(q)
+    want = _brute_force(q, v, f)
+    np.testing.assert_allclose(np.linalg.norm(got - q, axis=1), np.linalg.norm(want - q, axis=1), atol=1e-5)
+
+
+def test_rejects_bad_input_and_handles_empty_query():
+    with pytest.raises(InvalidMeshError):
+        SurfaceClosestPoint(np.zeros((3, 2)), np.array([[0, 1, 2]]))
+    with pytest.raises(InvalidMeshError):
+        SurfaceClosestPoint(np.eye(3), np.array([[0, 1, 5]]))
+    cp = SurfaceClosestPoint(np.eye(3), np.array([[0, 1, 2]]), device="cpu")
+    assert cp(np.zeros((0, 3))).shape == (0, 3)
+    with pytest.raises(ValueError):
+        cp(np.zeros((4, 2)))

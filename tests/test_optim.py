@@ -1,0 +1,83 @@
+"""deform(): flip-free guarantee, convergence onto the target, callback, gradient check, config I/O."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tests.reference.grid import ball_occupancy, icosphere, kuhn_template  # noqa: E402
+
+from nvmg_warp.closest import SurfaceClosestPoint  # noqa: E402
+from nvmg_warp.config import DeformConfig, config_from_dict, dumps_toml, load_config, loads_toml  # noqa: E402
+from nvmg_warp.errors import ConfigError, InvertedTetError  # noqa: E402
+from nvmg_warp.optim import IterLog, deform  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def ball():
+    n = 8
+    tpl = kuhn_template(ball_occupancy(n), origin=(-n / 2,) * 3, pitch=1.0)
+    v, f = icosphere(3, radius=0.4 * n)
+    return tpl, SurfaceClosestPoint(v, f, device="cpu"), 0.4 * n
+
+
+def _dets(x, t):
+    a = x[t[:, 0]]
+    return np.einsum("ij,ij->i", x[t[:, 1]] - a, np.cross(x[t[:, 2]] - a, x[t[:, 3]] - a))
+
+
+def test_deform_reaches_surface_without_flips(ball):
+    """Surface vertices end on the sphere (max error << a cell), every tet stays positive."""
+    tpl, cp, radius = ball
+    logs: list[IterLog] = []
+    res = deform(tpl, cp, config=DeformConfig(steps=40), device="cpu", callback=logs.append, check_gradients=True)
+    assert len(logs) == 40 and logs[0].step == 0
+    assert all(log.min_det_ratio > 0 for log in logs)
+    assert res.gradient_check is not None and max(res.gradient_check.values()) < 5e-2
+    assert (_dets(res.points, tpl.mesh.tets) > 0).all()
+    r = np.linalg.norm(res.points[tpl.surface_vertices], axis=1)
+    assert np.abs(r - radius).max() < 0.1  # cells
+    assert logs[-1].mean_distance < logs[0].mean_distance
+
+
+def test_hostile_settings_still_never_flip(ball):
+    """Huge steps, strong noise and no barrier weight: the exact step bound alone keeps det > 0."""
+    tpl, cp, _ = ball
+    cfg = DeformConfig(steps=15, learning_rate=5.0, learning_rate_final=5.0, weight_orientation=0.0, noise_k0=0.5,
+                       weight_edge=0.0, weight_laplacian=0.0, weight_normal=0.0)
+    mins = []
+    res = deform(tpl, cp, config=cfg, device="cpu", callback=lambda log: mins.append(log.min_det_ratio))
+    assert min(mins) > 0 and res.min_det_ratio > 0
+    assert (_dets(res.points, tpl.mesh.tets) > 0).all()
+
+
+def test_inverted_template_rejected(ball):
+    tpl, cp, _ = ball
+    import copy
+
+    bad = copy.deepcopy(tpl)
+    bad.mesh.tets = bad.mesh.tets.copy()
+    bad.mesh.tets[0] = bad.mesh.tets[0][[1, 0, 2, 3]]
+    with pytest.raises(InvertedTetError):
+        deform(bad, cp, config=DeformConfig(steps=1), device="cpu")
+
+
+def test_config_toml_round_trip_and_validation(tmp_path):
+    cfg = DeformConfig(steps=12, weight_edge=0.25, snap_final=False)
+    p = tmp_path / "c.toml"
+    p.write_text(dumps_toml(cfg))
+    assert load_config(p) == cfg
+    assert config_from_dict(DeformConfig, loads_toml("[deform]\nsteps = 3\n")["deform"]).steps == 3
+    with pytest.raises(ConfigError):
+        config_from_dict(DeformConfig, {"no_such_key": 1})
+    with pytest.raises(ConfigError):
+        config_from_dict(DeformConfig, {"steps": "many"})
+    with pytest.raises(ConfigError):
+        DeformConfig(keep_fraction=1.5)
+    assert DeformConfig().noise_scale(0) == DeformConfig().noise_k0
+    assert DeformConfig().noise_scale(10) == DeformConfig().noise_k0 / 2

@@ -1,0 +1,135 @@
+"""Voxel -> Kuhn tets: conforming, deduplicated, positively oriented, manifold boundary."""
+
+import numpy as np
+import pytest
+
+from nvmg_warp.errors import InvalidVoxelError
+from nvmg_warp.mesh import TET_FACES
+from nvmg_warp.quality import surface_topology
+from nvmg_warp.tetra import KUHN_TETS, make_manifold, nonmanifold_vertices, voxels_to_tets
+from nvmg_warp.voxelize import VoxelGrid
+
+
+def check_conforming(template):
+    """Every interior face is shared by exactly two tets with opposite orientation; the faces held by
+    one tet are exactly the extracted surface; the surface is closed, manifold and oriented."""
+    tets = template.mesh.tets.astype(np.int64)
+    faces = tets[:, TET_FACES].reshape(-1, 3)
+    key = np.sort(faces, axis=1)
+    uniq, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    assert counts.max() <= 2, "a face is shared by more than two tets"
+    # opposite orientation: the cyclic order of a shared face differs between its two tets
+    # orientation class of a triple: the Vandermonde sign, invariant under cyclic rotation,
+    # flipped by a swap
+    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
+    par = np.sign((b - a) * (c - a) * (c - b))
+    for fi in np.flatnonzero(counts == 2)[:2000]:
+        two = np.flatnonzero(inv == fi)
+        assert par[two[0]] == -par[two[1]], "interior face with the same orientation twice"
+    surf = np.sort(template.surface_faces, axis=1)
+    boundary = uniq[counts == 1]
+    np.testing.assert_array_equal(np.unique(surf, axis=0), boundary)
+    topo = surface_topology(template.surface_faces)
+    assert topo["watertight"] and topo["manifold"] and topo["consistently_oriented"]
+    assert (template.mesh.volumes() > 0).all()
+    template.mesh.validate()
+    return topo
+
+
+def test_kuhn_split_is_a_partition_of_the_cube():
+    from itertools import product
+
+    corners = np.array(list(product([0, 1], repeat=3)))[:, ::-1]  # index c = x + 2y + 4z
+    vol = 0.0
+    for t in KUHN_TETS:
+        p = corners[t].astype(float)
+        v = np.linalg.det(np.stack([p[1] - p[0], p[2] - p[0], p[3] - p[0]])) / 6
+        assert v > 0
+        vol += v
+    assert vol == pytest.approx(1.0)
+
+
+def test_single_voxel_and_block_counts():
+    occ = np.zeros((3, 3, 3), bool)
+    occ[1, 1, 1] = True
+    tp = voxels_to_tets(VoxelGrid.unit(occ))
+    assert tp.mesh.tet_count == 6 and tp.mesh.vertex_count == 8
+    topo = check_conforming(tp)
+    assert topo["euler_characteristic"] == 2
+    assert len(tp.surface_faces) == 12 and len(tp.surface_vertices) == 8
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_random_grids_conforming_and_six_tets_per_voxel(seed):
+    rng = np.random.default_rng(seed)
+    occ = rng.random((7, 6, 5)) < 0.45
+    occ[0] = occ[-1] = False
+    tp = voxels_to_tets(VoxelGrid(occ, np.array([0.5, -1.0, 2.0]), 0.25))
+    assert tp.mesh.tet_count == 6 * tp.grid.occupancy.sum()
+    assert tp.grid.occupancy[occ].all(), "cleanup only adds voxels"
+    assert nonmanifold_vertices(tp.grid.occupancy).size == 0
+    check_conforming(tp)
+    # shared vertices are deduplicated: each point appears once
+    assert len(np.unique(tp.mesh.points.round(9), axis=0)) == tp.mesh.vertex_count
+
+
+def _edge_contact():
+    occ = np.zeros((4, 4, 4), bool)
+    occ[1, 1, 1] = occ[2, 2, 1] = True
+    return occ
+
+
+def _corner_contact():
+    occ = np.zeros((4, 4, 4), bool)
+    occ[1, 1, 1] = occ[2, 2, 2] = True
+    return occ
+
+
+def _empty_pinch():
+    # a 2x2x2 block with two diagonally opposite empty voxels: the empty side is pinched
+    occ = np.zeros((4, 4, 4), bool)
+    occ[1:3, 1:3, 1:3] = True
+    occ[1, 1, 1] = occ[2, 2, 2] = False
+    return occ
+
+
+@pytest.mark.parametrize("make", [_edge_contact, _corner_contact, _empty_pinch])
+def test_pinched_contacts_are_detected_and_cleaned(make):
+    occ = make()
+    assert nonmanifold_vertices(occ).size > 0
+    with pytest.raises(InvalidVoxelError, match="non-manifold"):
+        voxels_to_tets(VoxelGrid.unit(occ), clean=False)
+    tp = voxels_to_tets(VoxelGrid.unit(occ))
+    topo = check_conforming(tp)
+    assert topo["components"] == 1 and topo["euler_characteristic"] == 2
+
+
+def test_make_manifold_is_superset_and_idempotent():
+    rng = np.random.default_rng(7)
+    occ = rng.random((10, 10, 10)) < 0.3
+    a = make_manifold(occ)
+    assert a[occ].all()
+    np.testing.assert_array_equal(make_manifold(a), a)
+
+
+def test_torus_euler_characteristic_zero():
+    occ = np.zeros((7, 7, 3), bool)
+    occ[1:6, 1:6, 1] = True
+    occ[3, 3, 1] = False
+    tp = voxels_to_tets(VoxelGrid.unit(occ))
+    assert check_conforming(tp)["euler_characteristic"] == 0
+
+
+def test_empty_grid_raises():
+    with pytest.raises(InvalidVoxelError, match="empty"):
+        voxels_to_tets(VoxelGrid.unit(np.zeros((4, 4, 4), bool)))
+
+
+def test_placement_in_space():
+    occ = np.zeros((3, 3, 3), bool)
+    occ[1, 1, 1] = True
+    tp = voxels_to_tets(VoxelGrid(occ, np.array([10.0, 20.0, 30.0]), 0.5))
+    np.testing.assert_allclose(tp.mesh.points.min(0), [10.5, 20.5, 30.5])
+    np.testing.assert_allclose(tp.mesh.points.max(0), [11.0, 21.0, 31.0])
+    assert tp.cell_size == 0.5
