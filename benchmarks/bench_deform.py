@@ -50,11 +50,16 @@ class TorchEnergy:
         self.v0 = cfg.barrier_v0_ratio
 
     def _mean_matrix(self, off, nb, rows, cols):
+        """(row_of_nnz, neighbor, 1/count per row) for a gather + index_add neighbour mean."""
         torch = self.torch
-        cnt = np.diff(off).astype(np.float64)
-        val = np.repeat(1.0 / np.maximum(cnt, 1), cnt.astype(np.int64))
-        return torch.sparse_csr_tensor(torch.as_tensor(off.astype(np.int64)), torch.as_tensor(nb.astype(np.int64)),
-                                       torch.as_tensor(val, dtype=torch.float32), size=(rows, cols))
+        cnt = np.diff(off).astype(np.int64)
+        row_of = torch.as_tensor(np.repeat(np.arange(rows), cnt))
+        inv = torch.as_tensor((1.0 / np.maximum(cnt, 1)).astype(np.float32))[:, None]
+        return rows, row_of, torch.as_tensor(nb.astype(np.int64)), inv
+
+    def _mean(self, lap, x):
+        rows, row_of, nb, inv = lap
+        return self.torch.zeros((rows, 3), dtype=x.dtype).index_add_(0, row_of, x[nb]) * inv
 
     def __call__(self, x, targets, noise, k):
         torch = self.torch
@@ -63,8 +68,8 @@ class TorchEnergy:
         e_proj = c.weight_projection * (torch.sqrt((r * r).sum(1) + c.projection_eps**2) - c.projection_eps).sum()
         d = x[self.edges[:, 0]] - x[self.edges[:, 1]]
         e_edge = c.weight_edge * (d * d).sum()
-        rv = self.lap_v @ x - x
-        rs = self.lap_s @ x - x[self.s]
+        rv = self._mean(self.lap_v, x) - x
+        rs = self._mean(self.lap_s, x) - x[self.s]
         e_lap = c.weight_laplacian * (c.laplacian_alpha * (rv * rv).sum() + c.laplacian_beta * (rs * rs).sum())
         f = self.faces
         m = torch.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]], dim=1)

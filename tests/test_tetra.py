@@ -67,7 +67,10 @@ def test_random_grids_conforming_and_six_tets_per_voxel(seed):
     occ[0] = occ[-1] = False
     tp = voxels_to_tets(VoxelGrid(occ, np.array([0.5, -1.0, 2.0]), 0.25))
     assert tp.mesh.tet_count == 6 * tp.grid.occupancy.sum()
-    assert tp.grid.occupancy[occ].all(), "cleanup only adds voxels"
+    grown = tp.grid.occupancy
+    if grown.shape != occ.shape:  # a filled border gets one layer of padding first
+        occ = np.pad(occ, 1)
+    assert grown[occ].all(), "cleanup only adds voxels"
     assert nonmanifold_vertices(tp.grid.occupancy).size == 0
     check_conforming(tp)
     # shared vertices are deduplicated: each point appears once
