@@ -26,13 +26,17 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="data_command", metavar="ACTION")
 
     p = sub.add_parser("shapes", help="write procedural shapes as DIR/<category>_<i>.obj")
-    p.add_argument("--category", default="chair", help="chair, table, lamp, bench, airplane, a comma list, or all")
+    p.add_argument(
+        "--category", default="chair", help="chair, table, lamp, bench, airplane, a comma list, or all"
+    )
     p.add_argument("-n", type=int, default=16, help="shapes per category (default: 16)")
     p.add_argument("-o", "--output", required=True, help="output folder")
     add_common_args(p)
     p.set_defaults(_data_run=_run_shapes)
 
-    p = sub.add_parser("voxels", help="occupancy grids of procedural shapes as one .npz (key 'voxels', packed)")
+    p = sub.add_parser(
+        "voxels", help="occupancy grids of procedural shapes as one .npz (key 'voxels', packed)"
+    )
     p.add_argument("--category", default="all")
     p.add_argument("-n", type=int, default=100, help="shapes per category")
     p.add_argument("--resolution", type=int, default=32)
@@ -44,9 +48,13 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("build", help="build a sharded training dataset (voxels + closest-point samples)")
     p.add_argument("--source", default="procedural", help="'procedural' or a folder of meshes")
     p.add_argument("--categories", default="all", help="procedural categories (comma list or all)")
-    p.add_argument("-n", type=int, default=100, help="procedural shapes per category; with a folder: at most n files")
+    p.add_argument(
+        "-n", type=int, default=100, help="procedural shapes per category; with a folder: at most n files"
+    )
     p.add_argument("--resolution", type=int, default=32)
-    p.add_argument("--samples", type=int, default=75_000, help="closest-point queries per shape (default 75000)")
+    p.add_argument(
+        "--samples", type=int, default=75_000, help="closest-point queries per shape (default 75000)"
+    )
     p.add_argument("--surface-points", type=int, default=2048)
     p.add_argument("--shard-size", type=int, default=32)
     p.add_argument("--split", default="0.8,0.1,0.1", help="train,val,test fractions")
@@ -134,12 +142,20 @@ def _run_voxels(args) -> int:
 
     def _save(p):
         with open(p, "wb") as fh:
-            np.savez_compressed(fh, voxels=np.packbits(grids.reshape(len(grids), -1), axis=1),
-                                resolution=np.int64(args.resolution), categories=labels, seeds=seeds)
+            np.savez_compressed(
+                fh,
+                voxels=np.packbits(grids.reshape(len(grids), -1), axis=1),
+                resolution=np.int64(args.resolution),
+                categories=labels,
+                seeds=seeds,
+            )
 
     write_atomic(args.output, _save)
-    _say(args, f"wrote {len(grids)} grids of {args.resolution}^3 to {args.output} "
-               f"(unpack: np.unpackbits(z['voxels'], axis=1).reshape(-1, r, r, r))")
+    _say(
+        args,
+        f"wrote {len(grids)} grids of {args.resolution}^3 to {args.output} "
+        f"(unpack: np.unpackbits(z['voxels'], axis=1).reshape(-1, r, r, r))",
+    )
     return 0
 
 
@@ -160,30 +176,51 @@ def _run_build(args) -> int:
             raise NvmgError(f"-n must be >= 1, got {args.n}")
         items = folder_items(args.source, limit=args.n)
         source = str(Path(args.source).resolve())
-    config = SampleConfig(resolution=args.resolution, samples=args.samples, surface_points=args.surface_points,
-                          voxelizer=args.voxelizer)
+    config = SampleConfig(
+        resolution=args.resolution,
+        samples=args.samples,
+        surface_points=args.surface_points,
+        voxelizer=args.voxelizer,
+    )
     bar = _bar(args, len(items), "build")
     errors: list[str] = []
 
     def callback(ev: dict) -> None:
         if ev.get("error"):
-            errors.append(f"{ev['key']}: {ev['error']}" + (" (retrying)" if ev["retry"] else " (failed twice)"))
+            errors.append(
+                f"{ev['key']}: {ev['error']}" + (" (retrying)" if ev["retry"] else " (failed twice)")
+            )
         if bar is not None:
             bar.n = ev["done"]
             bar.refresh()
 
-    result = build_dataset(items, args.output, config=config, seed=args.seed, shard_size=args.shard_size,
-                           fractions=fractions, workers=args.workers, scheduler=args.scheduler,
-                           callback=callback, source=source)
+    result = build_dataset(
+        items,
+        args.output,
+        config=config,
+        seed=args.seed,
+        shard_size=args.shard_size,
+        fractions=fractions,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        callback=callback,
+        source=source,
+    )
     if bar is not None:
         bar.close()
     for line in errors:
         print(line, file=sys.stderr)
-    _say(args, f"{len(result.written)} shard(s) written, {len(result.skipped)} already complete, "
-               f"{len(result.failed)} item(s) failed, {result.seconds:.1f} s -> {args.output}")
+    _say(
+        args,
+        f"{len(result.written)} shard(s) written, {len(result.skipped)} already complete, "
+        f"{len(result.failed)} item(s) failed, {result.seconds:.1f} s -> {args.output}",
+    )
     if result.failed:
-        print(f"{len(result.failed)} item(s) failed after a retry (listed in manifest.json); "
-              f"rerun to retry them", file=sys.stderr)
+        print(
+            f"{len(result.failed)} item(s) failed after a retry (listed in manifest.json); "
+            f"rerun to retry them",
+            file=sys.stderr,
+        )
         return 1
     return 0
 
@@ -192,8 +229,11 @@ def _run_collect(args) -> int:
     from .data.real import collect_package_meshes
 
     entries = collect_package_meshes(args.package, args.output, limit=args.limit)
-    _say(args, f"copied {len(entries)} meshes from {args.package} to {args.output} "
-               f"(license: {entries[0]['license']}; see SOURCES.json)")
+    _say(
+        args,
+        f"copied {len(entries)} meshes from {args.package} to {args.output} "
+        f"(license: {entries[0]['license']}; see SOURCES.json)",
+    )
     return 0
 
 

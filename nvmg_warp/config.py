@@ -68,23 +68,30 @@ class DeformConfig:
         check_gradient_eps: Finite-difference step of ``deform(check_gradients=True)`` [cells].
         flip_guard: Apply the exact flip-free step bound.  ``False`` only for ablations (paper table 3):
             tets may then invert and :func:`~nvmg_warp.optim.deform` returns them as they are.
+
+    Defaults were chosen by measurement at 32^3 on 7 dev meshes (calf, domino, laikago, urdf 001/456,
+    bunny, tray; medians): v0 ratio 0.3 / w_o 10 gave tet AR max 30.7, min dihedral 1.8 deg; v0 ratio
+    0.8 / w_o 100 / w_p 5 / final lr 5e-4 gives tet AR max 3.8, min dihedral 12.6 deg (worst mesh 10.3),
+    surface triangle AR mean 1.27, 0 flips -- at the price of a looser fit (Chamfer ~9e-3 vs ~5e-3):
+    the barrier resists the volume change the projection asks for.  Late v0/weight schedules
+    (``*_final``) fit better but bring back slivers (see the report of issue 3).
     """
 
     SECTION: ClassVar[str] = "deform"
 
     steps: int = 80
     learning_rate: float = 0.1
-    learning_rate_final: float = 0.003
-    weight_projection: float = 1.0
+    learning_rate_final: float = 0.0005
+    weight_projection: float = 5.0
     weight_edge: float = 0.05
     weight_laplacian: float = 0.5
     laplacian_alpha: float = 1.0
     laplacian_beta: float = 0.5
     weight_normal: float = 0.05
-    weight_orientation: float = 10.0
-    barrier_v0_ratio: float = 0.3
-    barrier_v0_ratio_final: float = 0.3
-    weight_projection_final: float = 1.0
+    weight_orientation: float = 100.0
+    barrier_v0_ratio: float = 0.8
+    barrier_v0_ratio_final: float = 0.8
+    weight_projection_final: float = 5.0
     noise_k0: float = 0.1
     noise_halving_steps: int = 10
     noise_free_steps: int = 0

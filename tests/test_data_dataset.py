@@ -106,8 +106,15 @@ def test_failed_items_are_reported_and_retried(tmp_path):
     items = folder_items(tmp_path / "src")
     assert [it.category for it in items] == ["cube", "cube"]
     events = []
-    res = build_dataset(items, tmp_path / "out", config=SMALL, shard_size=1, workers=1, callback=events.append,
-                        fractions=(1, 0, 0))
+    res = build_dataset(
+        items,
+        tmp_path / "out",
+        config=SMALL,
+        shard_size=1,
+        workers=1,
+        callback=events.append,
+        fractions=(1, 0, 0),
+    )
     assert [f["key"] for f in res.failed] == ["cube/bad.obj"]
     assert [e["retry"] for e in events if e["error"]] == [True, False]
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
@@ -119,8 +126,12 @@ def test_dask_cluster_gives_identical_results(tmp_path, built):
     """Items run on a dask LocalCluster produce byte-identical shard arrays to the inline run."""
     distributed = pytest.importorskip("dask.distributed")
     out, items, res, _ = built
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cl:
-        dres = build_dataset(items, tmp_path / "dask", config=SMALL, seed=1, shard_size=2, scheduler=cl.scheduler_address)
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None
+    ) as cl:
+        dres = build_dataset(
+            items, tmp_path / "dask", config=SMALL, seed=1, shard_size=2, scheduler=cl.scheduler_address
+        )
     assert not dres.failed and sorted(dres.written) == sorted(res.written)
     for name in res.written:
         a, b = read_shard(out / name), read_shard(tmp_path / "dask" / name)

@@ -20,7 +20,7 @@ def test_parity_voxelize_matches_trimesh_contains():
 
 
 def test_point_triangle_distance_against_brute_force():
-    """Vectorised point-triangle distance equals a dense barycentric sampling minimum (within sampling error)."""
+    """Vectorised point-triangle distance equals the minimum over a dense barycentric sampling."""
     rng = np.random.default_rng(0)
     tri = rng.normal(size=(20, 3, 3))
     pts = rng.normal(size=(20, 3)) * 2

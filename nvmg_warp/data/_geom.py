@@ -39,11 +39,13 @@ def _affine(rot: np.ndarray, trans: Sequence[float]) -> np.ndarray:
 
 def box(center: Sequence[float], size: Sequence[float]) -> Manifold:
     """Axis-aligned box of the given full ``size`` (3,) centred at ``center`` (3,)."""
-    return Manifold.cube(tuple(float(s) for s in size), center=True).translate(tuple(float(c) for c in center))
+    return Manifold.cube(tuple(float(s) for s in size), center=True).translate(
+        tuple(float(c) for c in center)
+    )
 
 
 def rotated_box(center: Sequence[float], size: Sequence[float], rot: np.ndarray) -> Manifold:
-    """Box of full ``size`` rotated by the (3, 3) matrix ``rot`` about its centre, then moved to ``center``."""
+    """Box of full ``size`` rotated by ``rot`` (3, 3) about its centre, then moved to ``center``."""
     return Manifold.cube(tuple(float(s) for s in size), center=True).transform(_affine(rot, center))
 
 
@@ -110,7 +112,12 @@ def sphere(center: Sequence[float], radius: float, *, segments: int = SEGMENTS) 
 
 
 def torus(
-    center: Sequence[float], major: float, minor: float, *, rot: np.ndarray | None = None, segments: int = SEGMENTS
+    center: Sequence[float],
+    major: float,
+    minor: float,
+    *,
+    rot: np.ndarray | None = None,
+    segments: int = SEGMENTS,
 ) -> Manifold:
     """Torus around the local z axis (major radius ``major``, tube radius ``minor``), then rotated."""
     cs = m3d.CrossSection.circle(float(minor), max(8, segments // 2)).translate((float(major), 0.0))
@@ -144,8 +151,12 @@ def rounded_rect(width: float, depth: float, radius: float, *, segments: int = 6
     """Counter-clockwise outline (P, 2) of a ``width`` x ``depth`` rectangle with rounded corners."""
     radius = float(min(radius, 0.5 * width - 1e-6, 0.5 * depth - 1e-6))
     pts = []
-    corners = [(0.5 * width - radius, 0.5 * depth - radius, 0.0), (-0.5 * width + radius, 0.5 * depth - radius, 90.0),
-               (-0.5 * width + radius, -0.5 * depth + radius, 180.0), (0.5 * width - radius, -0.5 * depth + radius, 270.0)]
+    corners = [
+        (0.5 * width - radius, 0.5 * depth - radius, 0.0),
+        (-0.5 * width + radius, 0.5 * depth - radius, 90.0),
+        (-0.5 * width + radius, -0.5 * depth + radius, 180.0),
+        (0.5 * width - radius, -0.5 * depth + radius, 270.0),
+    ]
     for cx, cy, a0 in corners:
         for t in np.linspace(0.0, 90.0, segments):
             a = np.radians(a0 + t)
@@ -192,7 +203,7 @@ def to_trimesh(solid: Manifold) -> trimesh.Trimesh:
 
 
 def normalize_to_unit_cube(vertices: np.ndarray) -> np.ndarray:
-    """Scale and translate ``vertices`` (V, 3) so the bounding box is centred in [0,1]^3 with longest side 1."""
+    """Move ``vertices`` (V, 3) so the bounding box is centred in [0,1]^3 with longest side 1."""
     lo = vertices.min(axis=0)
     hi = vertices.max(axis=0)
     scale = float((hi - lo).max())

@@ -49,8 +49,8 @@ from typing import Any
 
 import numpy as np
 
-from .._io import write_atomic, write_text_atomic
-from ..errors import NvmgError
+from nvmg_warp._io import write_atomic, write_text_atomic
+from nvmg_warp.errors import NvmgError
 
 SPLITS = ("train", "val", "test")
 MANIFEST = "manifest.json"
@@ -137,7 +137,11 @@ def procedural_items(categories: list[str], n: int, seed: int = 0) -> list[ItemS
     from .procedural import check_count, resolve_categories
 
     check_count(n)
-    return [ItemSpec(f"{c}/{seed + i}", c, seed=seed + i) for c in resolve_categories(categories) for i in range(n)]
+    return [
+        ItemSpec(f"{c}/{seed + i}", c, seed=seed + i)
+        for c in resolve_categories(categories)
+        for i in range(n)
+    ]
 
 
 def folder_items(root: str | os.PathLike, *, limit: int | None = None) -> list[ItemSpec]:
@@ -156,8 +160,9 @@ def folder_items(root: str | os.PathLike, *, limit: int | None = None) -> list[I
     return items
 
 
-def split_items(items: list[ItemSpec], seed: int, fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
-                ) -> dict[str, list[ItemSpec]]:
+def split_items(
+    items: list[ItemSpec], seed: int, fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
+) -> dict[str, list[ItemSpec]]:
     """Disjoint train/val/test split by a permutation seeded with ``seed``, stratified per category.
 
     Every category with at least 3 items gets one val and one test item at least; order inside a
@@ -195,7 +200,7 @@ def _item_rng(key: str, seed: int) -> np.random.Generator:
 
 def _load_item_surface(spec: ItemSpec) -> tuple[np.ndarray, np.ndarray]:
     if spec.path is not None:
-        from ..surface import load_surface
+        from nvmg_warp.surface import load_surface
 
         return load_surface(spec.path)
     from .procedural import generate_shape
@@ -206,7 +211,7 @@ def _load_item_surface(spec: ItemSpec) -> tuple[np.ndarray, np.ndarray]:
 
 def _closest_fn(vertices: np.ndarray, faces: np.ndarray, method: str) -> Callable[[np.ndarray], np.ndarray]:
     if method == "warp":
-        from ..closest import SurfaceClosestPoint
+        from nvmg_warp.closest import SurfaceClosestPoint
 
         return SurfaceClosestPoint(vertices, faces, device="cpu")
     import trimesh
@@ -225,8 +230,8 @@ def process_item(spec: ItemSpec, config: SampleConfig, seed: int) -> dict[str, A
     """
     import trimesh
 
-    from ..tetra import voxels_to_tets
-    from ..voxelize import VoxelGrid, normalize_unit_cube, voxelize_mesh
+    from nvmg_warp.tetra import voxels_to_tets
+    from nvmg_warp.voxelize import VoxelGrid, normalize_unit_cube, voxelize_mesh
 
     t0 = time.perf_counter()
     v, f = _load_item_surface(spec)
@@ -250,7 +255,11 @@ def process_item(spec: ItemSpec, config: SampleConfig, seed: int) -> dict[str, A
     pitch = float(grid.pitch)
     i_seg = rng.integers(0, len(vs), n_seg)
     alpha = rng.random((n_seg, 1))
-    q_seg = (1 - alpha) * ps[i_seg] + alpha * vs[i_seg] + rng.normal(0.0, config.segment_sigma * pitch, (n_seg, 3))
+    q_seg = (
+        (1 - alpha) * ps[i_seg]
+        + alpha * vs[i_seg]
+        + rng.normal(0.0, config.segment_sigma * pitch, (n_seg, 3))
+    )
     i_band = rng.integers(0, len(vs), n_band)
     q_band = ps[i_band] + rng.normal(0.0, config.band_sigma * pitch, (n_band, 3))
     queries = np.concatenate([q_seg, q_band])
@@ -288,7 +297,7 @@ def unpack_voxels(packed: np.ndarray, resolution: int) -> np.ndarray:
     """Inverse of the shard packing: (m, ceil(r^3/8)) uint8 -> (m, r, r, r) bool."""
     packed = np.asarray(packed, dtype=np.uint8)
     r = int(resolution)
-    flat = np.unpackbits(packed, axis=-1, count=r ** 3)
+    flat = np.unpackbits(packed, axis=-1, count=r**3)
     return flat.reshape(*packed.shape[:-1], r, r, r).astype(bool)
 
 
@@ -333,7 +342,7 @@ def plan_shards(splits: dict[str, list[ItemSpec]], shard_size: int) -> list[tupl
     for split in SPLITS:
         items = splits[split]
         for k in range(0, len(items), shard_size):
-            plan.append((f"{split}_{k // shard_size:05d}.npz", split, items[k:k + shard_size]))
+            plan.append((f"{split}_{k // shard_size:05d}.npz", split, items[k : k + shard_size]))
     return plan
 
 
@@ -392,8 +401,17 @@ def build_dataset(
             result.skipped.append(name)
             done += len(shard_items)
             if callback:
-                callback({"key": None, "ok": True, "retry": False, "done": done, "total": total, "error": None,
-                          "skipped": len(shard_items)})
+                callback(
+                    {
+                        "key": None,
+                        "ok": True,
+                        "retry": False,
+                        "done": done,
+                        "total": total,
+                        "error": None,
+                        "skipped": len(shard_items),
+                    }
+                )
         else:
             pending.append((name, split, shard_items))
     item_to_shard = {it.key: name for name, _, shard_items in pending for it in shard_items}
@@ -420,17 +438,29 @@ def build_dataset(
                     else:
                         retry.append(key)
                     if callback:
-                        callback({"key": key, "ok": False, "retry": not final, "done": done, "total": total,
-                                  "error": res["error"]})
+                        callback(
+                            {
+                                "key": key,
+                                "ok": False,
+                                "retry": not final,
+                                "done": done,
+                                "total": total,
+                                "error": res["error"],
+                            }
+                        )
                     continue
                 name = item_to_shard[key]
                 shard_results[name][key] = res
                 done += 1
                 if callback:
-                    callback({"key": key, "ok": True, "retry": False, "done": done, "total": total, "error": None})
+                    callback(
+                        {"key": key, "ok": True, "retry": False, "done": done, "total": total, "error": None}
+                    )
                 members = shard_items_by_name[name]
                 if len(shard_results[name]) == len(members):
-                    _write_shard(out / name, [shard_results[name][it.key] for it in members], config.resolution)
+                    _write_shard(
+                        out / name, [shard_results[name][it.key] for it in members], config.resolution
+                    )
                     result.written.append(name)
                     shard_results[name] = {}
             todo = retry
@@ -448,9 +478,14 @@ def build_dataset(
         "item_count": total,
         "splits": {s: len(splits[s]) for s in SPLITS},
         "shards": [
-            {"file": name, "split": split, "count": len(shard_items), "keys": [it.key for it in shard_items],
-             "categories": [it.category for it in shard_items],
-             "complete": (out / name).exists() and name not in {item_to_shard.get(k) for k in failed}}
+            {
+                "file": name,
+                "split": split,
+                "count": len(shard_items),
+                "keys": [it.key for it in shard_items],
+                "categories": [it.category for it in shard_items],
+                "complete": (out / name).exists() and name not in {item_to_shard.get(k) for k in failed},
+            }
             for name, split, shard_items in plan
         ],
         "failed": result.failed,

@@ -26,7 +26,7 @@ import os
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
-from ..errors import NvmgError
+from nvmg_warp.errors import NvmgError
 
 
 class _InlineFuture:
@@ -81,8 +81,9 @@ class Runner:
             try:
                 from dask.distributed import Client
             except ImportError as exc:
-                raise NvmgError("--scheduler needs Dask: pip install 'nvmg-warp[dask]' "
-                                "(or 'dask[distributed]')") from exc
+                raise NvmgError(
+                    "--scheduler needs Dask: pip install 'nvmg-warp[dask]' (or 'dask[distributed]')"
+                ) from exc
             if isinstance(self.scheduler, Client):
                 self._client = self.scheduler
             else:

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..errors import NvmgError
+from nvmg_warp.errors import NvmgError
+
 from .dataset import SPLITS, load_manifest, unpack_voxels
 
 
@@ -74,8 +75,10 @@ class VoxelShardDataset(Dataset):
                 self.keys.append(key)
                 self.categories_of.append(cat)
         if missing:
-            raise NvmgError(f"{len(missing)} shard(s) of split {split!r} missing in {self.root} "
-                            f"(first: {missing[0]}): rerun 'nvmg-warp data build'")
+            raise NvmgError(
+                f"{len(missing)} shard(s) of split {split!r} missing in {self.root} "
+                f"(first: {missing[0]}): rerun 'nvmg-warp data build'"
+            )
         self.resolution = int(self.manifest["config"]["resolution"])
 
     def __len__(self) -> int:

@@ -30,7 +30,8 @@ from collections.abc import Callable
 import numpy as np
 import trimesh
 
-from ..errors import NvmgError
+from nvmg_warp.errors import NvmgError
+
 from ._geom import (
     Manifold,
     box,
@@ -42,8 +43,6 @@ from ._geom import (
     normalize_to_unit_cube,
     prism,
     rot_x,
-    rot_y,
-    rot_z,
     rotated_box,
     rounded_rect,
     sphere,
@@ -146,7 +145,9 @@ def _slab(outline: str, width: float, depth: float, thickness: float, y0: float,
     return prism(poly, thickness, axis="y", offset=y0)
 
 
-def _holes_in_panel(c: _Ctx, width: float, height: float, depth_axis: str, center, count: int) -> list[Manifold]:
+def _holes_in_panel(
+    c: _Ctx, width: float, height: float, depth_axis: str, center, count: int
+) -> list[Manifold]:
     """Cutters (rectangles, circles or slots) through a panel of ``width`` x ``height`` at ``center``.
 
     The panel's thin direction is ``depth_axis`` ("x" or "z"); its height runs along y.
@@ -232,7 +233,9 @@ def _pedestal(c: _Ctx, y_top: float, reach: float) -> list[Manifold]:
         casters = base == "star" and c.p(0.5)
         for k in range(n):
             a = 2 * np.pi * k / n + (np.pi / 4 if base == "cross" else 0.0)
-            end = np.array([reach * np.cos(a), y0 - 0.5 * foot_t if casters else 0.5 * foot_t, reach * np.sin(a)])
+            end = np.array(
+                [reach * np.cos(a), y0 - 0.5 * foot_t if casters else 0.5 * foot_t, reach * np.sin(a)]
+            )
             parts.append(cylinder((0, y0, 0), end, 0.5 * foot_t, extend=0.3 * foot_t))
             if casters:
                 parts.append(sphere(end - np.array([0, 0.3 * foot_t, 0]), 0.8 * foot_t))
@@ -265,7 +268,9 @@ def _back(c: _Ctx, width: float, height: float, y0: float, z0: float, seat_t: fl
             if outline == "arched":  # flat bottom, round top
                 panel = union([panel, box((0, cy - 0.25 * h, 0), (wb, 0.5 * h, bt))])
         if style == "holes":
-            cutters = _holes_in_panel(c, wb, 0.7 * height, "z", (0, 0.55 * height, 0), int(c.rng.integers(1, 4)))
+            cutters = _holes_in_panel(
+                c, wb, 0.7 * height, "z", (0, 0.55 * height, 0), int(c.rng.integers(1, 4))
+            )
             panel = subtract(panel, cutters)
         parts.append(panel)
     else:
@@ -297,7 +302,9 @@ def _back(c: _Ctx, width: float, height: float, y0: float, z0: float, seat_t: fl
             r = 0.5 * c.th(0.042, 0.06)
             for k in range(n):
                 x = -0.5 * inner_w + (k + 0.5) * inner_w / n
-                parts.append(cylinder((x, -0.5 * seat_t, 0), (x, height - 0.5 * rail_h, 0), r, extend=0.2 * rail_h))
+                parts.append(
+                    cylinder((x, -0.5 * seat_t, 0), (x, height - 0.5 * rail_h, 0), r, extend=0.2 * rail_h)
+                )
     tilt = np.radians(c.u(0.0, 18.0))
     rot = rot_x(-tilt)
     moved = []
@@ -319,13 +326,24 @@ def _arms(c: _Ctx, width: float, depth: float, y_seat: float, z_back: float) -> 
         x = sx * (0.5 * width - 0.5 * at)
         z_lo = z_back + 0.02 * c.size
         if style == "panel":
-            panel = box((x, y_seat + 0.5 * ah, 0.5 * (z_lo + z_front)), (at, ah + 0.05 * c.size, z_front - z_lo))
+            panel = box(
+                (x, y_seat + 0.5 * ah, 0.5 * (z_lo + z_front)), (at, ah + 0.05 * c.size, z_front - z_lo)
+            )
             if c.p(0.4):
-                panel = subtract(panel, [box((x, y_seat + 0.5 * ah, 0.5 * (z_lo + z_front)),
-                                             (3 * at, 0.5 * ah, 0.6 * (z_front - z_lo)))])
+                panel = subtract(
+                    panel,
+                    [
+                        box(
+                            (x, y_seat + 0.5 * ah, 0.5 * (z_lo + z_front)),
+                            (3 * at, 0.5 * ah, 0.6 * (z_front - z_lo)),
+                        )
+                    ],
+                )
             parts.append(panel)
         else:
-            parts.append(box((x, y_seat + ah, 0.5 * (z_lo + z_front)), (at * c.u(1.0, 1.6), at, z_front - z_lo)))
+            parts.append(
+                box((x, y_seat + ah, 0.5 * (z_lo + z_front)), (at * c.u(1.0, 1.6), at, z_front - z_lo))
+            )
             parts.append(box((x, y_seat + 0.5 * ah, z_front - 0.5 * at), (at, ah + at, at)))
             if style == "loop":
                 parts.append(box((x, y_seat + 0.5 * ah, z_lo + 0.5 * at), (at, ah + at, at)))
@@ -362,16 +380,20 @@ def _chair(c: _Ctx) -> Manifold:
             x = sx * 0.5 * width * c.u(0.75, 0.95)
             zf, zb = 0.5 * depth * c.u(0.7, 1.0), -0.5 * depth * c.u(0.7, 1.0)
             zf0, zb0 = zf * c.u(1.0, 1.25), zb * c.u(1.0, 1.25)
-            parts += [_bar((x, 0.5 * t, zb0), (x, 0.5 * t, zf0), t, "round"),
-                      _bar((x, 0.5 * t, zf0), (x, y_under + overlap, zf), t, "round"),
-                      _bar((x, 0.5 * t, zb0), (x, y_under + overlap, zb), t, "round")]
+            parts += [
+                _bar((x, 0.5 * t, zb0), (x, 0.5 * t, zf0), t, "round"),
+                _bar((x, 0.5 * t, zf0), (x, y_under + overlap, zf), t, "round"),
+                _bar((x, 0.5 * t, zb0), (x, y_under + overlap, zb), t, "round"),
+            ]
     else:  # side panels
         t = c.th(0.045, 0.08)
         for sx in (-1, 1):
             x = sx * (0.5 * width - 0.5 * t)
             panel = box((x, 0.5 * (y_under + overlap), 0), (t, y_under + overlap, depth * c.u(0.8, 1.0)))
             if c.p(0.6):
-                panel = subtract(panel, _holes_in_panel(c, depth * 0.6, y_under * 0.9, "x", (x, 0.5 * y_under, 0), 1))
+                panel = subtract(
+                    panel, _holes_in_panel(c, depth * 0.6, y_under * 0.9, "x", (x, 0.5 * y_under, 0), 1)
+                )
             parts.append(panel)
     z_back = -0.5 * depth
     if not stool:
@@ -425,7 +447,14 @@ def _table(c: _Ctx) -> Manifold:
             bottom = np.array([r_bot * np.cos(a), 0.0, r_bot * np.sin(a)])
             parts.append(_leg(c, top, bottom, t, "round", overlap))
         if c.p(0.5):
-            parts.append(torus((0, height * c.u(0.2, 0.4), 0), 0.5 * (r_top + r_bot) * 0.95, 0.5 * t, rot=rot_x(np.pi / 2)))
+            parts.append(
+                torus(
+                    (0, height * c.u(0.2, 0.4), 0),
+                    0.5 * (r_top + r_bot) * 0.95,
+                    0.5 * t,
+                    rot=rot_x(np.pi / 2),
+                )
+            )
     elif legs == "trestle":
         t = c.th(0.05, 0.09)
         foot = c.th(0.05, 0.08)
@@ -434,14 +463,18 @@ def _table(c: _Ctx) -> Manifold:
             parts.append(box((x, 0.5 * (y_under + overlap), 0), (t, y_under + overlap, t * c.u(1.0, 3.0))))
             parts.append(box((x, 0.5 * foot, 0), (t * 1.2, foot, depth * c.u(0.7, 0.95))))
             parts.append(box((x, y_under - 0.5 * foot + overlap, 0), (t * 1.2, foot, depth * c.u(0.6, 0.9))))
-        parts.append(box((0, y_under * c.u(0.3, 0.6), 0), (width * 0.8, c.th(0.045, 0.08), c.th(0.045, 0.08))))
+        parts.append(
+            box((0, y_under * c.u(0.3, 0.6), 0), (width * 0.8, c.th(0.045, 0.08), c.th(0.045, 0.08)))
+        )
     else:  # panel sides (desk)
         t = c.th(0.045, 0.09)
         for sx in (-1, 1):
             x = sx * (0.5 * width * c.u(0.85, 1.0) - 0.5 * t)
             panel = box((x, 0.5 * (y_under + overlap), 0), (t, y_under + overlap, depth * c.u(0.8, 1.0)))
             if c.p(0.4):
-                panel = subtract(panel, _holes_in_panel(c, depth * 0.6, y_under * 0.8, "x", (x, 0.5 * y_under, 0), 1))
+                panel = subtract(
+                    panel, _holes_in_panel(c, depth * 0.6, y_under * 0.8, "x", (x, 0.5 * y_under, 0), 1)
+                )
             parts.append(panel)
         if c.p(0.5):  # modesty panel at the back
             parts.append(box((0, y_under * 0.7, -0.5 * depth * 0.8), (width * 0.9, y_under * 0.5, t)))
@@ -489,8 +522,17 @@ def _bench(c: _Ctx) -> Manifold:
         leg_parts, tops, bottoms, t = _legs4(c, width * c.u(0.8, 1.0), depth, y_under, "straight4", overlap)
         parts += leg_parts
         if legs == "legs6":
-            parts += [_leg(c, np.array([0.0, y_under, tops[k, 2]]), np.array([0.0, 0.0, tops[k, 2]]), t, "square", overlap)
-                      for k in (0, 1)]
+            parts += [
+                _leg(
+                    c,
+                    np.array([0.0, y_under, tops[k, 2]]),
+                    np.array([0.0, 0.0, tops[k, 2]]),
+                    t,
+                    "square",
+                    overlap,
+                )
+                for k in (0, 1)
+            ]
         if c.p(0.5):
             parts += _stretchers(c, tops, bottoms, t)
     else:
@@ -501,20 +543,28 @@ def _bench(c: _Ctx) -> Manifold:
                 panel = box((x, 0.5 * (y_under + overlap), 0), (t, y_under + overlap, depth * c.u(0.8, 1.0)))
                 if c.p(0.5):
                     r = 0.35 * min(depth, y_under)
-                    panel = subtract(panel, [cylinder((x - 1, 0, 0), (x + 1, 0, 0), r),
-                                             box((x, 0.5 * r, 0), (3 * t, r, 2 * r))])
+                    panel = subtract(
+                        panel,
+                        [cylinder((x - 1, 0, 0), (x + 1, 0, 0), r), box((x, 0.5 * r, 0), (3 * t, r, 2 * r))],
+                    )
                 parts.append(panel)
             elif legs == "aframe":
                 zb = 0.5 * depth * c.u(0.8, 1.1)
                 for sz in (-1, 1):
-                    parts.append(_slanted_bar(np.array([x, 0.0, sz * zb]), np.array([x, y_under + overlap, 0.0]), t, t, 0.0))
+                    parts.append(
+                        _slanted_bar(
+                            np.array([x, 0.0, sz * zb]), np.array([x, y_under + overlap, 0.0]), t, t, 0.0
+                        )
+                    )
                 parts.append(box((x, 0.5 * t, 0), (t, t, 2 * zb)))
             else:  # closed loop frame (a hole through each end)
                 zl = 0.5 * depth * 0.85
                 parts += [box((x, 0.5 * y_under, sz * zl), (t, y_under + overlap, t)) for sz in (-1, 1)]
                 parts.append(box((x, 0.5 * t, 0), (t, t, 2 * zl + t)))
         if c.p(0.5):
-            parts.append(box((0, y_under * c.u(0.2, 0.5), 0), (width * 0.8, c.th(0.045, 0.07), c.th(0.045, 0.07))))
+            parts.append(
+                box((0, y_under * c.u(0.2, 0.5), 0), (width * 0.8, c.th(0.045, 0.07), c.th(0.045, 0.07)))
+            )
     if has_back:
         parts += _back(c, width, back_h, y_seat, -0.5 * depth, seat_t)
     if c.p(0.25):
@@ -539,7 +589,9 @@ def _shade(c: _Ctx, apex: np.ndarray, axis: np.ndarray, radius: float, length: f
     if kind == "dome":
         center = apex + radius * axis
         cut = cylinder(center, center + 3 * radius * axis, 3 * radius)
-        shell = subtract(sphere(center, radius, segments=28), [sphere(center, radius - wall, segments=28), cut])
+        shell = subtract(
+            sphere(center, radius, segments=28), [sphere(center, radius - wall, segments=28), cut]
+        )
         return [shell, joint]
     end = apex + length * axis
     r_top = radius * (c.u(0.3, 0.8) if kind in ("cone", "bell") else 1.0)
@@ -569,8 +621,13 @@ def _shade(c: _Ctx, apex: np.ndarray, axis: np.ndarray, radius: float, length: f
 
 def _lamp(c: _Ctx) -> Manifold:
     kind = c.pick("lamp", ["table", "floor", "desk", "pendant", "multi"], [3, 2, 2, 2, 1])
-    height = {"table": c.u(0.45, 0.8), "floor": c.u(1.2, 1.9), "desk": c.u(0.5, 0.9),
-              "pendant": c.u(0.6, 1.4), "multi": c.u(0.6, 1.2)}[kind]
+    height = {
+        "table": c.u(0.45, 0.8),
+        "floor": c.u(1.2, 1.9),
+        "desk": c.u(0.5, 0.9),
+        "pendant": c.u(0.6, 1.4),
+        "multi": c.u(0.6, 1.2),
+    }[kind]
     c.size = height
     up = np.array([0.0, 1.0, 0.0])
     stem_r = 0.5 * c.th(0.042, 0.07)
@@ -587,13 +644,17 @@ def _lamp(c: _Ctx) -> Manifold:
         elif b == "square":
             parts.append(box((0, 0.5 * bt, 0), (2 * br * 0.85, bt, 2 * br * 0.85)))
         elif b == "dome":
-            parts.append(ellipsoid((0, 0, 0), (br, max(bt * 1.5, 0.5 * br), br)).trim_by_plane((0, 1, 0), 0.0))
+            parts.append(
+                ellipsoid((0, 0, 0), (br, max(bt * 1.5, 0.5 * br), br)).trim_by_plane((0, 1, 0), 0.0)
+            )
             bt = max(bt * 1.5, 0.5 * br) * 0.8
         else:
             leg_top = np.array([0, height * 0.2, 0])
             for k in range(3):
                 a = 2 * np.pi * k / 3
-                parts.append(cylinder((br * np.cos(a), 0.5 * stem_r, br * np.sin(a)), leg_top, stem_r, extend=stem_r))
+                parts.append(
+                    cylinder((br * np.cos(a), 0.5 * stem_r, br * np.sin(a)), leg_top, stem_r, extend=stem_r)
+                )
             bt = height * 0.2
         y_top_out.append(bt)
 
@@ -634,7 +695,9 @@ def _lamp(c: _Ctx) -> Manifold:
         ct = c.th(0.042, 0.06)
         parts.append(cylinder((0, height - ct, 0), (0, height, 0), c.u(0.06, 0.15) * height))
         cord_y = height * c.u(0.2, 0.6)
-        parts.append(cylinder((0, cord_y, 0), (0, height - 0.5 * ct, 0), stem_r * 0.8 if not c.thin else stem_r))
+        parts.append(
+            cylinder((0, cord_y, 0), (0, height - 0.5 * ct, 0), stem_r * 0.8 if not c.thin else stem_r)
+        )
         parts += _shade(c, np.array([0.0, cord_y, 0.0]), -up, shade_r * 1.2, shade_len)
     else:  # multi-arm
         yt = []
@@ -650,8 +713,11 @@ def _lamp(c: _Ctx) -> Manifold:
             a = phase + 2 * np.pi * k / n
             mid = np.array([0.5 * reach * np.cos(a), top_y + 0.3 * rise, 0.5 * reach * np.sin(a)])
             tip = np.array([reach * np.cos(a), top_y + rise, reach * np.sin(a)])
-            parts += [cylinder((0, top_y, 0), mid, stem_r, extend=stem_r), cylinder(mid, tip, stem_r, extend=stem_r),
-                      sphere(mid, stem_r * 1.2)]
+            parts += [
+                cylinder((0, top_y, 0), mid, stem_r, extend=stem_r),
+                cylinder(mid, tip, stem_r, extend=stem_r),
+                sphere(mid, stem_r * 1.2),
+            ]
             axis = up if c.p(0.5) else -up
             parts += _shade(c, tip, axis, small, small * c.u(0.8, 1.4))
         if c.p(0.5):
@@ -662,8 +728,19 @@ def _lamp(c: _Ctx) -> Manifold:
 # -------------------------------------------------------------------------------------------- airplane
 
 
-def _wing(c: _Ctx, root: np.ndarray, span: float, chord_root: float, chord_tip: float, sweep: float,
-          dihedral: float, thickness: float, side: int, *, vertical: bool = False) -> Manifold:
+def _wing(
+    c: _Ctx,
+    root: np.ndarray,
+    span: float,
+    chord_root: float,
+    chord_tip: float,
+    sweep: float,
+    dihedral: float,
+    thickness: float,
+    side: int,
+    *,
+    vertical: bool = False,
+) -> Manifold:
     """One tapered, swept wing half from ``root`` (3,), as the hull of two flattened ellipsoids."""
     t = 0.5 * thickness
     if vertical:
@@ -680,10 +757,18 @@ def _wing(c: _Ctx, root: np.ndarray, span: float, chord_root: float, chord_tip: 
 def _airplane(c: _Ctx) -> Manifold:
     kind = c.pick("plane", ["airliner", "jet", "prop", "glider"], [4, 2, 2, 1])
     length = 1.0
-    radius = {"airliner": c.u(0.045, 0.075), "jet": c.u(0.04, 0.06), "prop": c.u(0.04, 0.065),
-              "glider": c.u(0.03, 0.045)}[kind] * length
-    span = {"airliner": c.u(0.8, 1.15), "jet": c.u(0.45, 0.7), "prop": c.u(0.8, 1.2),
-            "glider": c.u(1.2, 1.8)}[kind] * length
+    radius = {
+        "airliner": c.u(0.045, 0.075),
+        "jet": c.u(0.04, 0.06),
+        "prop": c.u(0.04, 0.065),
+        "glider": c.u(0.03, 0.045),
+    }[kind] * length
+    span = {
+        "airliner": c.u(0.8, 1.15),
+        "jet": c.u(0.45, 0.7),
+        "prop": c.u(0.8, 1.2),
+        "glider": c.u(1.2, 1.8),
+    }[kind] * length
     c.size = max(length, span)
     radius = max(radius, 0.5 * MIN_PART * c.size * 1.2)
     parts: list[Manifold] = []
@@ -695,8 +780,18 @@ def _airplane(c: _Ctx) -> Manifold:
     rs = [0.12, 0.75, 1.0, 1.0, 0.6, 0.25]
     ys = [-0.2 * radius, 0.0, 0.0, 0.0, 0.6 * tail_up, tail_up]
     sq = c.u(0.85, 1.15)
-    secs = [ellipsoid((0, y, z * length), (max(r * radius, 0.5 * MIN_PART * c.size), max(r * radius * sq, 0.5 * MIN_PART * c.size),
-                                            0.02 * length), segments=18) for z, r, y in zip(zs, rs, ys)]
+    secs = [
+        ellipsoid(
+            (0, y, z * length),
+            (
+                max(r * radius, 0.5 * MIN_PART * c.size),
+                max(r * radius * sq, 0.5 * MIN_PART * c.size),
+                0.02 * length,
+            ),
+            segments=18,
+        )
+        for z, r, y in zip(zs, rs, ys)
+    ]
     parts += [hull([a, b]) for a, b in zip(secs[:-1], secs[1:])]
     wing_t = max(c.th(0.042, 0.06), 0.5 * MIN_PART * c.size)
     delta = kind == "jet" and c.p(0.5)
@@ -709,11 +804,35 @@ def _airplane(c: _Ctx) -> Manifold:
     wz = c.u(-0.12, 0.1) * length if not delta else c.u(-0.25, -0.1) * length
     half = 0.5 * span
     for side in (-1, 1):
-        parts.append(_wing(c, np.array([0.0, wy, wz]), half, chord_root, chord_root * taper, sweep, dihedral, wing_t, side))
+        parts.append(
+            _wing(
+                c,
+                np.array([0.0, wy, wz]),
+                half,
+                chord_root,
+                chord_root * taper,
+                sweep,
+                dihedral,
+                wing_t,
+                side,
+            )
+        )
         if c.p(0.25) and not delta:  # winglet
             tip = np.array([side * half, wy + half * np.tan(dihedral), wz - half * np.tan(sweep)])
-            parts.append(_wing(c, tip, 0.06 * span, chord_root * taper, 0.5 * chord_root * taper,
-                               np.radians(30), 0, wing_t, side, vertical=True))
+            parts.append(
+                _wing(
+                    c,
+                    tip,
+                    0.06 * span,
+                    chord_root * taper,
+                    0.5 * chord_root * taper,
+                    np.radians(30),
+                    0,
+                    wing_t,
+                    side,
+                    vertical=True,
+                )
+            )
     # tail
     tz = -0.5 * length + 0.5 * tail * length
     fin_h = c.u(0.1, 0.2) * length
@@ -722,21 +841,59 @@ def _airplane(c: _Ctx) -> Manifold:
     t_tail = not twin and c.p(0.25)
     tail_t = wing_t
     if not twin:
-        parts.append(_wing(c, np.array([0.0, tail_up + 0.5 * radius, tz]), fin_h, fin_chord, fin_chord * c.u(0.4, 0.8),
-                           np.radians(c.u(20, 45)), 0, tail_t, 1, vertical=True))
+        parts.append(
+            _wing(
+                c,
+                np.array([0.0, tail_up + 0.5 * radius, tz]),
+                fin_h,
+                fin_chord,
+                fin_chord * c.u(0.4, 0.8),
+                np.radians(c.u(20, 45)),
+                0,
+                tail_t,
+                1,
+                vertical=True,
+            )
+        )
     if not delta or c.p(0.3):
         hs_span = c.u(0.12, 0.22) * length
         hs_y = tail_up + (0.5 * radius + fin_h * 0.95 if t_tail else 0.0)
         hs_z = tz - (fin_h * 0.95 * np.tan(np.radians(30)) if t_tail else 0.0)
         for side in (-1, 1):
-            parts.append(_wing(c, np.array([0.0, hs_y, hs_z]), hs_span, 0.8 * fin_chord, 0.4 * fin_chord,
-                               np.radians(c.u(15, 35)), np.radians(c.u(0, 8)), tail_t, side))
+            parts.append(
+                _wing(
+                    c,
+                    np.array([0.0, hs_y, hs_z]),
+                    hs_span,
+                    0.8 * fin_chord,
+                    0.4 * fin_chord,
+                    np.radians(c.u(15, 35)),
+                    np.radians(c.u(0, 8)),
+                    tail_t,
+                    side,
+                )
+            )
             if twin:
-                parts.append(_wing(c, np.array([side * hs_span * 0.9, hs_y, hs_z - 0.05]), fin_h * 0.7, 0.6 * fin_chord,
-                                   0.4 * fin_chord, np.radians(30), 0, tail_t, 1, vertical=True))
+                parts.append(
+                    _wing(
+                        c,
+                        np.array([side * hs_span * 0.9, hs_y, hs_z - 0.05]),
+                        fin_h * 0.7,
+                        0.6 * fin_chord,
+                        0.4 * fin_chord,
+                        np.radians(30),
+                        0,
+                        tail_t,
+                        1,
+                        vertical=True,
+                    )
+                )
     # engines
-    eng = c.pick("engines", ["none", "wing2", "wing4", "rear2"],
-                 {"airliner": [0, 5, 2, 1], "jet": [3, 0, 0, 2], "prop": [3, 2, 1, 0], "glider": [1, 0, 0, 0]}[kind])
+    eng = c.pick(
+        "engines",
+        ["none", "wing2", "wing4", "rear2"],
+        {"airliner": [0, 5, 2, 1], "jet": [3, 0, 0, 2], "prop": [3, 2, 1, 0], "glider": [1, 0, 0, 0]}[kind],
+    )
     er = max(c.u(0.025, 0.045) * length, 0.5 * MIN_PART * c.size * 1.1)
     el = c.u(0.1, 0.2) * length
     if eng in ("wing2", "wing4"):
@@ -746,19 +903,39 @@ def _airplane(c: _Ctx) -> Manifold:
                 s = f * half
                 wing_point = np.array([side * s, wy + s * np.tan(dihedral), wz - s * np.tan(sweep)])
                 center = wing_point + np.array([0.0, -er - 0.5 * wing_t, 0.2 * chord_root])
-                parts.append(cylinder(center - np.array([0, 0, 0.5 * el]), center + np.array([0, 0, 0.5 * el]),
-                                      er * 0.8, er, segments=16))
-                parts.append(box(0.5 * (center + wing_point), (0.6 * wing_t + 0.02 * c.size, er + wing_t, 0.5 * el)))
+                parts.append(
+                    cylinder(
+                        center - np.array([0, 0, 0.5 * el]),
+                        center + np.array([0, 0, 0.5 * el]),
+                        er * 0.8,
+                        er,
+                        segments=16,
+                    )
+                )
+                parts.append(
+                    box(0.5 * (center + wing_point), (0.6 * wing_t + 0.02 * c.size, er + wing_t, 0.5 * el))
+                )
                 if kind == "prop":  # propeller on the nacelle
                     hubp = center + np.array([0, 0, 0.5 * el])
                     parts.append(sphere(hubp, 0.7 * er))
                     parts.append(box(hubp, (0.04 * c.size, 5 * er, 0.04 * c.size)))
     elif eng == "rear2":
         for side in (-1, 1):
-            center = np.array([side * (radius + er * 1.2), 0.3 * radius + 0.5 * tail_up, tz + 0.6 * tail * length])
-            parts.append(cylinder(center - np.array([0, 0, 0.5 * el]), center + np.array([0, 0, 0.5 * el]), er * 0.8, er,
-                                  segments=16))
-            parts.append(box((0.5 * center[0], center[1], center[2]), (abs(center[0]), 0.045 * c.size, 0.4 * el)))
+            center = np.array(
+                [side * (radius + er * 1.2), 0.3 * radius + 0.5 * tail_up, tz + 0.6 * tail * length]
+            )
+            parts.append(
+                cylinder(
+                    center - np.array([0, 0, 0.5 * el]),
+                    center + np.array([0, 0, 0.5 * el]),
+                    er * 0.8,
+                    er,
+                    segments=16,
+                )
+            )
+            parts.append(
+                box((0.5 * center[0], center[1], center[2]), (abs(center[0]), 0.045 * c.size, 0.4 * el))
+            )
     if kind == "prop" and eng == "none":  # nose propeller
         tipz = 0.5 * length
         parts.append(sphere((0, -0.2 * radius, tipz), 0.8 * radius))
@@ -767,8 +944,14 @@ def _airplane(c: _Ctx) -> Manifold:
         for k in range(nb):
             a = 2 * np.pi * k / nb
             d = np.array([np.cos(a), np.sin(a), 0.0])
-            parts.append(_slanted_bar(np.array([0, -0.2 * radius, tipz]), np.array([0, -0.2 * radius, tipz]) + blade * d,
-                                      0.05 * c.size, 0.045 * c.size))
+            parts.append(
+                _slanted_bar(
+                    np.array([0, -0.2 * radius, tipz]),
+                    np.array([0, -0.2 * radius, tipz]) + blade * d,
+                    0.05 * c.size,
+                    0.045 * c.size,
+                )
+            )
     return union(parts)
 
 
@@ -806,12 +989,23 @@ def generate_solid(category: str, seed: int) -> tuple[Manifold, dict]:
         solid = _FAMILIES[category](ctx)
         if not solid.is_empty() and component_count(solid) == 1:
             style = {k: v for k, v in ctx.style.items() if not k.startswith("_")}
-            return solid, {"category": category, "seed": int(seed), "attempt": attempt, "style": style,
-                           "thin": ctx.thin}
+            return solid, {
+                "category": category,
+                "seed": int(seed),
+                "attempt": attempt,
+                "style": style,
+                "thin": ctx.thin,
+            }
     # last resort (never observed in tests): keep the largest body, so the result is still one solid
     bodies = sorted(solid.decompose(), key=lambda b: b.volume(), reverse=True)
-    return bodies[0], {"category": category, "seed": int(seed), "attempt": MAX_ATTEMPTS, "style": {},
-                       "thin": False, "largest_body_only": True}
+    return bodies[0], {
+        "category": category,
+        "seed": int(seed),
+        "attempt": MAX_ATTEMPTS,
+        "style": {},
+        "thin": False,
+        "largest_body_only": True,
+    }
 
 
 def generate_shape(category: str, seed: int) -> trimesh.Trimesh:

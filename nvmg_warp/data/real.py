@@ -1,4 +1,4 @@
-"""Real meshes: a folder of mesh files (ShapeNet or anything trimesh reads), and meshes shipped in PyPI packages.
+"""Real meshes: folders of mesh files (ShapeNet, any trimesh format) and meshes shipped in PyPI packages.
 
 :func:`load_mesh_folder` never skips a file silently: unreadable files are returned in
 ``FolderMeshes.failed`` with the reason (the CLI prints them and exits 1); ``strict=True`` raises on the
@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import write_text_atomic
-from ..errors import InvalidMeshError, NvmgError
+from nvmg_warp._io import write_text_atomic
+from nvmg_warp.errors import InvalidMeshError, NvmgError
 
 #: File suffixes treated as meshes (trimesh readers; .msh/.vtu/.mesh through meshio).
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf", ".dae", ".3mf")
@@ -94,7 +94,7 @@ def load_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         raise InvalidMeshError(f"{path}: cannot read ({type(exc).__name__}: {exc})") from exc
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise InvalidMeshError(f"{path}: no triangles")
-    from ..surface import validate_surface
+    from nvmg_warp.surface import validate_surface
 
     try:
         return validate_surface(loaded.vertices, loaded.faces)
@@ -102,7 +102,9 @@ def load_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         raise InvalidMeshError(f"{path}: {exc}") from exc
 
 
-def load_mesh_folder(root: str | os.PathLike, *, recursive: bool = True, strict: bool = False) -> FolderMeshes:
+def load_mesh_folder(
+    root: str | os.PathLike, *, recursive: bool = True, strict: bool = False
+) -> FolderMeshes:
     """Read every mesh file under ``root``.
 
     Args:
@@ -137,8 +139,10 @@ def package_mesh_files(package: str) -> tuple[Path, list[Path]]:
     try:
         mod = importlib.import_module(package)
     except ImportError as exc:
-        raise NvmgError(f"package {package!r} is not installed: pip install {info['pip']} "
-                        f"(known sources: {', '.join(PACKAGE_SOURCES)})") from exc
+        raise NvmgError(
+            f"package {package!r} is not installed: pip install {info['pip']} "
+            f"(known sources: {', '.join(PACKAGE_SOURCES)})"
+        ) from exc
     if getattr(mod, "__file__", None):
         root = Path(mod.__file__).parent
     else:  # namespace package
@@ -147,7 +151,9 @@ def package_mesh_files(package: str) -> tuple[Path, list[Path]]:
     return root, files
 
 
-def collect_package_meshes(package: str, out_dir: str | os.PathLike, *, limit: int | None = None) -> list[dict]:
+def collect_package_meshes(
+    package: str, out_dir: str | os.PathLike, *, limit: int | None = None
+) -> list[dict]:
     """Copy the meshes of an installed package into ``out_dir/<package>/...`` and note their license.
 
     Writes ``out_dir/SOURCES.json`` (appending to existing entries) with, per file, the original
@@ -176,8 +182,15 @@ def collect_package_meshes(package: str, out_dir: str | os.PathLike, *, limit: i
         dest = out / package / rel
         dest.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(f, dest)
-        entries.append({"file": (Path(package) / rel).as_posix(), "origin": str(f), "package": info["pip"],
-                        "version": version, "license": info["license"]})
+        entries.append(
+            {
+                "file": (Path(package) / rel).as_posix(),
+                "origin": str(f),
+                "package": info["pip"],
+                "version": version,
+                "license": info["license"],
+            }
+        )
     sources = out / "SOURCES.json"
     old = json.loads(sources.read_text(encoding="utf-8")) if sources.exists() else []
     seen = {e["file"] for e in entries}

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import write_atomic
+from nvmg_warp._io import write_atomic
 
 
 def render_grid(
@@ -21,8 +21,8 @@ def render_grid(
     columns: int = 4,
     titles: Sequence[str] | None = None,
     cell_inches: float = 2.4,
-    elev: float = 22.0,
-    azim: float = 35.0,
+    elev: float = 20.0,
+    azim: float = -55.0,
     dpi: int = 110,
 ) -> Path:
     """Render meshes (objects with ``vertices`` (V, 3) and ``faces`` (F, 3), y-up) into a PNG grid.

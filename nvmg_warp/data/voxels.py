@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import InvalidMeshError, NvmgError
+from nvmg_warp.errors import InvalidMeshError, NvmgError
 
 #: Tiny irrational offsets of the ray origins so that rays never pass exactly through mesh edges or
 #: vertices of axis-aligned parts (which would make the crossing count ambiguous).
@@ -71,7 +71,9 @@ def parity_voxelize(
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces)
     if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
-        raise InvalidMeshError(f"expected vertices (V, 3) and faces (F, 3), got {vertices.shape} {faces.shape}")
+        raise InvalidMeshError(
+            f"expected vertices (V, 3) and faces (F, 3), got {vertices.shape} {faces.shape}"
+        )
     r = int(resolution)
     origin, pitch = grid_frame(vertices, r, padding)
     # grid coordinates: voxel centre (i, j) is at i + 0.5

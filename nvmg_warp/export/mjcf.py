@@ -111,6 +111,10 @@ class SceneOptions:
         gravity: Gravity vector [m/s^2].
         drop_height: Gap between the lowest vertex (minus radius) and the floor at t=0 [m].
         floor_size: Half-size of the floor plane [m]; ``None``: 5x the body size, at least 1 m.
+        iterations: Solver iteration cap. The discrete integrator's effective-metric solve shares it;
+            MuJoCo's default 100 is too few for stiff flex bodies (``mjWARN_INERTIA`` "effective-metric
+            solve failed to converge" on every step at young >= 1e5 Pa for a 0.1 m body), 500 removes it
+            (measured); CG stops at its tolerance, so the cap costs nothing when not needed.
     """
 
     timestep: float = 0.002
@@ -119,6 +123,7 @@ class SceneOptions:
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
     drop_height: float = 0.05
     floor_size: float | None = None
+    iterations: int = 500
 
 
 def _fmt(x: float) -> str:
@@ -237,7 +242,8 @@ def scene_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | N
     floor = opt.floor_size if opt.floor_size is not None else max(1.0, 5 * size)
     root = ET.Element("mujoco", {"model": name})
     ET.SubElement(root, "option", {"timestep": _fmt(opt.timestep), "integrator": opt.integrator,
-                                   "solver": opt.solver, "gravity": _vec(opt.gravity)})
+                                   "solver": opt.solver, "iterations": str(int(opt.iterations)),
+                                   "gravity": _vec(opt.gravity)})
     ET.SubElement(root, "visual").append(ET.Element("global", {"offwidth": "1280", "offheight": "960"}))
     asset = ET.SubElement(root, "asset")
     ET.SubElement(asset, "texture", {"name": "grid", "type": "2d", "builtin": "checker", "width": "512",

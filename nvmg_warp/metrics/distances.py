@@ -141,6 +141,16 @@ def _torch_device(device):
     return torch.device(device)
 
 
+def _logsumexp(x, dim: int, floor: float):
+    """``logsumexp`` with the exponents floored at ``-floor`` below the maximum.
+
+    Terms below ``exp(-floor)`` relative to the largest are negligible at this precision; the floor
+    keeps ``exp`` out of the subnormal range, which is 5-20x slower on CPUs.
+    """
+    m = x.amax(dim, keepdim=True)
+    return (m + (x - m).clamp_min(-floor).exp().sum(dim, keepdim=True).log()).squeeze(dim)
+
+
 def emd_approx_batch(a, b, *, eps: float = 1e-3, scaling: float = 0.7, iters_per_eps: int = 10,
                      final_iters: int = 50, device=None, dtype=None, bounds: bool = False):
     """Approximate EMD of B cloud pairs at once (entropic OT, log-domain Sinkhorn, rounded plan).
@@ -191,12 +201,13 @@ def emd_approx_batch(a, b, *, eps: float = 1e-3, scaling: float = 0.7, iters_per
         levels.append(e)
         e *= scaling
     levels.append(eps)
+    floor = 80.0 if dtype in (torch.float32, torch.float16, torch.bfloat16) else 500.0
     for li, e in enumerate(levels):
         ee = e * diam  # (B,1,1)
         sweeps = final_iters if li == len(levels) - 1 else iters_per_eps
         for _ in range(sweeps):
-            f = -ee[..., 0] * torch.logsumexp((g[:, None, :] - cost) / ee + log_w, dim=2)
-            g = -ee[..., 0] * torch.logsumexp((f[:, :, None] - cost) / ee + log_w, dim=1)
+            f = -ee[..., 0] * _logsumexp((g[:, None, :] - cost) / ee + log_w, 2, floor)
+            g = -ee[..., 0] * _logsumexp((f[:, :, None] - cost) / ee + log_w, 1, floor)
     # c-transform the potentials into a feasible pair of the unregularised dual (f_i + g_j <= C_ij):
     # its value is a lower bound of the exact EMD (weak duality) and tight as Sinkhorn converges.
     g = (cost - f[:, :, None]).amin(1)
