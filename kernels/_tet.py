@@ -62,13 +62,13 @@ def cubic_lower_root(c0: float, c1: float, c2: float, c3: float, target: float, 
 
     ``g(t) = c0 + c1 t - |c2| t^2 - |c3| t^3`` is a lower bound of the cubic ``c0 + c1 t + c2 t^2 + c3 t^3``
     for ``t >= 0`` and is concave, so ``g >= target`` holds on ``[0, t*]`` up to its first crossing
-    ``t*``.  Requires ``c0 > target``.  Bisection (40 halvings) keeps the returned ``t`` on the safe side.
+    ``t*``.  Requires ``c0 >= target`` (``c0 == target``: only directions that increase the det pass).  Bisection (40 halvings) keeps the returned ``t`` on the safe side.
     """
     a2 = wp.abs(c2)
     a3 = wp.abs(c3)
     g_max = c0 + c1 * alpha_max - a2 * alpha_max * alpha_max - a3 * alpha_max * alpha_max * alpha_max
     # concave g: if g(0) > target and g(alpha_max) >= target then g >= target on the whole interval
-    if g_max >= target:
+    if g_max >= target and (c0 > target or c1 >= 0.0):
         return alpha_max
     lo = float(0.0)
     hi = alpha_max

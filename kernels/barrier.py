@@ -93,11 +93,14 @@ def eval_tet_step_bound(
     direction: wp.array[wp.vec3],
     tets: wp.array2d[wp.int32],
     keep_fraction: float,
+    det_floor: float,
     alpha_max: float,
     # outputs:
     alpha_out: wp.array[float],
 ):
-    """Lower the scalar ``alpha_out[0]`` to a step that keeps every tet's det above ``keep_fraction * det0``.
+    """Lower the scalar ``alpha_out[0]`` to a step that keeps every tet's det above ``max(keep_fraction * det0,
+    min(det_floor, det0))``: a det never falls below ``det_floor`` (it may only grow once there), which
+    keeps it far above float32 round-off of the det (~1e-6 x edge^3).
 
     The det along ``points + s * direction`` is a cubic ``c0 + c1 s + c2 s^2 + c3 s^3``; the concave
     lower bound ``c0 + c1 s - |c2| s^2 - |c3| s^3`` is solved by bisection, so for every ``s`` in
@@ -122,7 +125,8 @@ def eval_tet_step_bound(
     c1 = wp.dot(f1, wp.cross(e2, e3)) + wp.dot(e1, wp.cross(f2, e3)) + wp.dot(e1, wp.cross(e2, f3))
     c2 = wp.dot(e1, wp.cross(f2, f3)) + wp.dot(f1, wp.cross(e2, f3)) + wp.dot(f1, wp.cross(f2, e3))
     c3 = wp.dot(f1, wp.cross(f2, f3))
-    s = cubic_lower_root(c0, c1, c2, c3, keep_fraction * c0, alpha_max)
+    target = wp.max(keep_fraction * c0, wp.min(det_floor, c0))
+    s = cubic_lower_root(c0, c1, c2, c3, target, alpha_max)
     if s < alpha_max:
         wp.atomic_min(alpha_out, 0, s)
 
@@ -165,7 +169,7 @@ def launch_tet_barrier_energy_grad(points: wp.array, tets: wp.array, v0: float, 
 
 
 def launch_tet_step_bound(points: wp.array, direction: wp.array, tets: wp.array, keep_fraction: float,
-                          alpha_max: float, alpha_out: wp.array, *, device=None) -> None:
+                          alpha_max: float, alpha_out: wp.array, *, det_floor: float = 0.0, device=None) -> None:
     """Compute the flip-free step bound into ``alpha_out[0]`` (fills it with ``alpha_max`` first).
 
     Args:
@@ -175,9 +179,10 @@ def launch_tet_step_bound(points: wp.array, direction: wp.array, tets: wp.array,
         keep_fraction: In [0, 1): each det stays >= ``keep_fraction`` x its current value on the segment.
         alpha_max: Largest step considered.
         alpha_out: Output, shape (1,), float32.
+        det_floor: No det is lowered below this value (length^3); 0 disables the floor.
         device: Warp device; defaults to ``points.device``.
     """
     alpha_out.fill_(float(alpha_max))
     wp.launch(eval_tet_step_bound, dim=tets.shape[0],
-              inputs=[points, direction, tets, float(keep_fraction), float(alpha_max)],
+              inputs=[points, direction, tets, float(keep_fraction), float(det_floor), float(alpha_max)],
               outputs=[alpha_out], device=device or points.device)

@@ -57,7 +57,9 @@ def _quiet_warp() -> None:
         import warp
     except ImportError:  # pragma: no cover - warp is a core dependency
         return
-    warp.config.quiet = True
+    warp.config.quiet = True  # Warp < 1.10
+    if hasattr(warp.config, "log_level"):
+        warp.config.log_level = 30  # warnings and errors only (they go to stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -63,6 +63,8 @@ class DeformConfig:
         projection_eps: Smoothing length of the data-term norm ``sqrt(||r||^2 + eps^2)`` [cells].
         keep_fraction: Line-search safeguard: a step never lowers any tet's det below this fraction of
             its value at the start of the step, anywhere along the step (exact, so no tet can flip).
+        min_det_ratio: Floor of the step bound: no step lowers a tet's det below this fraction of the
+            template cell det (far above float32 round-off), so the guarantee survives float32.
         snap_final: After the last step, move the surface vertices onto their closest points as far as
             the flip-free bound allows (one guarded step).
         check_gradient_eps: Finite-difference step of ``deform(check_gradients=True)`` [cells].
@@ -97,6 +99,7 @@ class DeformConfig:
     noise_free_steps: int = 0
     projection_eps: float = 1e-3
     keep_fraction: float = 0.1
+    min_det_ratio: float = 1e-3
     snap_final: bool = True
     check_gradient_eps: float = 1e-2
     flip_guard: bool = True
@@ -112,7 +115,7 @@ class DeformConfig:
             raise ConfigError(f"deform.noise_halving_steps must be >= 1, got {self.noise_halving_steps}")
         if self.noise_free_steps < 0:
             raise ConfigError(f"deform.noise_free_steps must be >= 0, got {self.noise_free_steps}")
-        for name in ("learning_rate", "learning_rate_final", "barrier_v0_ratio", "barrier_v0_ratio_final",
+        for name in ("learning_rate", "learning_rate_final", "barrier_v0_ratio", "barrier_v0_ratio_final", "min_det_ratio",
                      "projection_eps",
                      "check_gradient_eps"):
             v = getattr(self, name)

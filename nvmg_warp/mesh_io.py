@@ -28,7 +28,7 @@ def load_tet_mesh(path: str | os.PathLike) -> TetMesh:
         raise InvalidMeshError(f"{path}: no such file")
     try:
         m = meshio.read(str(path))
-    except Exception as exc:  # meshio raises ReadError, ValueError, KeyError, ... on corrupt files
+    except (Exception, SystemExit) as exc:  # meshio raises many types, and its vtu reader even exits
         raise InvalidMeshError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from exc
     blocks = [c.data[:, :4] for c in m.cells if c.type in ("tetra", "tetra10")]
     if not blocks:

@@ -274,7 +274,7 @@ class DeformProblem:
         """Move ``self.x`` by ``alpha direction``, ``alpha <= alpha_max`` the exact flip-free bound; return alpha."""
         if self.config.flip_guard:
             barrier.launch_tet_step_bound(self.x, direction, self.tets, self.config.keep_fraction, alpha_max,
-                                          self.alpha)
+                                          self.alpha, det_floor=self.config.min_det_ratio)
         else:
             self.alpha.fill_(float(alpha_max))
         update.launch_axpy(self.x, direction, self.alpha, self.x_trial)

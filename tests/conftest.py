@@ -14,6 +14,8 @@ def _quiet_warp():
     except ImportError:
         return
     wp.config.quiet = True
+    if hasattr(wp.config, "log_level"):
+        wp.config.log_level = 30
 
 
 @pytest.fixture

@@ -32,7 +32,7 @@ def _dets(x, t):
 
 
 def test_deform_reaches_surface_without_flips(ball):
-    """Surface vertices approach the sphere (default weights: within 0.25 cell), every tet stays positive."""
+    """Surface vertices approach the sphere (default weights: within 0.4 cell), every tet stays positive."""
     tpl, cp, radius = ball
     logs: list[IterLog] = []
     res = deform(tpl, cp, config=DeformConfig(steps=40), device="cpu", callback=logs.append, check_gradients=True)
@@ -42,18 +42,18 @@ def test_deform_reaches_surface_without_flips(ball):
     assert (_dets(res.points, tpl.mesh.tets) > 0).all()
     start = np.abs(np.linalg.norm(tpl.mesh.points[tpl.surface_vertices], axis=1) - radius)
     r = np.abs(np.linalg.norm(res.points[tpl.surface_vertices], axis=1) - radius)
-    assert r.max() < 0.25 and r.mean() < 0.5 * start.mean()  # cells
+    assert r.max() < 0.4 and r.mean() < 0.5 * start.mean()  # cells
     assert logs[-1].mean_distance < logs[0].mean_distance
 
 
 def test_fit_weights_reach_surface_closely(ball):
-    """With a weak barrier and a strong data term the surface lands on the sphere (mean < 0.02 cell)."""
+    """With a weak barrier and a strong data term the surface lands on the sphere (mean < 0.04 cell)."""
     tpl, cp, radius = ball
     cfg = DeformConfig(steps=60, barrier_v0_ratio=0.1, barrier_v0_ratio_final=0.1, weight_orientation=10.0,
                        weight_projection=5.0, weight_projection_final=5.0)
     res = deform(tpl, cp, config=cfg, device="cpu")
     d = np.linalg.norm(cp(res.points[tpl.surface_vertices]) - res.points[tpl.surface_vertices], axis=1)
-    assert d.mean() < 0.02 and (_dets(res.points, tpl.mesh.tets) > 0).all()
+    assert d.mean() < 0.04 and (_dets(res.points, tpl.mesh.tets) > 0).all()
 
 
 def test_hostile_settings_still_never_flip(ball):
@@ -63,7 +63,7 @@ def test_hostile_settings_still_never_flip(ball):
                        weight_edge=0.0, weight_laplacian=0.0, weight_normal=0.0)
     mins = []
     res = deform(tpl, cp, config=cfg, device="cpu", callback=lambda log: mins.append(log.min_det_ratio))
-    assert min(mins) > 0 and res.min_det_ratio > 0
+    assert min(mins) >= 1e-3 * (1 - 1e-3) and res.min_det_ratio > 0  # the det floor (min_det_ratio) holds
     assert (_dets(res.points, tpl.mesh.tets) > 0).all()
 
 

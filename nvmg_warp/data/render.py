@@ -56,7 +56,12 @@ def render_grid(
         light_m = np.array([light[0], -light[2], light[1]])
         shade = 0.3 + 0.7 * np.clip(n @ light_m, 0.0, 1.0)
         colors = np.clip(shade[:, None] * base[None, :], 0, 1)
-        coll = Poly3DCollection(tri, facecolors=colors, edgecolors="none", linewidths=0)
+        # back-face culling: the painter's sort of Poly3DCollection then rarely misorders faces
+        e, a = np.radians(elev), np.radians(azim)
+        eye = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+        front = n @ eye > 0
+        tri, colors = tri[front], colors[front]
+        coll = Poly3DCollection(tri, facecolors=colors, edgecolors=colors, linewidths=0.3)
         ax.add_collection3d(coll)
         lo, hi = v.min(axis=0), v.max(axis=0)
         c = 0.5 * (lo + hi)

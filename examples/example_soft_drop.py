@@ -1,0 +1,89 @@
+# Soft body dropped on a floor.
+#
+# Meshes a procedural shape (a capsule-ish "peanut" of two spheres) with the NVMG pipeline into a
+# flip-free tet mesh, writes the simulation files (NAME.msh/.xml/.body.xml/.vtu/...), drops the body
+# from 5 cm in MuJoCo (flexcomp dim=3) and saves an image strip.
+#
+# Run:
+#   python examples/example_soft_drop.py --headless --iters 100 --output-dir out/drop
+#   MUJOCO_GL=egl python examples/example_soft_drop.py --device cuda:0 --headless   (GPU machine)
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import StripRecorder, flex_elements, make_parser, tet_volumes  # noqa: E402
+
+
+def peanut(radius: float = 0.04):
+    """Two overlapping icospheres (a non-convex 0.14 m peanut), as (vertices, faces)."""
+    import trimesh
+
+    a = trimesh.creation.icosphere(subdivisions=3, radius=radius)
+    b = a.copy()
+    b.apply_translation([1.5 * radius, 0.0, 0.4 * radius])
+    m = trimesh.util.concatenate([a, b])  # overlapping parts: the winding-number voxelizer handles it
+    return m.vertices, m.faces
+
+
+class Example:
+    """Drop one soft body; ``step()`` advances one frame (``substeps`` MuJoCo steps)."""
+
+    substeps = 10
+
+    def __init__(self, *, device=None, output_dir="example_output", target_tets=400):
+        import mujoco
+
+        from nvmg_warp.sim import generate_sim_body, write_sim_outputs
+
+        self.output_dir = Path(output_dir)
+        self.body = generate_sim_body(peanut(), target_tets=target_tets, device=device, name="peanut")
+        self.paths = write_sim_outputs(self.body, self.output_dir, "peanut")
+        self.model = mujoco.MjModel.from_xml_path(str(self.paths["xml"]))
+        self.data = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, self.data)
+        self.elems = flex_elements(self.model, 0)
+        self.vol0 = tet_volumes(self.data.flexvert_xpos, self.elems)
+        self.min_ratio = 1.0
+        self.recorder = StripRecorder(self.model, camera="side")
+        self.recorder.capture(self.data)
+        self.frame = 0
+
+    def step(self):
+        import mujoco
+
+        for _ in range(self.substeps):
+            mujoco.mj_step(self.model, self.data)
+        ratio = tet_volumes(self.data.flexvert_xpos, self.elems) / self.vol0
+        self.min_ratio = min(self.min_ratio, float(ratio.min()))
+        self.frame += 1
+        self.recorder.capture(self.data)
+
+    def render(self):
+        path = self.recorder.save(self.output_dir / "drop_strip.png")
+        self.recorder.close()
+        return path
+
+    def test_final(self):
+        x = self.data.flexvert_xpos
+        assert np.isfinite(x).all(), "non-finite state"
+        assert self.min_ratio > 0, f"a tet inverted (min volume ratio {self.min_ratio:.3f})"
+        assert x[:, 2].min() > -self.model.flex_radius[0], "body fell through the floor"
+        warnings = [int(self.data.warning[i].number) for i in range(len(self.data.warning))]
+        assert not any(warnings), f"MuJoCo warnings {warnings}"
+
+
+if __name__ == "__main__":
+    args = make_parser("Drop a soft body on a floor", iters=100).parse_args()
+    ex = Example(device=args.device, output_dir=args.output_dir)
+    for _ in range(args.iters):
+        ex.step()
+    strip = ex.render()
+    print(f"{ex.body.tet_count} tets, {ex.frame * ex.substeps} steps, min tet volume ratio {ex.min_ratio:.3f}, "
+          f"lowest point {ex.data.flexvert_xpos[:, 2].min():.4f} m; strip: {strip} ({ex.recorder.backend})")
+    if args.test:
+        ex.test_final()
+        print("test_final: ok")

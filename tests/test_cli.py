@@ -1,0 +1,100 @@
+"""The ``mesh`` and ``quality`` subcommands, called through ``main([...])``."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nvmg_warp.cli import main
+
+
+def test_help_lists_subcommands(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for cmd in ("mesh", "quality"):
+        assert cmd in out
+
+
+def test_mesh_writes_vtu_and_quality(tmp_path, data_dir, capsys):
+    out = tmp_path / "out"
+    rc = main(["mesh", str(data_dir / "racecar_meshes_cone.obj"), "-o", str(out), "--resolution", "12",
+               "--steps", "10", "--json", "--quiet"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["failures"] == []
+    q = json.loads((out / "racecar_meshes_cone.quality.json").read_text())
+    assert q["inverted_tets"] == 0 and q["tet_count"] > 0
+    assert q["chamfer"] is not None and q["wall_time_s"] > 0
+    import meshio
+
+    m = meshio.read(out / "racecar_meshes_cone.vtu")
+    assert m.cells_dict["tetra"].shape[0] == q["tet_count"]
+    # the tet mesh is in the input's frame: its bbox matches the cone's within a voxel
+    import trimesh
+
+    cone = trimesh.load(data_dir / "racecar_meshes_cone.obj", force="mesh")
+    pitch = cone.extents.max() / 10
+    np.testing.assert_allclose(m.points.min(0), cone.bounds[0], atol=pitch)
+    np.testing.assert_allclose(m.points.max(0), cone.bounds[1], atol=pitch)
+
+    # quality FILE reads it back; --json has the documented keys
+    assert main(["quality", str(out / "racecar_meshes_cone.vtu"), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    for k in ("vertex_count", "tet_count", "inverted_tets", "tet_aspect_ratio", "tri_aspect_ratio",
+              "dihedral_deg", "self_intersections", "watertight", "manifold"):
+        assert k in d
+    assert d["tet_count"] == q["tet_count"] and d["watertight"] and d["manifold"]
+
+
+def test_mesh_voxel_input(tmp_path, capsys):
+    occ = np.zeros((10, 10, 10), bool)
+    occ[2:8, 3:7, 2:6] = True
+    np.save(tmp_path / "blob.npy", occ)
+    rc = main(["mesh", str(tmp_path / "blob.npy"), "-o", str(tmp_path / "o"), "--steps", "5", "--quiet"])
+    assert rc == 0
+    q = json.loads((tmp_path / "o" / "blob.quality.json").read_text())
+    assert q["tet_count"] == 6 * occ.sum() and q["inverted_tets"] == 0
+
+
+@pytest.mark.parametrize("content, match", [
+    (b"", "no triangles|cannot read|empty"),
+    (b"v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "NaN"),
+    (b"\x00\xff\x13garbage", "cannot read|no triangles"),
+])
+def test_bad_input_exit_2_and_no_output(tmp_path, capsys, content, match):
+    bad = tmp_path / "bad.obj"
+    bad.write_bytes(content)
+    out = tmp_path / "out"
+    rc = main(["mesh", str(bad), "-o", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert len(err.strip().splitlines()) == 1 and "error" in err
+    import re
+
+    assert re.search(match, err), err
+    assert not out.exists() or not any(out.iterdir()), "no partial output"
+
+
+def test_quality_bad_files_exit_2(tmp_path, capsys):
+    (tmp_path / "junk.vtu").write_text("<VTKFile> truncated")
+    assert main(["quality", str(tmp_path / "junk.vtu")]) == 2
+    assert main(["quality", str(tmp_path / "missing.msh")]) == 2
+    import meshio
+
+    meshio.write_points_cells(tmp_path / "tri.vtu", np.eye(3), [("triangle", np.array([[0, 1, 2]]))])
+    assert main(["quality", str(tmp_path / "tri.vtu")]) == 2
+    err = capsys.readouterr().err
+    assert "no tetrahedra" in err
+
+
+def test_print_config_roundtrip(tmp_path, capsys):
+    assert main(["mesh", "x.obj", "-o", str(tmp_path), "--print-config", "--steps", "7"]) == 0
+    text = capsys.readouterr().out
+    assert "[deform]" in text and "steps = 7" in text
+    (tmp_path / "c.toml").write_text(text)
+    assert main(["mesh", "x.obj", "-o", str(tmp_path), "--print-config", "--config", str(tmp_path / "c.toml")]) == 0
+    assert "steps = 7" in capsys.readouterr().out
+    (tmp_path / "bad.toml").write_text("[deform]\nno_such_key = 1\n")
+    assert main(["mesh", "x.obj", "-o", str(tmp_path), "--config", str(tmp_path / "bad.toml")]) == 2
