@@ -50,7 +50,8 @@ def main() -> None:
             assert not res.failed, res.failed
         k = args.workers
         r = {"category": cat, "n": args.n, "watertight_single": ok, "mesh_s": t_mesh, "voxels_s": t_vox,
-             "build_s": t_build, "voxels_1000_min": 1000 * t_vox / k / 60, "build_1000_min": 1000 * t_build / k / 60}
+             "build_s": t_build, "voxels_1000_min": 1000 * t_vox / k / 60,
+             "build_1000_min": 1000 * t_build / k / 60}
         rows.append(r)
         print(f"{cat:9s} n={args.n} ok {ok}/{args.n} | per shape, 1 core: mesh {t_mesh * 1e3:5.1f} ms, "
               f"mesh+voxels {t_vox * 1e3:5.1f} ms, full item {t_build:5.2f} s | 1000 shapes on {k} cores "

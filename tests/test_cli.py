@@ -98,3 +98,24 @@ def test_print_config_roundtrip(tmp_path, capsys):
     assert "steps = 7" in capsys.readouterr().out
     (tmp_path / "bad.toml").write_text("[deform]\nno_such_key = 1\n")
     assert main(["mesh", "x.obj", "-o", str(tmp_path), "--config", str(tmp_path / "bad.toml")]) == 2
+
+
+def test_atomic_write_leaves_nothing_on_failure_and_normal_mode(tmp_path):
+    import os
+    import stat
+
+    from nvmg_warp._io import write_atomic, write_text_atomic
+
+    p = write_text_atomic(tmp_path / "a.txt", "hello")
+    assert p.read_text() == "hello"
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~umask
+
+    def boom(path):
+        path.write_text("half")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        write_atomic(tmp_path / "b.txt", boom)
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["a.txt"]

@@ -32,6 +32,17 @@ from nvmg_warp.metrics.io import load_point_sets, sample_surface_points
 # --------------------------------------------------------------------------- distances
 
 
+@pytest.fixture(autouse=True)
+def _single_thread_torch():
+    """One torch thread: on a loaded shared machine OpenMP spin-waiting makes tiny ops 100x slower."""
+    torch = pytest.importorskip("torch")
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+
 def test_chamfer_hand_computed_unequal_counts():
     """CD = mean sq. NN a->b + mean sq. NN b->a: a->b (1 + 2)/2, b->a 1, total 2.5."""
     a = np.array([[0.0, 0, 0], [1, 0, 0]])
