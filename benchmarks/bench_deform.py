@@ -209,7 +209,7 @@ def main(argv=None):
             e_w = sum(prob.evaluate(prob.x, grad=True).values())
             e_t.backward()
             gdiff = float((x.grad - torch.as_tensor(prob.grad.numpy())).abs().max() / x.grad.abs().max())
-            row["energy_rel_diff"] = abs(float(e_t) - e_w) / abs(e_w)
+            row["energy_rel_diff"] = abs(float(e_t.detach()) - e_w) / abs(e_w)
             row["grad_rel_diff"] = gdiff
 
             def torch_eval():

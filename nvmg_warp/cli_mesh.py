@@ -37,6 +37,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     parser.add_argument("--steps", type=int, default=None, help="deformation steps (overrides the config)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="folder input: local worker processes (default: all cores)")
+    parser.add_argument("--scheduler", default=None,
+                        help="folder input: address of a Dask scheduler to run the items on (needs [dask])")
     add_common_args(parser)
 
 
@@ -108,6 +112,68 @@ def mesh_one(path: Path, outdir: Path, args, cfg, callback=None) -> dict:
             "tri_aspect_ratio_mean": report["tri_aspect_ratio"]["mean"]}
 
 
+_JOB_KEYS = ("for_sim", "resolution", "target_tets", "device", "seed", "scale", "format")
+
+
+def _mesh_job(path: str, outdir: str, opts: dict, cfg) -> tuple[str, object]:
+    """One batch item, run in a worker: ``("ok", summary)`` or ``("error", message)``.
+
+    Errors travel as text: exception objects with extra fields do not always unpickle.
+    """
+    try:
+        return "ok", mesh_one(Path(path), Path(outdir), argparse.Namespace(**opts), cfg)
+    except NvmgError as exc:
+        return "error", str(exc)
+    except Exception as exc:  # noqa: BLE001 - a crash in one item must not lose the others
+        return "error", f"{type(exc).__name__}: {exc}"
+
+
+def run_batch(inputs: list[Path], outdir: Path, args, cfg, *, progress=None) -> tuple[list, list]:
+    """Mesh many inputs on local processes or a Dask cluster; failed items are retried once.
+
+    Returns ``(summaries, failures)``; inputs whose outputs exist are skipped (``"skipped": True``).
+    """
+    from .data.distributed import Runner
+
+    opts = {k: getattr(args, k) for k in _JOB_KEYS}
+    todo, summaries, failures = [], [], []
+    for p in inputs:
+        if _done(p, outdir, args.for_sim):
+            summaries.append({"input": str(p), "name": p.stem, "skipped": True})
+            if progress:
+                progress()
+        else:
+            todo.append(p)
+    workers = args.workers if args.workers is not None else max(1, min(len(todo), _cpu_count()))
+    with Runner(workers=workers, scheduler=args.scheduler) as runner:
+        for attempt in (1, 2):
+            futures = {runner.submit(_mesh_job, str(p), str(outdir), opts, cfg): p for p in todo}
+            retry = []
+            for fut in runner.as_completed(futures):
+                status, value = fut.result()
+                if status == "ok":
+                    summaries.append(value)
+                    if progress:
+                        progress()
+                elif attempt == 1:
+                    retry.append(futures[fut])
+                else:
+                    failures.append({"input": str(futures[fut]), "error": value, "attempts": 2})
+                    if progress:
+                        progress()
+            todo = retry
+            if not todo:
+                break
+    summaries.sort(key=lambda s: s["input"])
+    return summaries, failures
+
+
+def _cpu_count() -> int:
+    import os
+
+    return os.cpu_count() or 1
+
+
 def _done(path: Path, outdir: Path, for_sim: bool) -> bool:
     name = path.stem
     need = [f"{name}.quality.json"] + ([f"{name}.xml", f"{name}.msh"] if for_sim else [])
@@ -138,20 +204,11 @@ def run(args: argparse.Namespace) -> int:
         def callback(log):
             bar.update(1)
             bar.set_postfix(dist=f"{log.max_distance:.2e}")
-    for path in inputs:
-        if batch and _done(path, outdir, args.for_sim):
-            summaries.append({"input": str(path), "name": path.stem, "skipped": True})
-            if bar is not None:
-                bar.update(1)
-            continue
-        try:
-            summaries.append(mesh_one(path, outdir, args, cfg, callback))
-        except NvmgError as exc:
-            if not batch:
-                raise
-            failures.append({"input": str(path), "error": str(exc)})
-        if bar is not None and batch:
-            bar.update(1)
+    if batch:
+        summaries, failures = run_batch(inputs, outdir, args, cfg,
+                                        progress=(lambda: bar.update(1)) if bar is not None else None)
+    else:
+        summaries.append(mesh_one(inputs[0], outdir, args, cfg, callback))
     if bar is not None:
         bar.close()
     if args.json:

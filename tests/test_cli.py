@@ -119,3 +119,53 @@ def test_atomic_write_leaves_nothing_on_failure_and_normal_mode(tmp_path):
     with pytest.raises(RuntimeError):
         write_atomic(tmp_path / "b.txt", boom)
     assert sorted(x.name for x in tmp_path.iterdir()) == ["a.txt"]
+
+
+def _batch_dir(tmp_path, data_dir):
+    import shutil
+
+    d = tmp_path / "in"
+    d.mkdir()
+    shutil.copy(data_dir / "racecar_meshes_cone.obj", d / "cone.obj")
+    shutil.copy(data_dir / "cube.obj", d / "cube.obj")
+    (d / "broken.obj").write_bytes(b"\x00garbage")
+    return d
+
+
+def _reports(out):
+    reps = {}
+    for p in sorted(out.glob("*.quality.json")):
+        q = json.loads(p.read_text())
+        for k in ("wall_time_s", "input", "extra"):
+            q.pop(k, None)
+        reps[p.name] = q
+    return reps
+
+
+def test_batch_folder_reports_failures_and_skips_on_rerun(tmp_path, data_dir, capsys):
+    d = _batch_dir(tmp_path, data_dir)
+    out = tmp_path / "out"
+    args = ["mesh", str(d), "-o", str(out), "--resolution", "8", "--steps", "3", "--json", "--quiet"]
+    rc = main(args + ["--workers", "1"])
+    res = json.loads(capsys.readouterr().out)
+    assert rc == 1, "a failed item makes the exit code 1"
+    assert [f["input"].endswith("broken.obj") for f in res["failures"]] == [True]
+    assert res["failures"][0]["attempts"] == 2, "failed items are retried once"
+    assert sorted(r["name"] for r in res["results"]) == ["cone", "cube"]
+    assert main(args + ["--workers", "1"]) == 1
+    res2 = json.loads(capsys.readouterr().out)
+    assert all(r.get("skipped") for r in res2["results"]) and len(res2["results"]) == 2
+
+
+def test_batch_on_dask_cluster_matches_local_processes(tmp_path, data_dir, capsys):
+    distributed = pytest.importorskip("dask.distributed")
+    d = _batch_dir(tmp_path, data_dir)
+    (d / "broken.obj").unlink()
+    base = ["--resolution", "8", "--steps", "3", "--quiet"]
+    assert main(["mesh", str(d), "-o", str(tmp_path / "local"), "--workers", "2"] + base) == 0
+    with distributed.LocalCluster(n_workers=2, processes=False, dashboard_address=None) as cluster:
+        assert main(["mesh", str(d), "-o", str(tmp_path / "dask"), "--scheduler", cluster.scheduler_address]
+                    + base) == 0
+    local, dask_ = _reports(tmp_path / "local"), _reports(tmp_path / "dask")
+    assert sorted(local) == ["cone.quality.json", "cube.quality.json"]
+    assert local == dask_
