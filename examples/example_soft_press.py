@@ -41,11 +41,11 @@ class Example:
         wb = root.find("worldbody")
         top = self.height + 0.02
         plate = ET.SubElement(wb, "body", {"name": "plate", "pos": f"0 0 {top:.4f}"})
-        ET.SubElement(plate, "joint", {"name": "lift", "type": "slide", "axis": "0 0 1", "damping": "20"})
-        ET.SubElement(plate, "geom", {"type": "box", "size": "0.06 0.06 0.005", "mass": "0.5",
+        ET.SubElement(plate, "joint", {"name": "lift", "type": "slide", "axis": "0 0 1", "damping": "150"})
+        ET.SubElement(plate, "geom", {"type": "box", "size": "0.06 0.06 0.005", "mass": "1.0",
                                       "rgba": "0.6 0.6 0.65 1"})
         act = ET.SubElement(root, "actuator")
-        ET.SubElement(act, "position", {"joint": "lift", "kp": "300", "ctrlrange": "-0.2 0.05"})
+        ET.SubElement(act, "position", {"joint": "lift", "kp": "20000", "ctrlrange": "-0.2 0.05"})
         self.xml_path = self.output_dir / "press.xml"
         self.xml_path.write_text(ET.tostring(root, encoding="unicode"))
         self.model = mujoco.MjModel.from_xml_path(str(self.xml_path))

@@ -86,7 +86,7 @@ def mesh_one(path: Path, outdir: Path, args, cfg, callback=None) -> dict:
         q = body.quality if isinstance(body.quality, dict) else body.quality.to_dict()
         return {"input": str(path), "name": name, "tet_count": body.tet_count,
                 "files": {k: str(v) for k, v in files.items()}, "wall_time_s": time.perf_counter() - t0,
-                "inverted_tets": q.get("inverted_tets")}
+                "inverted_tets": q.get("report", q).get("inverted_tets", q.get("flipped_tets"))}
     resolution = args.resolution or 32
     if path.suffix.lower() in VOXEL_SUFFIXES:
         res = mesh_voxels(load_voxels(path), config=cfg, device=args.device, seed=args.seed, callback=callback)

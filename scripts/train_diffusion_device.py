@@ -1,0 +1,228 @@
+"""One-call GPU job that trained the shipped voxel diffusion weights (see nvmg_warp/assets/TRAINING.md).
+
+Run (device machine, repo root, data built by scripts/build_diffusion_dataset.py and carried):
+    PYTHONPATH=. python scripts/train_diffusion_device.py --data .train --out $OUT --deadline 540
+
+Phases, all within --deadline seconds of wall time:
+  0. throughput check: channels_last_3d on/off (a few steps each), keeps the faster;
+  1. paper 8-layer ConvNet baseline, class-conditional, --compare-s seconds  -> paper_loss.csv;
+  2. per-class alternative: UNet on chairs only for main/5 seconds (the fair per-class share of the
+     same total budget)                                                      -> chair_loss.csv;
+  3. main run: class-conditional UNet on all classes for the remaining time  -> loss.csv,
+     EMA fp16 export every ~60 s                                             -> diffusion_fp16.pt;
+  4. sampling: per-shape time for DDIM-50 and DDPM-1000 (batch 1 and batch 40), samples per class,
+     validation L_ddpm of every model (chair val for the per-class question) -> summary.json, samples.npz.
+"""
+
+import argparse
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nvmg_warp.networks.checkpoint import build_from_checkpoint, export_fp16, load_checkpoint, save_checkpoint
+from nvmg_warp.networks.dataset import load_dataset
+from nvmg_warp.networks.train import TrainConfig, _amp_dtype, train_diffusion, validation_loss
+from nvmg_warp.networks.unet3d import build_model
+
+UNET = {"arch": "unet", "resolution": 32, "class_count": 5, "base_channels": 32,
+        "channel_mult": [1, 1, 2, 2], "blocks_per_level": 1, "attention": True}
+PAPER = {"arch": "paper", "resolution": 32, "class_count": 5}
+T0 = time.perf_counter()
+DEV = "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def log(*a):
+    print(f"[{time.perf_counter() - T0:6.1f}s]", *a, flush=True)
+
+
+def throughput(cfg, data, channels_last, bs, steps=12):
+    from nvmg_warp.networks.diffusion import GaussianDiffusion
+
+    if DEV == "cpu":
+        return 1.0
+    torch.manual_seed(0)
+    m = build_model(cfg).cuda()
+    if channels_last:
+        m = m.to(memory_format=torch.channels_last_3d)
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-4)
+    d = GaussianDiffusion()
+    x = torch.from_numpy(data.occupancy[:bs].astype(np.float32) * 2 - 1)[:, None].cuda()
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last_3d)
+    y = torch.from_numpy(data.labels[:bs]).cuda()
+    for i in range(steps + 3):
+        if i == 3:
+            torch.cuda.synchronize()
+            t0 = time.perf_counter()
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            loss = d.loss(m, x, y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    torch.cuda.synchronize()
+    return bs * steps / (time.perf_counter() - t0)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default=".train")
+    ap.add_argument("--out", default=os.environ.get("OUT", "out"))
+    ap.add_argument("--deadline", type=float, default=540.0)
+    ap.add_argument("--compare-s", type=float, default=50.0)
+    ap.add_argument("--sample-reserve-s", type=float, default=75.0)
+    ap.add_argument("--batch", type=int, default=128)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--tiny", action="store_true", help="CPU dry run: tiny models, few samples")
+    a = ap.parse_args()
+    global UNET, PAPER
+    n_ddim, n_ddpm = (1, 1) if a.tiny else (16, 8)
+    if a.tiny:
+        UNET = dict(UNET, base_channels=4, channel_mult=[1, 2])
+        PAPER = dict(PAPER, widths=[4, 4, 4, 4, 4, 4, 4, 4], emb_dim=8)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    work = Path("/tmp/nvmg_run")
+    work.mkdir(exist_ok=True)
+    torch.backends.cudnn.benchmark = True
+    torch.backends.cuda.matmul.allow_tf32 = True
+    torch.backends.cudnn.allow_tf32 = True
+    train, val = load_dataset(Path(a.data) / "train.npz"), load_dataset(Path(a.data) / "val.npz")
+    classes = list(train.classes)
+    gpu = torch.cuda.get_device_name() if DEV == "cuda" else "cpu"
+    log("gpu", gpu, "torch", torch.__version__, "train", train.occupancy.shape,
+        "val", val.occupancy.shape, classes)
+    summary = {"device": gpu, "torch": torch.__version__, "classes": classes,
+               "train_count": int(len(train.labels)), "val_count": int(len(val.labels))}
+
+    # 0. memory format
+    tp = {cl: throughput(UNET, train, cl, a.batch) for cl in (False, True)}
+    channels_last = tp[True] > tp[False]
+    summary["throughput_samples_per_s"] = {"contiguous": tp[False], "channels_last_3d": tp[True]}
+    log("throughput", tp, "channels_last", channels_last)
+
+    def cfg(budget, **kw):
+        return TrainConfig(steps=10**7, batch_size=a.batch, lr=a.lr, warmup_steps=200, ema_decay=0.999,
+                           p_uncond=0.1, amp="bf16", seed=0, log_every=100, val_every=500, ckpt_every=10**9,
+                           time_budget_s=budget, flip_axes=(0,), channels_last=channels_last, **kw)
+
+    chair = train.labels == 0
+    vsub = np.random.default_rng(0).permutation(len(val.labels))[:250]
+    # 1. paper baseline
+    r = train_diffusion(train.occupancy, train.labels, classes, model_config=PAPER, train_config=cfg(a.compare_s),
+                        out_dir=work / "paper", val_occupancy=val.occupancy[vsub], val_labels=val.labels[vsub],
+                        callback=lambda rec: log("paper", rec))
+    shutil.copy(work / "paper" / "loss.csv", out / "paper_loss.csv")
+    summary["paper_steps"] = r.step
+    # main budget
+    remaining = a.deadline - (time.perf_counter() - T0) - a.sample_reserve_s
+    main_s = remaining / 1.2  # main + per-class share (main/5)
+    chair_s = main_s / 5
+    # 2. per-class alternative (chairs only, the same class_count=5 model; labels all 0)
+    r = train_diffusion(train.occupancy[chair], train.labels[chair], classes, model_config=UNET,
+                        train_config=cfg(chair_s), out_dir=work / "chair",
+                        val_occupancy=val.occupancy[val.labels == 0], val_labels=val.labels[val.labels == 0],
+                        callback=lambda rec: log("chair-only", rec))
+    shutil.copy(work / "chair" / "loss.csv", out / "chair_loss.csv")
+    summary["chair_only"] = {"steps": r.step, "seconds": chair_s}
+    # 3. main run, exporting every ~60 s
+    last_export = [time.time()]
+
+    def export_cb(rec):
+        log("main", rec)
+
+    ckpt_every = max(200, int(tp[channels_last] * 60 / a.batch))
+    c = cfg(main_s)
+    c.ckpt_every = ckpt_every
+
+    def cb(rec):
+        export_cb(rec)
+        p = work / "main" / "last.pt"
+        if p.exists() and p.stat().st_mtime > last_export[0]:
+            export_fp16(p, out / "diffusion_fp16.pt")
+            last_export[0] = time.time()
+
+    r = train_diffusion(train.occupancy, train.labels, classes, model_config=UNET, train_config=c,
+                        out_dir=work / "main", val_occupancy=val.occupancy[vsub], val_labels=val.labels[vsub],
+                        callback=cb, extra={"command": "scripts/train_diffusion_device.py " + json.dumps(vars(a))})
+    shutil.copy(work / "main" / "loss.csv", out / "loss.csv")
+    export_fp16(work / "main" / "last.pt", out / "diffusion_fp16.pt")
+    ck = load_checkpoint(work / "main" / "last.pt")
+    save_checkpoint(out / "resume_fp16.pt", config=ck["config"],
+                    model_state={k: v.half() if v.is_floating_point() else v for k, v in ck["model"].items()},
+                    ema_state={k: v.half() if v.is_floating_point() else v for k, v in ck["ema"].items()},
+                    step=ck["step"], ema_updates=ck["ema_updates"], extra=ck["extra"])
+    summary["main"] = {"steps": r.step, "seconds": main_s, "batch": a.batch, "lr": a.lr}
+    log("main done", r.step)
+
+    # 4. evaluation + sampling
+    amp = _amp_dtype("bf16", torch.device(DEV))
+    models = {}
+    for name in ("paper", "chair", "main"):
+        m, diff = build_from_checkpoint(load_checkpoint(work / name / "last.pt"))
+        models[name] = m.to(DEV)
+    vd = {k: torch.from_numpy(v).to(DEV) for k, v in
+          {"occ": val.occupancy.astype(np.uint8), "lab": val.labels}.items()}
+    vl = {}
+    for name, m in models.items():
+        vl[name] = {"all": validation_loss(m, diff, vd["occ"], vd["lab"], amp_dtype=amp)}
+        vl[name]["chair"] = validation_loss(m, diff, vd["occ"][vd["lab"] == 0], vd["lab"][vd["lab"] == 0],
+                                            amp_dtype=amp)
+    summary["val_loss_ema_full_val"] = vl
+    log("val", vl)
+    main_m = models["main"].to(torch.float32)
+    if channels_last:
+        main_m = main_m.to(memory_format=torch.channels_last_3d)
+
+    def net(x, t, y):
+        with torch.autocast(DEV, dtype=torch.bfloat16, enabled=DEV == "cuda"):
+            return main_m(x, t, y)
+
+    def sync():
+        if DEV == "cuda":
+            torch.cuda.synchronize()
+
+    def timed(fn):
+        sync()
+        t0 = time.perf_counter()
+        outp = fn()
+        sync()
+        return outp, time.perf_counter() - t0
+
+    times = {}
+    y1 = torch.tensor([0])
+    kw = {"device": DEV, "class_count": 5}
+    diff.ddim_sample(net, (1, 1, 32, 32, 32), steps=5, y=y1, **kw)  # warm-up
+    for prec, f in (("bf16", net), ("fp32", main_m)):
+        _, times[f"ddim50_batch1_{prec}_s"] = timed(lambda: diff.ddim_sample(
+            f, (1, 1, 32, 32, 32), steps=50, y=y1, generator=torch.Generator().manual_seed(0), **kw))
+    _, times["ddpm1000_batch1_bf16_s"] = timed(lambda: diff.ddpm_sample(
+        net, (1, 1, 32, 32, 32), y=y1, generator=torch.Generator().manual_seed(0), **kw))
+    yb = torch.arange(5).repeat_interleave(n_ddim)
+    ddim, times[f"ddim50_batch{len(yb)}_bf16_s"] = timed(lambda: diff.ddim_sample(
+        net, (len(yb), 1, 32, 32, 32), steps=50, y=yb, generator=torch.Generator().manual_seed(1), **kw))
+    ddim_g2 = diff.ddim_sample(net, (len(yb), 1, 32, 32, 32), steps=50, y=yb, guidance=2.0,
+                               generator=torch.Generator().manual_seed(1), **kw)
+    yd = torch.arange(5).repeat_interleave(n_ddpm)
+    ddpm, times[f"ddpm1000_batch{len(yd)}_bf16_s"] = timed(lambda: diff.ddpm_sample(
+        net, (len(yd), 1, 32, 32, 32), y=yd, generator=torch.Generator().manual_seed(2), **kw))
+    summary["sampling_times"] = times
+    log("times", times)
+
+    def pack(x):
+        occ = (x > 0).squeeze(1).cpu().numpy()
+        return np.packbits(occ.reshape(len(occ), -1), axis=1)
+
+    np.savez_compressed(out / "samples.npz", ddim50=pack(ddim), ddim50_labels=yb.numpy(),
+                        ddim50_guid2=pack(ddim_g2), ddpm1000=pack(ddpm), ddpm1000_labels=yd.numpy())
+    summary["wall_s"] = time.perf_counter() - T0
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    log("done", json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
