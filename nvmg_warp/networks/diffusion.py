@@ -105,8 +105,19 @@ class GaussianDiffusion:
 
     # ------------------------------------------------------------------ sampling helpers
     @staticmethod
-    def _randn(shape, generator: torch.Generator | None, device) -> torch.Tensor:
-        return torch.randn(shape, generator=generator, dtype=torch.float32).to(device)
+    def _randn(shape, generator, device) -> torch.Tensor:
+        """Standard normal draw on the CPU, moved to ``device``.
+
+        ``generator`` may be one ``torch.Generator`` for the whole batch, or a list with one per sample
+        (then sample ``i`` does not depend on the batch it is drawn in).
+        """
+        if isinstance(generator, (list, tuple)):
+            if len(generator) != shape[0]:
+                raise ValueError(f"got {len(generator)} generators for a batch of {shape[0]}")
+            x = torch.stack([torch.randn(shape[1:], generator=g, dtype=torch.float32) for g in generator])
+        else:
+            x = torch.randn(shape, generator=generator, dtype=torch.float32)
+        return x.to(device)
 
     @staticmethod
     def _eps(model, x, t_scalar: int, y, guidance: float, class_count: int) -> torch.Tensor:
@@ -149,7 +160,7 @@ class GaussianDiffusion:
             model: Denoiser ``(x_t, t, y) -> eps``.
             shape: Output shape, e.g. (n, 1, 32, 32, 32).
             y: Class labels, shape (n,), int64, or None.
-            generator: CPU generator for every draw (determinism per seed).
+            generator: CPU generator for every draw (determinism per seed), or one per sample.
             device: Device of the model.
             variance: ``"beta"`` (sigma² = beta_t, the paper) or ``"posterior"`` (beta tilde).
             clip: Clip the predicted ``x0`` to [-1, 1].
@@ -215,7 +226,7 @@ class GaussianDiffusion:
             steps: Number of denoising steps (1..T).
             eta: 0 = deterministic DDIM, 1 = DDPM-like stochasticity.
             y: Class labels, shape (n,), int64, or None.
-            generator: CPU generator for the draws.
+            generator: CPU generator for the draws, or one per sample.
             device: Device of the model.
             clip: Clip the predicted ``x0`` to [-1, 1].
             guidance: Classifier-free guidance scale (1 = plain conditional).

@@ -1,0 +1,203 @@
+"""Voxel shapes from the shipped diffusion model: ``generate_voxels`` and a fast preview renderer.
+
+The default weights (``nvmg_warp/assets/diffusion_voxels32_fp16.pt``) are a class-conditional 3D UNet
+trained on the procedural datasets of :mod:`nvmg_warp.data` (see ``assets/TRAINING.md``). Grids are
+indexed ``[x, y, z]`` with y up, like the training data.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CheckpointError, ConfigError
+
+#: The shipped default checkpoint.
+DEFAULT_WEIGHTS = Path(__file__).parent / "assets" / "diffusion_voxels32_fp16.pt"
+SAMPLERS = ("ddim", "ddpm")
+
+
+def default_weights_path() -> Path:
+    """Path of the shipped weights; raises :class:`CheckpointError` if the package lacks them."""
+    if not DEFAULT_WEIGHTS.is_file():
+        raise CheckpointError(f"shipped diffusion weights missing: {DEFAULT_WEIGHTS} (broken install?)")
+    return DEFAULT_WEIGHTS
+
+
+@functools.lru_cache(maxsize=4)
+def _load(path: str, device: str):
+    from .networks.checkpoint import load_denoiser
+
+    return load_denoiser(path, device=device)
+
+
+def available_categories(weights: str | os.PathLike | None = None) -> list[str]:
+    """Class names the model was trained on (e.g. chair, table, lamp, bench, airplane)."""
+    _, _, config = _load(str(weights or default_weights_path()), "cpu")
+    return list(config["classes"])
+
+
+def keep_largest_component(occupancy: np.ndarray) -> np.ndarray:
+    """The largest 26-connected component of a grid, shape (R, R, R), bool (empty stays empty)."""
+    from scipy import ndimage
+
+    lab, count = ndimage.label(occupancy, structure=np.ones((3, 3, 3), bool))
+    if count <= 1:
+        return occupancy.copy()
+    sizes = np.bincount(lab.ravel())[1:]
+    return lab == (1 + int(np.argmax(sizes)))
+
+
+def generate_voxels(
+    category: str,
+    n: int,
+    *,
+    steps: int = 50,
+    sampler: str = "ddim",
+    seed: int = 0,
+    device: str = "cpu",
+    weights: str | os.PathLike | None = None,
+    guidance: float = 1.0,
+    batch_size: int = 16,
+    clean: bool = True,
+    callback: Callable[[int, int], None] | None = None,
+) -> np.ndarray:
+    """Sample occupancy grids of one category from the diffusion model.
+
+    Sample ``i`` depends only on ``(seed, i)`` and the settings, not on ``n`` or ``batch_size``.
+
+    Args:
+        category: A class of the model (see :func:`available_categories`).
+        n: Number of grids, >= 1.
+        steps: Denoising steps for "ddim" (ignored by "ddpm", which runs all T=1000).
+        sampler: "ddim" (deterministic, fast) or "ddpm" (ancestral, the paper's).
+        seed: Random seed.
+        device: Torch device ("cpu", "cuda", "cuda:0").
+        weights: Checkpoint path; default the shipped weights.
+        guidance: Classifier-free guidance scale (1 = plain class-conditional).
+        batch_size: Grids denoised together.
+        clean: Keep only the largest 26-connected component of each grid (sim meshes need one body).
+        callback: Called as ``callback(grids_done, n)``.
+
+    Returns:
+        Occupancy, shape (n, 32, 32, 32), bool.
+
+    Raises:
+        ConfigError: Unknown category or sampler, bad ``n``/``steps``.
+        CheckpointError: Weights missing, corrupt or mismatched.
+    """
+    import torch
+
+    if sampler not in SAMPLERS:
+        raise ConfigError(f"unknown sampler {sampler!r}; choose from {SAMPLERS}")
+    if n < 1:
+        raise ConfigError(f"n must be >= 1, got {n}")
+    path = str(weights or default_weights_path())
+    model, diffusion, config = _load(path, str(device))
+    classes = list(config["classes"])
+    if category not in classes:
+        raise ConfigError(f"unknown category {category!r}; this model knows {', '.join(classes)}")
+    if sampler == "ddim" and not 1 <= steps <= diffusion.timesteps:
+        raise ConfigError(f"steps must be in [1, {diffusion.timesteps}], got {steps}")
+    r = int(config["resolution"])
+    label = classes.index(category)
+    class_count = int(config["model"].get("class_count", 0))
+    out = []
+    for start in range(0, n, batch_size):
+        count = min(batch_size, n - start)
+        gens = [torch.Generator().manual_seed(int(seed) * 1_000_003 + start + i) for i in range(count)]
+        y = torch.full((count,), label, dtype=torch.long) if class_count else None
+        shape = (count, 1, r, r, r)
+        kw = {"y": y, "generator": gens, "device": device, "guidance": guidance, "class_count": class_count}
+        if sampler == "ddim":
+            x = diffusion.ddim_sample(model, shape, steps=steps, **kw)
+        else:
+            x = diffusion.ddpm_sample(model, shape, **kw)
+        out.append((x[:, 0] > 0).cpu().numpy())
+        if callback is not None:
+            callback(start + count, n)
+    grids = np.concatenate(out).astype(bool)
+    if clean:
+        grids = np.stack([keep_largest_component(g) for g in grids])
+    return grids
+
+
+def render_voxels(
+    occupancy: np.ndarray,
+    *,
+    size: int = 128,
+    azim: float = 35.0,
+    elev: float = 25.0,
+    color: Sequence[float] = (0.55, 0.68, 0.9),
+) -> np.ndarray:
+    """Orthographic ray-cast picture of an occupancy grid (y up), voxel faces flat-shaded.
+
+    Args:
+        occupancy: Grid, shape (R, R, R), bool, indexed [x, y, z].
+        size: Image side [px].
+        azim: Camera azimuth about +y [deg] (0 looks along -z).
+        elev: Camera elevation [deg].
+        color: Base RGB in [0, 1].
+
+    Returns:
+        Image, shape (size, size, 3), uint8, white background.
+    """
+    occ = np.asarray(occupancy, bool)
+    r = occ.shape[0]
+    az, el = np.radians(azim), np.radians(elev)
+    c = np.array([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)])
+    right = np.cross([0.0, 1.0, 0.0], c)
+    right /= np.linalg.norm(right)
+    up = np.cross(c, right)
+    h = 0.5 * np.sqrt(3.0)
+    lin = np.linspace(-h, h, size)
+    depth_n = int(2 * h * r * 2.5)
+    s = np.linspace(h, -h, depth_n)
+    pts = (0.5 + lin[None, :, None, None] * right + lin[::-1][:, None, None, None] * up
+           + s[None, None, :, None] * c).astype(np.float32)
+    idx = np.floor(pts * r).astype(np.int32)
+    inside = ((idx >= 0) & (idx < r)).all(-1)
+    ic = np.clip(idx, 0, r - 1)
+    hit = inside & occ[ic[..., 0], ic[..., 1], ic[..., 2]]
+    any_hit = hit.any(-1)
+    k = np.argmax(hit, axis=-1)
+    prev = np.clip(k - 1, 0, depth_n - 1)
+    rows, cols = np.indices((size, size))
+    step = idx[rows, cols, k] - idx[rows, cols, prev]
+    normal = -np.sign(step).astype(np.float64)
+    norm = np.linalg.norm(normal, axis=-1, keepdims=True)
+    normal = np.where(norm > 0, normal / np.maximum(norm, 1e-12), c)
+    light = 0.35 * c + 0.8 * up + 0.45 * right
+    light /= np.linalg.norm(light)
+    shade = 0.35 + 0.65 * np.clip(normal @ light, 0.0, 1.0)
+    img = np.ones((size, size, 3))
+    img[any_hit] = shade[any_hit, None] * np.asarray(color)[None]
+    return (img * 255).round().astype(np.uint8)
+
+
+def save_preview(
+    grids: np.ndarray | Sequence[np.ndarray],
+    path: str | os.PathLike,
+    *,
+    columns: int = 4,
+    size: int = 128,
+) -> Path:
+    """Tile :func:`render_voxels` pictures of ``grids`` (each (R, R, R) bool) into a PNG, atomically."""
+    from PIL import Image
+
+    from ._io import write_atomic
+
+    tiles = [render_voxels(g, size=size) for g in grids]
+    if not tiles:
+        raise ConfigError("no grids to preview")
+    columns = max(1, min(columns, len(tiles)))
+    rows = -(-len(tiles) // columns)
+    sheet = np.full((rows * size, columns * size, 3), 255, np.uint8)
+    for i, t in enumerate(tiles):
+        rr, cc = divmod(i, columns)
+        sheet[rr * size : (rr + 1) * size, cc * size : (cc + 1) * size] = t
+    return write_atomic(path, lambda p: Image.fromarray(sheet).save(p, format="PNG"))
