@@ -20,11 +20,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tests.reference.grid import ball_occupancy, icosphere, kuhn_template  # noqa: E402
-
 from nvmg_warp.closest import SurfaceClosestPoint  # noqa: E402
 from nvmg_warp.config import DeformConfig  # noqa: E402
 from nvmg_warp.optim import DeformProblem, adjacent_face_pairs, deform, face_edges, neighbor_csr, unique_edges  # noqa: E402
+from tests.reference.grid import ball_occupancy, icosphere, kuhn_template  # noqa: E402
 
 
 # ------------------------------------------------------------------------------------------ torch

@@ -95,7 +95,8 @@ def run_tetgen(v, f, h, args):
     import tetgen
 
     tg = tetgen.TetGen(v, f.astype(np.int32))
-    out = tg.tetrahedralize(quality=True, minratio=2.0, maxvolume=h**3 / 6.0, quiet=True, nowarning=True)
+    out = tg.tetrahedralize(quality=True, minratio=2.0, fixedvolume=True, maxvolume=h**3 / 6.0, quiet=True,
+                            nowarning=True)
     return {"points": out[0], "tets": out[1]}
 
 
@@ -106,27 +107,10 @@ def run_gmsh(v, f, h, args):
     with tempfile.TemporaryDirectory() as d:
         stl = os.path.join(d, "in.stl")
         trimesh.Trimesh(v, f, process=False).export(stl)
-        gmsh.initialize(["-noenv"], readConfigFiles=False)
         try:
-            gmsh.option.setNumber("General.Terminal", 0)
-            gmsh.option.setNumber("General.NumThreads", args.threads)
-            gmsh.merge(stl)
-            # reparametrise the STL into patches so the surface is remeshed at size h too
-            gmsh.model.mesh.classifySurfaces(40 * np.pi / 180, True, True, np.pi)
-            gmsh.model.mesh.createGeometry()
-            surfaces = [s[1] for s in gmsh.model.getEntities(2)]
-            loop = gmsh.model.geo.addSurfaceLoop(surfaces)
-            gmsh.model.geo.addVolume([loop])
-            gmsh.model.geo.synchronize()
-            gmsh.option.setNumber("Mesh.MeshSizeMax", h)
-            gmsh.option.setNumber("Mesh.MeshSizeMin", 0.0)
-            gmsh.option.setNumber("Mesh.Algorithm3D", 1)  # Delaunay
-            gmsh.option.setNumber("Mesh.Optimize", 1)
-            gmsh.model.mesh.generate(3)
-            tags, coords, _ = gmsh.model.mesh.getNodes()
-            etypes, _, enodes = gmsh.model.mesh.getElements(3)
-        finally:
-            gmsh.finalize()
+            tags, coords, etypes, enodes = _gmsh_volume(gmsh, stl, h, args, classify=True)
+        except Exception:  # the STL cannot be reparametrised: keep its triangles as the boundary
+            tags, coords, etypes, enodes = _gmsh_volume(gmsh, stl, h, args, classify=False)
     pts = np.asarray(coords, np.float64).reshape(-1, 3)
     index = np.zeros(int(np.max(tags)) + 1, np.int64)
     index[np.asarray(tags, np.int64)] = np.arange(len(tags))
@@ -134,6 +118,31 @@ def run_gmsh(v, f, h, args):
     if not tets:
         raise RuntimeError("gmsh produced no tetrahedra")
     return {"points": pts, "tets": index[np.concatenate(tets)]}
+
+
+def _gmsh_volume(gmsh, stl, h, args, *, classify: bool):
+    gmsh.initialize(["-noenv"], readConfigFiles=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.option.setNumber("General.NumThreads", args.threads)
+        gmsh.merge(stl)
+        if classify:  # reparametrise the STL into patches so the surface is remeshed at size h too
+            gmsh.model.mesh.classifySurfaces(40 * np.pi / 180, True, True, np.pi)
+            gmsh.model.mesh.createGeometry()
+        surfaces = [s[1] for s in gmsh.model.getEntities(2)]
+        loop = gmsh.model.geo.addSurfaceLoop(surfaces)
+        gmsh.model.geo.addVolume([loop])
+        gmsh.model.geo.synchronize()
+        gmsh.option.setNumber("Mesh.MeshSizeMax", h)
+        gmsh.option.setNumber("Mesh.MeshSizeMin", 0.0)
+        gmsh.option.setNumber("Mesh.Algorithm3D", 1)  # Delaunay
+        gmsh.option.setNumber("Mesh.Optimize", 1)
+        gmsh.model.mesh.generate(3)
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        etypes, _, enodes = gmsh.model.mesh.getElements(3)
+        return tags, coords, etypes, enodes
+    finally:
+        gmsh.finalize()
 
 
 def run_mc(v, f, h, args):
@@ -206,8 +215,8 @@ def min_dihedral_deg(p, t):
         n /= np.linalg.norm(n, axis=2, keepdims=True)
     out = np.inf
     for i, j in [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]:
-        k, l = [x for x in range(4) if x not in (i, j)]
-        c = np.clip(-np.einsum("ij,ij->i", n[:, k], n[:, l]), -1, 1)
+        k, m = [x for x in range(4) if x not in (i, j)]
+        c = np.clip(-np.einsum("ij,ij->i", n[:, k], n[:, m]), -1, 1)
         out = min(out, float(np.nanmin(np.degrees(np.arccos(c)))))
     return out
 
@@ -428,6 +437,25 @@ def per_mesh_markdown(results: list[dict], peers: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _machine() -> str:
+    import platform
+
+    return (f"{platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+            f"Python {platform.python_version()}")
+
+
+def _write_json(args, meshes, peers, results) -> None:
+    """Write (atomically) everything so far: settings, machine, per-peer summary, every run."""
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    tmp.write_text(json.dumps(_jsonable({
+        "resolution": args.resolution, "timeout_s": args.timeout, "threads": args.threads,
+        "device": args.device, "machine": _machine(), "meshes": [Path(m).name for m in meshes],
+        "summary": summary_rows(results, peers), "runs": results}), indent=1))
+    os.replace(tmp, out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("meshes", nargs="*", help=f"surface meshes (default {DEFAULT_MESHES})")
@@ -437,13 +465,21 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="threads for fTetWild / gmsh (default 1)")
     ap.add_argument("--device", default="cpu", help="Warp device for ours / MC voxelization (default cpu)")
     ap.add_argument("--out", default=None, help="write all results (per run and summary) as JSON here")
+    ap.add_argument("--report", default=None, help="only print the tables of an earlier --out JSON")
     ap.add_argument("--worker", choices=PEERS, help=argparse.SUPPRESS)
     ap.add_argument("--mesh", help=argparse.SUPPRESS)
     ap.add_argument("--result", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         return worker(args)
-    meshes = args.meshes or sorted(glob.glob(DEFAULT_MESHES))
+    if args.report:
+        d = json.loads(Path(args.report).read_text())
+        print(f"Peers on {len(d['meshes'])} meshes at resolution {d['resolution']}; machine: {d['machine']}\n")
+        print(markdown(d["summary"]))
+        print()
+        print(per_mesh_markdown(d["runs"], [r["peer"] for r in d["summary"]]))
+        return 0
+    meshes = args.meshes or sorted(glob.glob(DEFAULT_MESHES), key=os.path.getsize)  # small first
     if not meshes:
         print("no meshes", file=sys.stderr)
         return 2
@@ -452,33 +488,30 @@ def main(argv=None) -> int:
     if bad:
         print(f"unknown peers {bad}; expected {PEERS}", file=sys.stderr)
         return 2
-    results = []
-    for peer in peers:
-        if not available(peer):
-            results += [{"peer": peer, "mesh": Path(m).name, "ok": False, "error": "not installed"} for m in meshes]
-            print(f"{peer}: not installed, skipped", file=sys.stderr)
-            continue
-        for m in meshes:
+    missing = [p for p in peers if not available(p)]
+    for p in missing:
+        print(f"{p}: not installed, skipped", file=sys.stderr)
+    results = [{"peer": p, "mesh": Path(m).name, "ok": False, "error": "not installed"}
+               for p in missing for m in meshes]
+    for m in meshes:  # mesh-major, so that an interrupted run still compares every peer
+        for peer in peers:
+            if peer in missing:
+                continue
             r = run_one(peer, m, args)
             results.append(r)
             status = f"ok {r.get('wall_s', 0):.2f} s" if r.get("ok") else f"FAILED {r.get('error')}"
             print(f"{peer:9s} {Path(m).name:45s} {status}", file=sys.stderr, flush=True)
+            if args.out:
+                _write_json(args, meshes, peers, results)
     rows = summary_rows(results, peers)
-    import platform
-
-    machine = f"{platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, " \
-              f"{platform.python_version()}"
+    machine = _machine()
     print(f"Peers on {len(meshes)} meshes at resolution {args.resolution} (medians over successful runs; "
           f"L = longest bbox side of the input). Machine: {machine}\n")
     print(markdown(rows))
     print()
     print(per_mesh_markdown(results, peers))
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(_jsonable({
-            "resolution": args.resolution, "timeout_s": args.timeout, "threads": args.threads,
-            "device": args.device, "machine": machine, "meshes": [Path(m).name for m in meshes],
-            "summary": rows, "runs": results}), indent=1))
+        _write_json(args, meshes, peers, results)
     return 0
 
 

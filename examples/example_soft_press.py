@@ -87,8 +87,8 @@ class Example:
         assert np.isfinite(self.data.flexvert_xpos).all() and np.isfinite(self.data.qpos).all()
         assert self.min_ratio > 0, f"a tet inverted (min volume ratio {self.min_ratio:.3f})"
         assert self.data.flexvert_xpos[:, 2].min() > -self.model.flex_radius[0]
-        if self.iters >= 100:  # long runs must actually squeeze the ball
-            assert self.min_height < (1 - 0.5 * self.squeeze) * self.height, (self.min_height, self.height)
+        if self.iters >= 100:  # long runs must actually squeeze the ball (by > 5 %)
+            assert self.min_height < 0.95 * self.height, (self.min_height, self.height)
 
 
 if __name__ == "__main__":

@@ -61,7 +61,7 @@ class Example:
 
         @skfem.LinearForm
         def gravity(v, w):
-            return -RHO * G * v.value[2]
+            return -RHO * G * v[2]
 
         f = skfem.asm(gravity, basis)
         p = mesh.p

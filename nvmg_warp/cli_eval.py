@@ -146,9 +146,11 @@ def quality_row(name: str, r: dict) -> dict:
     """One table row (flat dict keyed by :data:`QUALITY_COLUMNS`) from a quality-report dict."""
     return {"file": name, "V": r.get("vertex_count"), "T": r.get("tet_count"),
             "inverted": r.get("inverted_tets"),
-            "tetAR mean": _get(r, "tet_aspect_ratio", "mean"), "tetAR median": _get(r, "tet_aspect_ratio", "median"),
+            "tetAR mean": _get(r, "tet_aspect_ratio", "mean"),
+            "tetAR median": _get(r, "tet_aspect_ratio", "median"),
             "tetAR max": _get(r, "tet_aspect_ratio", "max"),
-            "triAR mean": _get(r, "tri_aspect_ratio", "mean"), "triAR max": _get(r, "tri_aspect_ratio", "max"),
+            "triAR mean": _get(r, "tri_aspect_ratio", "mean"),
+            "triAR max": _get(r, "tri_aspect_ratio", "max"),
             "dihedral min": _get(r, "dihedral_deg", "min"), "dihedral max": _get(r, "dihedral_deg", "max"),
             "self-int": r.get("self_intersections"), "watertight": r.get("watertight"),
             "manifold": r.get("manifold"), "chamfer": r.get("chamfer")}

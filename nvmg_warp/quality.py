@@ -369,16 +369,49 @@ def _closest_distance(query: np.ndarray, points: np.ndarray, faces: np.ndarray) 
     return np.linalg.norm(np.asarray(cp) - query, axis=1)
 
 
+def outer_surface_mask(query: np.ndarray, points: np.ndarray, faces: np.ndarray, *,
+                       threshold: float = 0.75) -> np.ndarray:
+    """Which points of a surface lie on its outer surface, (N,) bool.
+
+    A point on a face buried inside another part of the same mesh (overlapping convex pieces,
+    self-intersecting unions) has generalized winding number >= 1; a point on the outer surface has
+    about 0.5. Points with winding number above ``threshold`` are reported as buried.
+    """
+    import warp as wp
+
+    from .kernels.winding import launch_point_occupancy
+    from .surface import orient_consistently
+
+    f = orient_consistently(points, faces)
+    c = points.mean(axis=0)
+    mesh = wp.Mesh(points=wp.array(points - c, dtype=wp.vec3),
+                   indices=wp.array(f.astype(np.int32).ravel(), dtype=wp.int32), support_winding_number=True)
+    q = wp.array((query - c).astype(np.float32), dtype=wp.vec3)
+    inside = wp.zeros(len(query), dtype=wp.int32)
+    dist = wp.zeros(len(query), dtype=float)
+    extent = float(np.ptp(points, axis=0).max())
+    launch_point_occupancy(mesh, q, 4.0 * extent, inside, dist, accuracy=2.0, threshold=threshold)
+    return inside.numpy() == 0
+
+
 def chamfer_distance(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], *,
-                     samples: int = 20000, seed: int = 0, normalize: bool = True) -> float:
+                     samples: int = 20000, seed: int = 0, normalize: bool = True,
+                     outer_only: bool = True) -> float:
     """Symmetric point-to-surface Chamfer distance between surfaces ``a`` and ``b`` (each ``(V, F)``).
 
     ``0.5 * (mean_{x~a} d(x, b) + mean_{y~b} d(y, a))`` with ``samples`` area-uniform points per
     surface and exact closest points. With ``normalize`` it is divided by the longest side of
-    ``b``'s bounding box (so it is in units of the reference's unit cube).
+    ``b``'s bounding box (so it is in units of the reference's unit cube). With ``outer_only``, the
+    samples of ``b`` (the reference) that lie on faces buried inside other parts of ``b`` are left
+    out (:func:`outer_surface_mask`): a solid's boundary cannot pass through them. ``a``'s samples
+    still measure their distance to all of ``b``.
     """
     pa = sample_surface(*a, samples, seed=seed)
     pb = sample_surface(*b, samples, seed=seed + 1)
+    if outer_only:
+        keep = outer_surface_mask(pb, np.asarray(b[0], dtype=np.float64), np.asarray(b[1]))
+        if keep.sum() >= max(16, samples // 100):
+            pb = pb[keep]
     d = 0.5 * (_closest_distance(pa, *b).mean() + _closest_distance(pb, *a).mean())
     if normalize:
         bv = np.asarray(b[0])[np.unique(np.asarray(b[1]))]

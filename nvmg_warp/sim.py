@@ -340,7 +340,8 @@ def check_in_mujoco(body, *, steps: int = 1000, xml: str | None = None, xml_path
                 finite = False
                 out["steps"] = i + 1
                 break
-            ratio = signed_volumes(data.flexvert_xpos, elems) / vol0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = signed_volumes(data.flexvert_xpos, elems) / vol0
             min_ratio = min(min_ratio, float(ratio.min()))
             inv_max = max(inv_max, int((ratio <= 0).sum()))
     else:
@@ -565,7 +566,7 @@ def _mesh_it(kind: str, data, resolution: int, *, device, seed, config, deform: 
 def generate_sim_body(source, *, resolution: int | None = None, target_tets: int | None = None,
                       device: str | None = None, seed: int = 0, scale: float = 1.0,
                       density: float = 1000.0, mass: float | None = None, young: float = 2e5,
-                      poisson: float = 0.3, damping: float = 2e-3,
+                      poisson: float = 0.3, damping: float = 1e-3,
                       min_volume_ratio: float = DEFAULT_MIN_VOLUME_RATIO, name: str | None = None,
                       config=None, deform: bool = True, check: bool = True,
                       material: FlexMaterial | None = None, size: float | None = None) -> SimBody:

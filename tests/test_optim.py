@@ -10,12 +10,11 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.reference.grid import ball_occupancy, icosphere, kuhn_template  # noqa: E402
-
 from nvmg_warp.closest import SurfaceClosestPoint  # noqa: E402
 from nvmg_warp.config import DeformConfig, config_from_dict, dumps_toml, load_config, loads_toml  # noqa: E402
 from nvmg_warp.errors import ConfigError, InvertedTetError  # noqa: E402
 from nvmg_warp.optim import IterLog, deform  # noqa: E402
+from tests.reference.grid import ball_occupancy, icosphere, kuhn_template  # noqa: E402
 
 
 @pytest.fixture(scope="module")

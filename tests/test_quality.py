@@ -142,3 +142,26 @@ def test_report_json_has_required_keys():
         assert k in d["tet_aspect_ratio"] and k in d["tri_aspect_ratio"]
     assert d["watertight"] and d["manifold"] and d["inverted_tets"] == 0
     assert d["dihedral_deg"]["min"] == pytest.approx(45.0) and d["dihedral_deg"]["max"] == pytest.approx(90.0)
+
+
+def test_chamfer_ignores_faces_buried_inside_overlapping_parts():
+    import trimesh
+
+    from nvmg_warp.quality import outer_surface_mask, sample_surface
+
+    a = trimesh.creation.box(extents=[1, 1, 1])
+    b = a.copy()
+    b.apply_translation([0.5, 0, 0])
+    parts = trimesh.util.concatenate([a, b])  # two overlapping boxes, not unioned
+    pts = sample_surface(parts.vertices, parts.faces, 4000, seed=1)
+    keep = outer_surface_mask(pts, parts.vertices, parts.faces)
+    # buried: a's +x face (x = 0.5) and b's -x face (x = 0), away from their borders
+    interior = (np.isclose(pts[:, 0], 0.5) | np.isclose(pts[:, 0], 0.0)) & (np.abs(pts[:, 1:]) < 0.49).all(1)
+    border = (np.abs(np.abs(pts[:, 1:]) - 0.5) < 0.01).any(1)
+    np.testing.assert_array_equal(keep[~border], ~interior[~border])
+    union = trimesh.creation.box(extents=[1.5, 1, 1])
+    union.apply_translation([0.25, 0, 0])
+    ua = (union.vertices, union.faces)
+    pb = (parts.vertices, parts.faces)
+    assert chamfer_distance(ua, pb, samples=4000) < 1e-6
+    assert chamfer_distance(ua, pb, samples=4000, outer_only=False) > 1e-3

@@ -9,8 +9,15 @@ import pytest
 
 from nvmg_warp.errors import InvalidMeshError, InvertedTetError
 from nvmg_warp.mesh import signed_volumes
-from nvmg_warp.sim import (SimBody, check_in_mujoco, generate_sim_body, prepare_sim_mesh,
-                           resolution_for_target_tets, weld_vertices, write_sim_outputs)
+from nvmg_warp.sim import (
+    SimBody,
+    check_in_mujoco,
+    generate_sim_body,
+    prepare_sim_mesh,
+    resolution_for_target_tets,
+    weld_vertices,
+    write_sim_outputs,
+)
 from nvmg_warp.tetra import voxels_to_tets
 from nvmg_warp.voxelize import VoxelGrid
 

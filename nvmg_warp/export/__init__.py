@@ -29,8 +29,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from .._io import atomic_path
-from ..errors import ExportError
+from nvmg_warp._io import atomic_path
+from nvmg_warp.errors import ExportError
 
 __all__ = ["Exporter", "register_exporter", "exporters", "format_for_path", "export"]
 
@@ -147,7 +147,7 @@ def export(mesh, path: str | os.PathLike, format: str | None = None, *, check: b
         with atomic_path(path) as tmp:
             exp.writer(tm, tmp, **kwargs)
             if check and exp.check is not None:
-                exp.check(tm, tmp, **{k: v for k, v in kwargs.items() if k in ("binary",)})
+                exp.check(tm, tmp)
     except ExportError:
         raise
     except (OSError, ValueError, TypeError, KeyError) as exc:

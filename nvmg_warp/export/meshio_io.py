@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ExportError
-from ..mesh import TetMesh, boundary_faces
+from nvmg_warp.errors import ExportError
+from nvmg_warp.mesh import TetMesh, boundary_faces
 
 __all__ = ["as_tetmesh", "to_meshio", "roundtrip", "write_gmsh41", "write_gmsh22", "write_vtu",
            "write_abaqus", "write_medit", "write_surface", "register_builtin",

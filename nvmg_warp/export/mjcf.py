@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ExportError
+from nvmg_warp.errors import ExportError
 
 __all__ = ["FlexMaterial", "SceneOptions", "flexcomp_element", "body_mjcf", "scene_mjcf",
            "check_msh_for_mujoco", "write_mjcf", "register_builtin", "DIRECT_MAX_TETS"]
@@ -65,7 +65,7 @@ class FlexMaterial:
 
     young: float = 2e5
     poisson: float = 0.3
-    damping: float = 2e-3
+    damping: float = 1e-3
     density: float = 1000.0
     mass: float | None = None
     friction: float = 0.8
@@ -143,7 +143,7 @@ def auto_radius(points: np.ndarray) -> float:
 
 def tet_mesh_volume(points: np.ndarray, tets: np.ndarray) -> float:
     """Total signed volume [m^3]."""
-    from ..mesh import signed_volumes
+    from nvmg_warp.mesh import signed_volumes
 
     return float(signed_volumes(points, tets).sum())
 
@@ -208,7 +208,8 @@ def body_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | No
 
 def rest_position(points: np.ndarray, *, radius: float, drop_height: float) -> np.ndarray:
     """Flexcomp ``pos`` [m] that centres the body over the origin with its lowest point (minus the
-    collision radius) ``drop_height`` above the floor z=0, shape (3,), float64."""
+    collision radius) ``drop_height`` above the floor z=0, shape (3,), float64.
+    """
     p = np.asarray(points, dtype=np.float64)
     lo, hi = p.min(0), p.max(0)
     c = 0.5 * (lo + hi)
@@ -338,7 +339,8 @@ def write_mjcf(mesh, path: str | os.PathLike, *, name: str | None = None, mode: 
     Returns:
         ``Path(path)``.
     """
-    from .._io import write_text_atomic
+    from nvmg_warp._io import write_text_atomic
+
     from .meshio_io import as_tetmesh
 
     tm = as_tetmesh(mesh)

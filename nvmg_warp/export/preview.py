@@ -58,9 +58,10 @@ def render_preview(mesh, path: str | os.PathLike, *, title: str | None = None, d
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    from .._io import atomic_path
-    from ..mesh import TET_FACES, signed_volumes
-    from ..sim import tet_aspect_ratios
+    from nvmg_warp._io import atomic_path
+    from nvmg_warp.mesh import TET_FACES, signed_volumes
+    from nvmg_warp.sim import tet_aspect_ratios
+
     from .meshio_io import as_tetmesh
 
     tm = as_tetmesh(mesh)

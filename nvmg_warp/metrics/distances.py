@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import NvmgError
+from nvmg_warp.errors import NvmgError
 
 #: Bump when a distance definition changes so that stale cache files are not reused.
 CACHE_VERSION = 1
@@ -311,12 +311,12 @@ def pairwise_distances(a, b, *, metric: str = "cd", batch_size: int = 32, device
             with np.load(path) as z:
                 return np.array(z["distances"], dtype=np.float64)
 
-    k, l = len(a), len(b)
-    out = np.full((k, l), np.nan)
+    k, n_b = len(a), len(b)
+    out = np.full((k, n_b), np.nan)
     if symmetric:
         ii, jj = np.triu_indices(k)
     else:
-        ii, jj = np.divmod(np.arange(k * l), l)
+        ii, jj = np.divmod(np.arange(k * n_b), n_b)
     total = len(ii)
     dev = _torch_device(device)
     dtype = torch.float32 if dev.type == "cuda" else torch.float64
@@ -326,8 +326,8 @@ def pairwise_distances(a, b, *, metric: str = "cd", batch_size: int = 32, device
         for i in range(k):
             xi = torch.as_tensor(a[i], dtype=dtype, device=dev)
             start = i if symmetric else 0
-            for s in range(start, l, batch_size):
-                e = min(s + batch_size, l)
+            for s in range(start, n_b, batch_size):
+                e = min(s + batch_size, n_b)
                 out[i, s:e] = _chamfer_batch(xi, bt[s:e]).double().cpu().numpy()
                 done += e - s
                 if progress is not None:
@@ -341,8 +341,9 @@ def pairwise_distances(a, b, *, metric: str = "cd", batch_size: int = 32, device
             if metric == "emd_exact":
                 vals = np.array([emd_exact(a[i], b[j]) for i, j in zip(bi, bj)])
             else:
-                vals = emd_approx_batch(at[torch.as_tensor(bi, device=dev)], bt[torch.as_tensor(bj, device=dev)],
-                                        device=dev, dtype=dtype, **emd_kwargs).double().cpu().numpy()
+                xa = at[torch.as_tensor(bi, device=dev)]
+                xb = bt[torch.as_tensor(bj, device=dev)]
+                vals = emd_approx_batch(xa, xb, device=dev, dtype=dtype, **emd_kwargs).double().cpu().numpy()
             out[bi, bj] = vals
             if progress is not None:
                 progress(s + len(bi), total)
@@ -350,7 +351,7 @@ def pairwise_distances(a, b, *, metric: str = "cd", batch_size: int = 32, device
         iu = np.triu_indices(k, 1)
         out[iu[1], iu[0]] = out[iu]
     if path is not None:
-        from .._io import write_atomic
+        from nvmg_warp._io import write_atomic
 
         def _write(p: Path) -> None:
             np.savez(p, distances=out, metric=metric)

@@ -65,7 +65,7 @@ def one_nn_accuracy(d_ss, d_rr, d_sr, *, ties: str = "fractional", tie_rtol: flo
     Returns:
         Share of the ``S + R`` clouds whose nearest other cloud has the same label.
 
-    >>> one_nn_accuracy([[0, 1], [1, 0]], [[0, 9], [9, 0]], [[5, 5], [5, 5]])
+    >>> one_nn_accuracy([[0, 1], [1, 0]], [[0, 2], [2, 0]], [[5, 5], [5, 5]])
     1.0
     """
     if ties not in ("fractional", "first"):
@@ -168,7 +168,8 @@ def evaluate_generation(samples, reference, *, emd: str | None = "approx", cd: b
 
     Args:
         samples: Generated clouds: array (S, N, 3), a sequence of (N, 3) arrays, or a path (folder
-            of meshes / ``.npy`` / ``.npz``, or one ``.npz``) read by :func:`nvmg_warp.metrics.io.load_point_sets`.
+            of meshes / ``.npy`` / ``.npz``, or one ``.npz``) read by
+            :func:`nvmg_warp.metrics.io.load_point_sets`.
         reference: Reference clouds, same forms, same point count N.
         emd: ``"approx"`` (Sinkhorn dual bound, torch, GPU-capable), ``"exact"`` (scipy Hungarian,
             CPU) or None (skip EMD). The two are not comparable (see :mod:`.distances`).
@@ -179,7 +180,8 @@ def evaluate_generation(samples, reference, *, emd: str | None = "approx", cd: b
         batch_size: Clouds per torch call.
         cache_dir: Folder for cached distance matrices (``.npz`` keyed by content hash).
         ties: Tie rule of :func:`one_nn_accuracy`.
-        progress: Called as ``progress(stage, done, total)``, stage in ``{"cd", "emd_approx", "emd_exact"}``.
+        progress: Called as ``progress(stage, done, total)``, stage in
+            ``{"cd", "emd_approx", "emd_exact"}``.
         emd_kwargs: Keywords for :func:`~nvmg_warp.metrics.distances.emd_approx_batch`.
 
     Returns:

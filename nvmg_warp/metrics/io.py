@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InvalidMeshError, NvmgError
+from nvmg_warp.errors import InvalidMeshError, NvmgError
+
 from .distances import MetricInputError
 
 SURFACE_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
@@ -49,7 +50,7 @@ def _surface_of_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if suffix in TET_SUFFIXES:
         import meshio
 
-        from ..mesh import boundary_faces
+        from nvmg_warp.mesh import boundary_faces
 
         try:
             m = meshio.read(path)
@@ -169,7 +170,8 @@ def load_point_sets(path: str | Path, *, points: int | None = 2048, seed: int = 
                                f"(looked for {', '.join(SURFACE_SUFFIXES + TET_SUFFIXES + ARRAY_SUFFIXES)})")
     counts = {len(c) for c in clouds}
     if len(counts) > 1:
-        raise MetricInputError(f"{path}: clouds have different point counts {sorted(counts)}; pass a point count")
+        raise MetricInputError(f"{path}: clouds have different point counts {sorted(counts)}; "
+                               "pass a point count")
     return np.stack(clouds)
 
 

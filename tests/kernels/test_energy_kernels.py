@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import warp as wp
 from _util import DEVICES, i32, random_tets, ref, small_template, vec3
-
 from nvmg_warp.kernels import barrier, projection, smoothness
+
 from nvmg_warp.optim import adjacent_face_pairs, face_edges, neighbor_csr, unique_edges
 
 
