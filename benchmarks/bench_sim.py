@@ -49,7 +49,8 @@ def main() -> int:
     ap.add_argument("--limit", type=int, default=None, help="stop before this shape index")
     args = ap.parse_args()
 
-    from nvmg_warp.sim import check_in_mujoco, generate_sim_body, write_sim_outputs
+    from nvmg_warp.errors import NvmgError
+    from nvmg_warp.sim import check_in_mujoco, generate_sim_body, resolution_for_target_tets, write_sim_outputs
 
     out = Path(args.out)
     rows = []
@@ -61,8 +62,19 @@ def main() -> int:
         row = {"name": name, "target": args.target_tets}
         t0 = time.perf_counter()
         try:
-            body = generate_sim_body(src, target_tets=args.target_tets, size=args.size, device=args.device,
-                                     name=name)
+            try:
+                body = generate_sim_body(src, target_tets=args.target_tets, size=args.size, device=args.device,
+                                         name=name)
+            except NvmgError as exc:
+                if "no voxel resolution" not in str(exc):
+                    raise
+                # tet count steps between integer resolutions exceed +-20%: use the nearest one and record it
+                from nvmg_warp.sim import _load_source
+
+                kind, data, _ = _load_source(src)
+                r, _ = resolution_for_target_tets(data, args.target_tets, tolerance=10.0, device=args.device)
+                body = generate_sim_body(src, resolution=r, size=args.size, device=args.device, name=name)
+                row["note"] = "target missed: " + str(exc).split("(tried ")[-1].rstrip(")")
             row["gen_s"] = time.perf_counter() - t0
             paths = write_sim_outputs(body, out / name, name)
             rep = check_in_mujoco(body, steps=args.steps, xml_path=paths["xml"])

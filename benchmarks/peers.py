@@ -106,7 +106,8 @@ def run_gmsh(v, f, h, args):
 
     with tempfile.TemporaryDirectory() as d:
         stl = os.path.join(d, "in.stl")
-        trimesh.Trimesh(v, f, process=False).export(stl)
+        # ASCII: gmsh 4.15 fails to read some binary STLs that trimesh writes (e.g. jenga.obj)
+        Path(stl).write_text(trimesh.exchange.stl.export_stl_ascii(trimesh.Trimesh(v, f, process=False)))
         try:
             tags, coords, etypes, enodes = _gmsh_volume(gmsh, stl, h, args, classify=True)
         except Exception:  # the STL cannot be reparametrised: keep its triangles as the boundary

@@ -62,7 +62,9 @@ def cubic_lower_root(c0: float, c1: float, c2: float, c3: float, target: float, 
 
     ``g(t) = c0 + c1 t - |c2| t^2 - |c3| t^3`` is a lower bound of the cubic ``c0 + c1 t + c2 t^2 + c3 t^3``
     for ``t >= 0`` and is concave, so ``g >= target`` holds on ``[0, t*]`` up to its first crossing
-    ``t*``.  Requires ``c0 >= target`` (``c0 == target``: only directions that increase the det pass).  Bisection (40 halvings) keeps the returned ``t`` on the safe side.
+    ``t*``.  Requires ``c0 >= target`` (``c0 == target``: only directions that increase the det pass).  Bisection
+    keeps the returned ``t`` on the safe side; 26 halvings reach float32 resolution of ``alpha_max`` (more
+    only repeat the same ``mid``).
     """
     a2 = wp.abs(c2)
     a3 = wp.abs(c3)
@@ -72,7 +74,7 @@ def cubic_lower_root(c0: float, c1: float, c2: float, c3: float, target: float, 
         return alpha_max
     lo = float(0.0)
     hi = alpha_max
-    for _i in range(40):
+    for _i in range(26):
         mid = 0.5 * (lo + hi)
         g = c0 + c1 * mid - a2 * mid * mid - a3 * mid * mid * mid
         if g >= target:

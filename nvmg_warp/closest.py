@@ -37,6 +37,35 @@ def eval_closest_point(
         found_out[i] = 0
 
 
+@wp.kernel
+def eval_closest_point_hinted(
+    # inputs:
+    mesh: wp.uint64,
+    queries: wp.array[wp.vec3],
+    hints: wp.array[wp.vec3],
+    margin: float,
+    # outputs:
+    closest_out: wp.array[wp.vec3],
+    found_out: wp.array[wp.int32],
+):
+    """Exact closest point, searched first within ``|q - hint| + margin`` (``hint`` any point on the mesh).
+
+    The closest point is never farther than a point of the mesh, so the bounded query returns the same
+    answer as an unbounded one while pruning most of the BVH; a miss (round-off) falls back to it.
+    """
+    i = wp.tid()
+    q = queries[i]
+    res = wp.mesh_query_point_no_sign(mesh, q, wp.length(q - hints[i]) * 1.0001 + margin)
+    if not res.result:
+        res = wp.mesh_query_point_no_sign(mesh, q, 1.0e30)
+    if res.result:
+        closest_out[i] = wp.mesh_eval_position(mesh, res.face, res.u, res.v)
+        found_out[i] = 1
+    else:
+        closest_out[i] = q
+        found_out[i] = 0
+
+
 class SurfaceClosestPoint:
     """Callable ``(N, 3) float64 -> (N, 3) float64`` returning the exact closest point on a triangle mesh.
 
@@ -73,6 +102,7 @@ class SurfaceClosestPoint:
         self.mesh = wp.Mesh(points=self._points, indices=self._indices)
         self._cap = 0
         self._q = self._c = self._found = None
+        self._hint_n = 0  # the last call's closest points (self._c[:n]) bound the next call's search
 
     def _ensure(self, n: int) -> None:
         if n > self._cap:
@@ -80,6 +110,7 @@ class SurfaceClosestPoint:
             self._q = wp.zeros(self._cap, dtype=wp.vec3, device=self.device)
             self._c = wp.zeros(self._cap, dtype=wp.vec3, device=self.device)
             self._found = wp.zeros(self._cap, dtype=wp.int32, device=self.device)
+            self._hint_n = 0
 
     def query_warp(self, queries: wp.array, closest_out: wp.array, *, max_dist: float | None = None) -> None:
         """Device-side query in the *centred* frame (``x - self.center``): ``(n,) vec3 -> (n,) vec3``."""
@@ -101,6 +132,11 @@ class SurfaceClosestPoint:
         q = self._q[:n]
         q.assign((p - self.center).astype(np.float32))
         c = self._c[:n]
-        wp.launch(eval_closest_point, dim=n, inputs=[self.mesh.id, q, 1e30],
-                  outputs=[c, self._found[:n]], device=self.device)
+        if self._hint_n == n:  # repeated queries of the same point set (an optimiser): warm start
+            wp.launch(eval_closest_point_hinted, dim=n, inputs=[self.mesh.id, q, c, 1e-5 * self.extent],
+                      outputs=[c, self._found[:n]], device=self.device)
+        else:
+            wp.launch(eval_closest_point, dim=n, inputs=[self.mesh.id, q, 1e30],
+                      outputs=[c, self._found[:n]], device=self.device)
+        self._hint_n = n
         return c.numpy().astype(np.float64) + self.center

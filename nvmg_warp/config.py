@@ -51,7 +51,10 @@ class DeformConfig:
         laplacian_alpha: alpha, weight of the volume-graph Laplacian inside lambda_b (paper: 1).
         laplacian_beta: beta, weight of the surface-graph Laplacian inside lambda_b (paper: 0.5).
         weight_normal: lambda_c, weight of the normal consistency ``sum 1 - cos(n_i, n_j)``.
-        weight_orientation: Weight of the orientation barrier.
+        weight_orientation: Weight of the orientation barrier (a flip guard: active only below v0).
+        weight_distortion: Weight of the scale-invariant conformal AMIPS distortion
+            ``sum_t ||J||_F^2 / (3 det(J)^(2/3)) - 1`` with ``J`` the map from the template tet: tets may
+            move, rotate, shrink and grow freely but not distort; this term carries the tet quality.
         barrier_v0_ratio: v0 as a fraction of a template tet's det (= cell_size^3, i.e. 6 x volume).
         barrier_v0_ratio_final: v0 ratio at the last step (geometric schedule from ``barrier_v0_ratio``):
             a large v0 early keeps the tets well shaped while the surface moves, a small v0 late lets
@@ -91,6 +94,7 @@ class DeformConfig:
     laplacian_beta: float = 0.5
     weight_normal: float = 0.05
     weight_orientation: float = 100.0
+    weight_distortion: float = 0.0
     barrier_v0_ratio: float = 0.8
     barrier_v0_ratio_final: float = 0.8
     weight_projection_final: float = 5.0
@@ -122,7 +126,7 @@ class DeformConfig:
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"deform.{name} must be finite and > 0, got {v}")
         for name in ("weight_projection", "weight_projection_final", "weight_edge", "weight_laplacian", "laplacian_alpha", "laplacian_beta",
-                     "weight_normal", "weight_orientation", "noise_k0"):
+                     "weight_normal", "weight_orientation", "weight_distortion", "noise_k0"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"deform.{name} must be finite and >= 0, got {v}")

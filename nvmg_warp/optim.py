@@ -7,6 +7,7 @@ Energy (all lengths in units of the template's cell size, positions centred on t
       + lambda_b (alpha sum_i ||delta_i - v_i||^2 + beta sum_s ||delta^s_s - v_s||^2)   Laplacian
       + lambda_c sum_(f,g) (1 - cos(n_f, n_g))                               normal consistency
       + w_o sum_t l(det_t)                                                    orientation barrier
+      + w_d sum_t (||J_t||_F^2 / (3 det(J_t)^(2/3)) - 1),  J_t = D_s D_m^-1     distortion (AMIPS)
 
 ``h`` (the closest points) and ``n ~ N(0, I)`` are held fixed within a step and refreshed at the next.
 Each step takes an Adam direction ``d`` and moves by ``alpha d`` with ``alpha <= 1`` the largest step
@@ -27,9 +28,9 @@ import warp as wp
 
 from .config import DeformConfig
 from .errors import InvalidMeshError, InvertedTetError
-from .kernels import barrier, projection, smoothness, update
+from .kernels import barrier, distortion, projection, smoothness, update
 
-TERMS = ("projection", "edge", "laplacian_volume", "laplacian_surface", "normal", "orientation")
+TERMS = ("projection", "edge", "laplacian_volume", "laplacian_surface", "normal", "orientation", "distortion")
 
 
 @dataclass
@@ -208,7 +209,10 @@ class DeformProblem:
             "laplacian_surface": wp.zeros(len(s), dtype=float, device=dev),
             "normal": wp.zeros(len(pairs), dtype=float, device=dev),
             "orientation": wp.zeros(len(t), dtype=float, device=dev),
+            "distortion": wp.zeros(len(t), dtype=float, device=dev),
         }
+        self.rest_inverse = wp.zeros(len(t), dtype=wp.mat33, device=dev)  # D_m^-1 of the template, once
+        distortion.launch_tet_rest_inverse(self.x, self.tets, self.rest_inverse)
         self.v0 = config.barrier_v0_ratio  # the template's cell det is 1 in cell units; scheduled by deform()
         self.weight_projection = config.weight_projection
         self.noise_k = 0.0
@@ -240,11 +244,17 @@ class DeformProblem:
         self.noise_k = float(k_cells)
 
     # -- energy -------------------------------------------------------------------------------------
-    def evaluate(self, x: wp.array, *, grad: bool) -> dict[str, float]:
+    def evaluate(self, x: wp.array, *, grad: bool, energy: bool = True) -> dict[str, float] | None:
         """Evaluate every term at ``x`` (per-element energies into ``self.e``); gradient into ``self.grad``.
 
+        Args:
+            x: Positions [cells], shape (vertex_count,), wp.vec3.
+            grad: Overwrite ``self.grad`` with the total gradient.
+            energy: Sum the per-element energies on the host (a plain Adam step does not need them).
+
         Returns:
-            ``{term: weighted energy}`` (float64 sums of the float32 per-element energies).
+            ``{term: weighted energy}`` (float64 sums of the float32 per-element energies), or None
+            when ``energy`` is False.
         """
         c = self.config
         g = self.grad if grad else None
@@ -258,11 +268,16 @@ class DeformProblem:
         smoothness.launch_laplacian_energy_grad(x, self.rows_s, self.off_s, self.nb_s,
                                                 c.weight_laplacian * c.laplacian_beta, self.e["laplacian_surface"], g)
         smoothness.launch_normal_energy_grad(x, self.faces, self.pairs, c.weight_normal, self.e["normal"], g)
-        if grad:
-            barrier.launch_tet_barrier_energy_grad(x, self.tets, self.v0, c.weight_orientation,
-                                                   self.e["orientation"], self.grad)
+        if grad:  # both per-tet terms in one pass
+            distortion.launch_tet_barrier_distortion_energy_grad(
+                x, self.tets, self.rest_inverse, self.v0, c.weight_orientation, c.weight_distortion,
+                self.e["orientation"], self.e["distortion"], self.grad)
         else:
             barrier.launch_tet_barrier_energy(x, self.tets, self.v0, c.weight_orientation, self.e["orientation"])
+            distortion.launch_tet_distortion_energy_grad(x, self.tets, self.rest_inverse, c.weight_distortion,
+                                                         self.e["distortion"])
+        if not energy:
+            return None
         return {k: _sum(a) for k, a in self.e.items()}
 
     def min_det(self, x: wp.array) -> float:
@@ -307,9 +322,10 @@ _ONLY = {
     "laplacian_surface": {"weight_laplacian", "laplacian_beta"},
     "normal": {"weight_normal"},
     "orientation": {"weight_orientation"},
+    "distortion": {"weight_distortion"},
 }
 _WEIGHTS = ("weight_projection", "weight_edge", "weight_laplacian", "laplacian_alpha", "laplacian_beta",
-            "weight_normal", "weight_orientation")
+            "weight_normal", "weight_orientation", "weight_distortion")
 
 
 def gradient_check(problem: DeformProblem, *, eps: float = 1e-3, seed: int = 0) -> dict[str, float]:
@@ -394,7 +410,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
                 raise RuntimeError(f"gradient check failed (relative errors {bad})")
         prob.v0 = cfg.barrier_v0_ratio_at(step)
         prob.weight_projection = cfg.weight_projection_at(step)
-        terms = prob.evaluate(prob.x, grad=True)
+        terms = prob.evaluate(prob.x, grad=True, energy=callback is not None)
         lr = cfg.learning_rate_at(step)
         update.launch_adam_direction(prob.grad, step + 1, lr, prob.m, prob.v, prob.direction)
         min_det = prob.min_det(prob.x) if callback is not None else float("nan")

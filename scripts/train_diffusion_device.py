@@ -93,6 +93,9 @@ def main():
     torch.backends.cudnn.allow_tf32 = True
     train, val = load_dataset(Path(a.data) / "train.npz"), load_dataset(Path(a.data) / "val.npz")
     classes = list(train.classes)
+    if a.tiny:
+        keep = np.concatenate([np.flatnonzero(val.labels == k)[:4] for k in range(len(val.classes))])
+        val = val.subset(keep)
     gpu = torch.cuda.get_device_name() if DEV == "cuda" else "cpu"
     log("gpu", gpu, "torch", torch.__version__, "train", train.occupancy.shape,
         "val", val.occupancy.shape, classes)
@@ -159,7 +162,20 @@ def main():
     summary["main"] = {"steps": r.step, "seconds": main_s, "batch": a.batch, "lr": a.lr}
     log("main done", r.step)
 
-    # 4. evaluation + sampling
+    # 4. evaluation + sampling (a failure here still leaves the weights and curves under OUT)
+    try:
+        evaluate(work, val, channels_last, n_ddim, n_ddpm, summary, out)
+    except Exception:  # noqa: BLE001 - report and keep what was trained
+        import traceback
+
+        traceback.print_exc()
+    summary["wall_s"] = time.perf_counter() - T0
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    log("done", json.dumps(summary))
+
+
+def evaluate(work, val, channels_last, n_ddim, n_ddpm, summary, out):
+    """Validation losses of the three models, sampling times, samples per class."""
     amp = _amp_dtype("bf16", torch.device(DEV))
     models = {}
     for name in ("paper", "chair", "main"):
@@ -219,9 +235,6 @@ def main():
 
     np.savez_compressed(out / "samples.npz", ddim50=pack(ddim), ddim50_labels=yb.numpy(),
                         ddim50_guid2=pack(ddim_g2), ddpm1000=pack(ddpm), ddpm1000_labels=yd.numpy())
-    summary["wall_s"] = time.perf_counter() - T0
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    log("done", json.dumps(summary))
 
 
 if __name__ == "__main__":

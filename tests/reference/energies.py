@@ -125,3 +125,38 @@ def projection(x, surface_vertices, targets, noise, k, eps, weight=1.0):
     g = np.zeros_like(x, dtype=np.float64)
     np.add.at(g, surface_vertices, weight * r / q[:, None])
     return e, g
+
+
+def rest_inverse(rest, tets):
+    """``D_m^-1`` per tet, shape (T, 3, 3), with ``D_m = [b - a, c - a, d - a]`` (edges as columns)."""
+    t = np.asarray(tets, dtype=np.int64)
+    a = rest[t[:, 0]]
+    dm = np.stack([rest[t[:, 1]] - a, rest[t[:, 2]] - a, rest[t[:, 3]] - a], axis=2)
+    return np.linalg.inv(dm)
+
+
+def distortion(x, tets, dm_inv, weight=1.0):
+    """Conformal AMIPS ``weight (||J||_F^2 / (3 det(J)^(2/3)) - 1)``, ``J = D_s D_m^-1``, per tet and its gradient.
+
+    ``+inf`` (and zero gradient) for ``det J <= 0``.
+    """
+    t = np.asarray(tets, dtype=np.int64)
+    a = x[t[:, 0]]
+    ds = np.stack([x[t[:, 1]] - a, x[t[:, 2]] - a, x[t[:, 3]] - a], axis=2)
+    F = ds @ dm_inv
+    j = np.linalg.det(F)
+    f = np.einsum("tij,tij->t", F, F)
+    ok = j > 0
+    jj = np.where(ok, j, 1.0)
+    e = np.where(ok, weight * (f / (3.0 * np.cbrt(jj) ** 2) - 1.0), np.inf)
+    cof = np.stack([np.cross(F[:, :, 1], F[:, :, 2]), np.cross(F[:, :, 2], F[:, :, 0]),
+                    np.cross(F[:, :, 0], F[:, :, 1])], axis=2)
+    s = (2.0 / (3.0 * np.cbrt(jj) ** 2))[:, None, None]
+    dF = weight * (s * F - (s * (f / (3.0 * jj))[:, None, None]) * cof)
+    dF[~ok] = 0.0
+    gds = dF @ np.transpose(dm_inv, (0, 2, 1))
+    g = np.zeros_like(x, dtype=np.float64)
+    gb, gc, gd = gds[:, :, 0], gds[:, :, 1], gds[:, :, 2]
+    for idx, val in ((t[:, 0], -(gb + gc + gd)), (t[:, 1], gb), (t[:, 2], gc), (t[:, 3], gd)):
+        np.add.at(g, idx, val)
+    return e, g
