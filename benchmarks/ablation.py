@@ -55,6 +55,7 @@ def evaluate(points, tpl, v, f, *, selfint: bool) -> dict:
     tar = q.tet_aspect_ratio(points, t)
     tri = q.tri_aspect_ratio(points, sf)
     dih = q.dihedral_angles(points, t[good]) if good.any() else np.array([0.0])
+    dih = np.nan_to_num(dih, nan=0.0)  # a zero-area face (collapsed tet) gives nan: its dihedral angle is 0 deg
     tri_f = tri[np.isfinite(tri)]
     out = dict(tri_mean=float(np.mean(tri_f)), tri_min=float(np.min(tri_f)), tri_max=float(np.max(tri)),
                tet_mean=float(np.mean(np.where(good, tar, np.nan)[good])) if good.any() else np.inf,
@@ -101,7 +102,7 @@ def format_table(table) -> str:
         lines.append(
             f"{name:<36} {np.mean(col('tri_mean')):>7.2f}/{np.median(col('tri_min')):.2f}/"
             f"{np.median(col('tri_max')):<8.2f} {np.mean(tet_mean[np.isfinite(tet_mean)]):>7.2f}/"
-            f"{np.median(col('tet_min')):.2f}/{np.median(col('tet_max')):<9.2f} {np.median(col('min_dih')):>8.1f} "
+            f"{np.median(col('tet_min')):.2f}/{np.median(col('tet_max')):<9.2f} {np.nanmedian(col('min_dih')):>8.1f} "
             f"{np.mean(col('tri_flip')):>8.1f} {np.mean(col('tet_flip')):>8.1f} {np.mean(col('selfint')):>8.1f} "
             f"{np.median(col('chamfer')):>9.2e}")
     return "\n".join(lines)

@@ -47,6 +47,14 @@ class TorchEnergy:
         off_s, nb_s = neighbor_csr(face_edges(np.asarray(faces, dtype=np.int64)), np.asarray(svert), V)
         self.lap_s = self._mean_matrix(off_s, nb_s, len(svert), V)
         self.v0 = cfg.barrier_v0_ratio
+        x0 = torch.as_tensor(prob.x.numpy().astype(np.float64))  # the template = rest shape of the distortion
+        self.dm_inv = torch.linalg.inv(self._edge_matrix(x0)).to(torch.float32)
+
+    def _edge_matrix(self, x):
+        """``D = [b - a, c - a, d - a]`` (edges as columns), shape (T, 3, 3)."""
+        t = self.tets
+        a = x[t[:, 0]]
+        return self.torch.stack([x[t[:, 1]] - a, x[t[:, 2]] - a, x[t[:, 3]] - a], dim=2)
 
     def _mean_matrix(self, off, nb, rows, cols):
         """(row_of_nnz, neighbor, 1/count per row) for a gather + index_add neighbour mean."""
@@ -79,7 +87,12 @@ class TorchEnergy:
         act = det < self.v0
         dd = det[act]
         e_bar = c.weight_orientation * (-(dd - self.v0) ** 2 * torch.log(dd / self.v0)).sum()
-        return e_proj + e_edge + e_lap + e_nrm + e_bar
+        e_dist = 0.0
+        if c.weight_distortion > 0:
+            F = self._edge_matrix(x) @ self.dm_inv
+            j = torch.linalg.det(F)
+            e_dist = c.weight_distortion * ((F * F).sum((1, 2)) / (3.0 * j.pow(2.0 / 3.0)) - 1.0).sum()
+        return e_proj + e_edge + e_lap + e_nrm + e_bar + e_dist
 
     def step_bound(self, x, p, keep, alpha_max=1.0):
         """Vectorised version of the Warp flip-free bound (same concave lower bound + bisection)."""

@@ -167,7 +167,8 @@ def run_nvmg(v, f, h, args):
 
 
 RUNNERS = {"ftetwild": run_ftetwild, "tetgen": run_tetgen, "gmsh": run_gmsh, "mc": run_mc, "nvmg": run_nvmg}
-MODULES = {"ftetwild": "pytetwild", "tetgen": "tetgen", "gmsh": "gmsh", "mc": "skimage", "nvmg": "nvmg_warp.pipeline"}
+MODULES = {"ftetwild": "pytetwild", "tetgen": "tetgen", "gmsh": "gmsh", "mc": "skimage",
+           "nvmg": "nvmg_warp.pipeline"}
 
 
 # --------------------------------------------------------------------------- metrics (float64)
@@ -354,7 +355,8 @@ def available(peer: str) -> bool:
 def run_one(peer: str, mesh: str, args) -> dict:
     with tempfile.TemporaryDirectory() as d:
         res_path = os.path.join(d, "r.json")
-        cmd = [sys.executable, os.path.abspath(__file__), "--worker", peer, "--mesh", mesh, "--result", res_path,
+        cmd = [sys.executable, os.path.abspath(__file__), "--worker", peer, "--mesh", mesh,
+               "--result", res_path,
                "--resolution", str(args.resolution), "--threads", str(args.threads)]
         if args.device:
             cmd += ["--device", args.device]
@@ -362,7 +364,8 @@ def run_one(peer: str, mesh: str, args) -> dict:
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
         except subprocess.TimeoutExpired:
-            return {"peer": peer, "mesh": Path(mesh).name, "ok": False, "error": f"timeout after {args.timeout} s"}
+            return {"peer": peer, "mesh": Path(mesh).name, "ok": False,
+                    "error": f"timeout after {args.timeout} s"}
         elapsed = time.perf_counter() - t
         if os.path.exists(res_path):
             r = json.loads(Path(res_path).read_text())
@@ -391,7 +394,8 @@ def summary_rows(results: list[dict], peers: list[str]) -> list[dict]:
         ok = [r for r in rs if r.get("ok")]
 
         def med(key, pool=ok):
-            vals = [r[key] for r in pool if isinstance(r.get(key), (int, float)) and not isinstance(r.get(key), bool)]
+            vals = [r[key] for r in pool
+                    if isinstance(r.get(key), (int, float)) and not isinstance(r.get(key), bool)]
             return float(np.median(vals)) if vals else None
 
         def share(key):
@@ -399,7 +403,8 @@ def summary_rows(results: list[dict], peers: list[str]) -> list[dict]:
             return f"{sum(vals)}/{len(vals)}" if vals else "-"
 
         rows.append({
-            "peer": peer, "success": f"{len(ok)}/{len(rs)}", "wall_s": med("wall_s"), "tets": med("tet_count"),
+            "peer": peer, "success": f"{len(ok)}/{len(rs)}", "wall_s": med("wall_s"),
+            "tets": med("tet_count"),
             "tet_ar_mean": med("tet_ar_mean"), "tet_ar_max": med("tet_ar_max"),
             "min_dihedral": med("min_dihedral_deg"), "inverted": med("inverted_tets"),
             "tri_ar_mean": med("tri_ar_mean"), "tri_ar_max": med("tri_ar_max"),
@@ -411,7 +416,8 @@ def summary_rows(results: list[dict], peers: list[str]) -> list[dict]:
 
 def markdown(rows: list[dict]) -> str:
     cols = [("peer", "peer"), ("success", "success"), ("wall_s", "wall [s]"), ("tets", "tets"),
-            ("tet_ar_mean", "tetAR mean"), ("tet_ar_max", "tetAR max"), ("min_dihedral", "min dihedral [deg]"),
+            ("tet_ar_mean", "tetAR mean"), ("tet_ar_max", "tetAR max"),
+            ("min_dihedral", "min dihedral [deg]"),
             ("inverted", "inverted"), ("tri_ar_mean", "triAR mean"), ("tri_ar_max", "triAR max"),
             ("chamfer", "Chamfer/L"), ("hausdorff", "Hausdorff/L"), ("watertight", "watertight"),
             ("manifold", "manifold")]
@@ -433,7 +439,8 @@ def per_mesh_markdown(results: list[dict], peers: list[str]) -> str:
             elif not r.get("ok"):
                 cells.append("FAIL: " + r.get("error", "?")[:40].replace("|", "/"))
             else:
-                cells.append(f"{_f(r.get('wall_s'))} s, T={_f(r.get('tet_count'))}, CD={_f(r.get('chamfer'))}")
+                cells.append(f"{_f(r.get('wall_s'))} s, T={_f(r.get('tet_count'))}, "
+                             f"CD={_f(r.get('chamfer'))}")
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -475,7 +482,8 @@ def main(argv=None) -> int:
         return worker(args)
     if args.report:
         d = json.loads(Path(args.report).read_text())
-        print(f"Peers on {len(d['meshes'])} meshes at resolution {d['resolution']}; machine: {d['machine']}\n")
+        print(f"Peers on {len(d['meshes'])} meshes at resolution {d['resolution']}; "
+              f"machine: {d['machine']}\n")
         print(markdown(d["summary"]))
         print()
         print(per_mesh_markdown(d["runs"], [r["peer"] for r in d["summary"]]))

@@ -131,6 +131,60 @@ def eval_tet_step_bound(
         wp.atomic_min(alpha_out, 0, s)
 
 
+@wp.kernel
+def eval_tet_step_bound_vertex(
+    # inputs:
+    points: wp.array[wp.vec3],
+    direction: wp.array[wp.vec3],
+    tets: wp.array2d[wp.int32],
+    keep_fraction: float,
+    det_floor: float,
+    alpha_max: float,
+    # outputs:
+    vertex_alpha_out: wp.array[float],
+):
+    """Per-vertex version of :func:`eval_tet_step_bound`: each tet lowers ``vertex_alpha_out`` of its 4 vertices
+    to its own bound.  Not a guarantee by itself (vertices then move by different fractions): the scaled
+    direction must go through :func:`eval_tet_step_bound` again; it only keeps one bad tet from
+    stopping every other vertex."""
+    t = wp.tid()
+    i0 = tets[t, 0]
+    i1 = tets[t, 1]
+    i2 = tets[t, 2]
+    i3 = tets[t, 3]
+    a = points[i0]
+    pa = direction[i0]
+    e1 = points[i1] - a
+    e2 = points[i2] - a
+    e3 = points[i3] - a
+    f1 = direction[i1] - pa
+    f2 = direction[i2] - pa
+    f3 = direction[i3] - pa
+    c0 = wp.dot(e1, wp.cross(e2, e3))
+    s = float(0.0)
+    if c0 > 0.0:
+        c1 = wp.dot(f1, wp.cross(e2, e3)) + wp.dot(e1, wp.cross(f2, e3)) + wp.dot(e1, wp.cross(e2, f3))
+        c2 = wp.dot(e1, wp.cross(f2, f3)) + wp.dot(f1, wp.cross(e2, f3)) + wp.dot(f1, wp.cross(f2, e3))
+        c3 = wp.dot(f1, wp.cross(f2, f3))
+        target = wp.max(keep_fraction * c0, wp.min(det_floor, c0))
+        s = cubic_lower_root(c0, c1, c2, c3, target, alpha_max)
+    if s < alpha_max:
+        wp.atomic_min(vertex_alpha_out, i0, s)
+        wp.atomic_min(vertex_alpha_out, i1, s)
+        wp.atomic_min(vertex_alpha_out, i2, s)
+        wp.atomic_min(vertex_alpha_out, i3, s)
+
+
+def launch_tet_step_bound_vertex(points: wp.array, direction: wp.array, tets: wp.array, keep_fraction: float,
+                                 alpha_max: float, vertex_alpha_out: wp.array, *, det_floor: float = 0.0,
+                                 device=None) -> None:
+    """Per-vertex step bounds into ``vertex_alpha_out`` (shape (vertex_count,), float32; filled with ``alpha_max`` first)."""
+    vertex_alpha_out.fill_(float(alpha_max))
+    wp.launch(eval_tet_step_bound_vertex, dim=tets.shape[0],
+              inputs=[points, direction, tets, float(keep_fraction), float(det_floor), float(alpha_max)],
+              outputs=[vertex_alpha_out], device=device or points.device)
+
+
 def launch_tet_det(points: wp.array, tets: wp.array, det_out: wp.array, *, device=None) -> None:
     """Launch :func:`eval_tet_det`.
 

@@ -54,6 +54,50 @@ def amips_grad(F: wp.mat33):
     return s * F - (s * f / (3.0 * j)) * cof
 
 
+@wp.func
+def amips_energy_and_grad(F: wp.mat33):
+    """Return ``(amips_energy(F), amips_grad(F))`` sharing ``det`` and ``det^(-2/3)`` (one ``pow``)."""
+    Ft = wp.transpose(F)  # rows = columns f0, f1, f2 of F
+    c0 = wp.cross(Ft[1], Ft[2])
+    j = wp.dot(Ft[0], c0)
+    if j <= 0.0:
+        return wp.inf, wp.mat33(0.0)
+    f = wp.ddot(F, F)
+    jm = wp.pow(j, -2.0 / 3.0)
+    cof = wp.matrix_from_cols(c0, wp.cross(Ft[2], Ft[0]), wp.cross(Ft[0], Ft[1]))
+    s = (2.0 / 3.0) * jm
+    return f * jm / 3.0 - 1.0, s * F - (s * f / (3.0 * j)) * cof
+
+
+@wp.func
+def amips_edge_grad(e1: wp.vec3, e2: wp.vec3, e3: wp.vec3, dminv: wp.mat33):
+    """Return ``(amips(J), dE/de1, dE/de2, dE/de3)`` for edges ``e_i`` (columns of ``D_s``), ``J = D_s D_m^-1``.
+
+    Vector form of :func:`amips_energy_and_grad` (no 3x3 temporaries): the columns of ``J`` are
+    ``f_k = sum_i e_i Dminv[i, k]``, ``cof(J)`` has columns ``f1 x f2, f2 x f0, f0 x f1`` and
+    ``dE/de_i = sum_k (dE/dJ)_k Dminv[i, k]``.  Zero gradient and ``+inf`` for ``det J <= 0``.
+    """
+    f0 = e1 * dminv[0, 0] + e2 * dminv[1, 0] + e3 * dminv[2, 0]
+    f1 = e1 * dminv[0, 1] + e2 * dminv[1, 1] + e3 * dminv[2, 1]
+    f2 = e1 * dminv[0, 2] + e2 * dminv[1, 2] + e3 * dminv[2, 2]
+    c0 = wp.cross(f1, f2)
+    j = wp.dot(f0, c0)
+    zero = wp.vec3(0.0, 0.0, 0.0)
+    if j <= 0.0:
+        return wp.inf, zero, zero, zero
+    f = wp.dot(f0, f0) + wp.dot(f1, f1) + wp.dot(f2, f2)
+    jm = wp.pow(j, -2.0 / 3.0)
+    s = (2.0 / 3.0) * jm
+    q = s * f / (3.0 * j)
+    g0 = s * f0 - q * c0
+    g1 = s * f1 - q * wp.cross(f2, f0)
+    g2 = s * f2 - q * wp.cross(f0, f1)
+    ge1 = g0 * dminv[0, 0] + g1 * dminv[0, 1] + g2 * dminv[0, 2]
+    ge2 = g0 * dminv[1, 0] + g1 * dminv[1, 1] + g2 * dminv[1, 2]
+    ge3 = g0 * dminv[2, 0] + g1 * dminv[2, 1] + g2 * dminv[2, 2]
+    return f * jm / 3.0 - 1.0, ge1, ge2, ge3
+
+
 @wp.kernel
 def eval_tet_rest_inverse(
     # inputs:
@@ -90,13 +134,14 @@ def eval_tet_distortion_energy_grad(
     a = points[i0]
     dminv = rest_inverse[t]
     F = tet_edge_matrix(a, points[i1], points[i2], points[i3]) * dminv
-    energy_out[t] = weight * amips_energy(F)
-    if compute_grad != 0:
-        # rows of (dE/dD_s)^T = D_m^-1 (dE/dF)^T are the gradients of b, c, d
-        gt = weight * (dminv * wp.transpose(amips_grad(F)))
-        gb = gt[0]
-        gc = gt[1]
-        gd = gt[2]
+    if compute_grad == 0:
+        energy_out[t] = weight * amips_energy(F)
+    else:
+        e, ge1, ge2, ge3 = amips_edge_grad(points[i1] - a, points[i2] - a, points[i3] - a, dminv)
+        energy_out[t] = weight * e
+        gb = weight * ge1
+        gc = weight * ge2
+        gd = weight * ge3
         wp.atomic_add(grad_out, i0, -(gb + gc + gd))
         wp.atomic_add(grad_out, i1, gb)
         wp.atomic_add(grad_out, i2, gc)
@@ -130,13 +175,11 @@ def eval_tet_barrier_distortion_energy_grad(
     d = points[i3]
     x = tet_det(a, b, c, d)
     barrier_energy_out[t] = weight_barrier * orientation_barrier(x, v0)
-    dminv = rest_inverse[t]
-    F = tet_edge_matrix(a, b, c, d) * dminv
-    distortion_energy_out[t] = weight_distortion * amips_energy(F)
-    gt = weight_distortion * (dminv * wp.transpose(amips_grad(F)))
-    gb = gt[0]
-    gc = gt[1]
-    gd = gt[2]
+    e, ge1, ge2, ge3 = amips_edge_grad(b - a, c - a, d - a, rest_inverse[t])
+    distortion_energy_out[t] = weight_distortion * e
+    gb = weight_distortion * ge1
+    gc = weight_distortion * ge2
+    gd = weight_distortion * ge3
     if x > 0.0 and x < v0:
         s = weight_barrier * orientation_barrier_deriv(x, v0)
         gb += s * wp.cross(c - a, d - a)

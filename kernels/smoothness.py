@@ -80,6 +80,52 @@ def eval_laplacian_energy_grad(
 
 
 @wp.kernel
+def eval_laplacian_edge_energy_grad(
+    # inputs:
+    points: wp.array[wp.vec3],
+    offsets: wp.array[wp.int32],
+    neighbors: wp.array[wp.int32],
+    weight_laplacian: float,
+    weight_edge: float,
+    # outputs:
+    laplacian_energy_out: wp.array[float],
+    edge_energy_out: wp.array[float],
+    grad_out: wp.array[wp.vec3],
+):
+    """Volume Laplacian and edge term in one pass over the symmetric vertex CSR (row ``r`` = vertex ``r``).
+
+    Each undirected edge appears in both of its rows, so row ``r`` carries half of its edges' energy,
+    ``weight_edge / 2 * sum_j ||v_r - v_j||^2``, and the whole edge gradient of ``v_r``,
+    ``2 weight_edge sum_j (v_r - v_j)`` (no scatter).  The Laplacian part is
+    :func:`eval_laplacian_energy_grad`'s.
+    """
+    r = wp.tid()
+    start = offsets[r]
+    end = offsets[r + 1]
+    if end <= start:
+        laplacian_energy_out[r] = 0.0
+        edge_energy_out[r] = 0.0
+        return
+    n = float(end - start)
+    inv_n = 1.0 / n
+    xr = points[r]
+    acc = wp.vec3(0.0, 0.0, 0.0)
+    sq = float(0.0)
+    for k in range(start, end):
+        d = points[neighbors[k]] - xr
+        acc += d
+        sq += wp.dot(d, d)
+    res = acc * inv_n  # = mean(v_nbrs) - v_r
+    laplacian_energy_out[r] = weight_laplacian * wp.dot(res, res)
+    edge_energy_out[r] = 0.5 * weight_edge * sq
+    g = (2.0 * weight_laplacian) * res
+    wp.atomic_add(grad_out, r, -g - (2.0 * weight_edge) * acc)
+    gn = g * inv_n
+    for k in range(start, end):
+        wp.atomic_add(grad_out, neighbors[k], gn)
+
+
+@wp.kernel
 def eval_normal_energy_grad(
     # inputs:
     points: wp.array[wp.vec3],
@@ -169,6 +215,27 @@ def launch_laplacian_energy_grad(points: wp.array, row_vertex: wp.array, offsets
     wp.launch(eval_laplacian_energy_grad, dim=row_vertex.shape[0],
               inputs=[points, row_vertex, offsets, neighbors, float(weight), int(grad_out is not None)],
               outputs=[energy_out, g], device=device or points.device)
+
+
+def launch_laplacian_edge_energy_grad(points: wp.array, offsets: wp.array, neighbors: wp.array,
+                                      weight_laplacian: float, weight_edge: float, laplacian_energy_out: wp.array,
+                                      edge_energy_out: wp.array, grad_out: wp.array, *, device=None) -> None:
+    """Launch :func:`eval_laplacian_edge_energy_grad`.
+
+    Args:
+        points: Vertex positions, shape (vertex_count,), wp.vec3.
+        offsets: CSR offsets of every vertex's volume-edge neighbours, shape (vertex_count + 1,), wp.int32.
+        neighbors: Neighbour vertex ids, shape (2 edge_count,), wp.int32 (each edge in both rows).
+        weight_laplacian: Multiplier of the Laplacian (lambda_b * alpha).
+        weight_edge: Multiplier of the edge term (lambda_a).
+        laplacian_energy_out: Per-vertex Laplacian energy, shape (vertex_count,), float32 (overwritten).
+        edge_energy_out: Per-vertex half edge energy, shape (vertex_count,), float32 (overwritten).
+        grad_out: Vertex gradient, shape (vertex_count,), wp.vec3 (accumulated).
+        device: Warp device; defaults to ``points.device``.
+    """
+    wp.launch(eval_laplacian_edge_energy_grad, dim=offsets.shape[0] - 1,
+              inputs=[points, offsets, neighbors, float(weight_laplacian), float(weight_edge)],
+              outputs=[laplacian_energy_out, edge_energy_out, grad_out], device=device or points.device)
 
 
 def launch_normal_energy_grad(points: wp.array, faces: wp.array, face_pairs: wp.array, weight: float,

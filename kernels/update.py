@@ -52,6 +52,25 @@ def eval_axpy(
     y_out[i] = x[i] + alpha[0] * direction[i]
 
 
+@wp.kernel
+def eval_scale_rows(
+    # inputs:
+    direction: wp.array[wp.vec3],
+    scale: wp.array[float],
+    # outputs:
+    direction_out: wp.array[wp.vec3],
+):
+    """Write ``direction_out[i] = scale[i] * direction[i]`` (may alias ``direction``)."""
+    i = wp.tid()
+    direction_out[i] = scale[i] * direction[i]
+
+
+def launch_scale_rows(direction: wp.array, scale: wp.array, direction_out: wp.array, *, device=None) -> None:
+    """Launch :func:`eval_scale_rows` (all shape (vertex_count,))."""
+    wp.launch(eval_scale_rows, dim=direction.shape[0], inputs=[direction, scale], outputs=[direction_out],
+              device=device or direction.device)
+
+
 def launch_adam_direction(grad: wp.array, step: int, lr: float, m_out: wp.array, v_out: wp.array,
                           direction_out: wp.array, *, beta1: float = 0.9, beta2: float = 0.999,
                           eps: float = 1e-8, device=None) -> None:

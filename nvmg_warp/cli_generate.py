@@ -27,7 +27,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="shape class of the model: chair, table, lamp, bench, airplane (or 'all')")
     parser.add_argument("-n", type=int, default=8, help="number of shapes per category (default 8)")
     parser.add_argument("-o", "--output", required=True, help="output folder")
-    parser.add_argument("--steps", type=int, default=50, help="DDIM denoising steps (default 50; ddpm uses 1000)")
+    parser.add_argument("--steps", type=int, default=50,
+                        help="DDIM denoising steps (default 50; ddpm uses 1000)")
     parser.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim",
                         help="ddim: deterministic, fast (default); ddpm: ancestral, 1000 steps (paper)")
     parser.add_argument("--guidance", type=float, default=1.0,
@@ -83,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
     outdir = Path(args.output)
     outdir.mkdir(parents=True, exist_ok=True)
     show = not args.quiet and sys.stderr.isatty()
-    summary = {"categories": {}, "sampler": args.sampler, "steps": args.steps if args.sampler == "ddim" else 1000,
+    steps = args.steps if args.sampler == "ddim" else 1000
+    summary = {"categories": {}, "sampler": args.sampler, "steps": steps,
                "seed": args.seed, "device": device}
     for cat in cats:
         t0 = time.perf_counter()

@@ -85,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
     data, val = _load_data(args.data, args)
     classes = list(data.classes)
     cond = not args.unconditional
-    model_config = {"arch": args.arch, "resolution": data.resolution, "class_count": len(classes) if cond else 0}
+    class_count = len(classes) if cond else 0
+    model_config = {"arch": args.arch, "resolution": data.resolution, "class_count": class_count}
     if args.arch == "unet":
         model_config.update(base_channels=args.base_channels,
                             channel_mult=[int(m) for m in args.channel_mult.split(",")])

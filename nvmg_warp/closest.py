@@ -66,6 +66,31 @@ def eval_closest_point_hinted(
         found_out[i] = 0
 
 
+def _buried_faces(v: np.ndarray, f: np.ndarray, threshold: float, device) -> np.ndarray:
+    """Faces whose centroid has generalized winding number above ``threshold`` w.r.t. the whole mesh, (F,) bool."""
+    from .kernels.winding import launch_point_occupancy
+    from .surface import orient_consistently
+
+    fo = orient_consistently(v, f)
+    mesh = wp.Mesh(points=wp.array(v.astype(np.float32), dtype=wp.vec3, device=device),
+                   indices=wp.array(fo.astype(np.int32).ravel(), dtype=wp.int32, device=device),
+                   support_winding_number=True)
+    # The winding number is singular on the face itself: test both sides of the centroid.  An outer face
+    # has ~0 on one side; a buried face is inside (>= 1) on both.
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    extent = float(np.ptp(v, axis=0).max())
+    c = tri.mean(axis=1)
+    q = np.concatenate([c + 1e-4 * extent * n, c - 1e-4 * extent * n])
+    qw = wp.array(q.astype(np.float32), dtype=wp.vec3, device=device)
+    inside = wp.zeros(len(q), dtype=wp.int32, device=device)
+    dist = wp.zeros(len(q), dtype=float, device=device)
+    launch_point_occupancy(mesh, qw, 4.0 * extent + 1e-30, inside, dist, accuracy=2.0, threshold=threshold)
+    ins = inside.numpy().reshape(2, -1) == 1
+    return ins[0] & ins[1]
+
+
 class SurfaceClosestPoint:
     """Callable ``(N, 3) float64 -> (N, 3) float64`` returning the exact closest point on a triangle mesh.
 
@@ -73,6 +98,11 @@ class SurfaceClosestPoint:
         vertices: Surface vertices [m], shape (n, 3), float.
         faces: Triangles, shape (m, 3), integer; any orientation, may be open or self-intersecting.
         device: Warp device (``None``: Warp's default).
+        outer_only: Leave out the faces buried inside other parts of the same mesh (generalized winding
+            number of the face centroid above ``buried_threshold``; overlapping convex pieces,
+            self-intersecting unions): a solid's boundary cannot pass through them, and a deformed
+            surface pulled onto them folds.  Falls back to all faces if that would leave fewer than 1%.
+        buried_threshold: Winding-number threshold of ``outer_only`` (outer surface ~0.5, buried >= 1).
 
     Example:
         >>> import numpy as np
@@ -81,7 +111,7 @@ class SurfaceClosestPoint:
         [[0.333333, 0.333333, 0.333333]]
     """
 
-    def __init__(self, vertices, faces, *, device=None):
+    def __init__(self, vertices, faces, *, device=None, outer_only: bool = False, buried_threshold: float = 0.75):
         v = np.asarray(vertices, dtype=np.float64)
         f = np.asarray(faces)
         if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
@@ -97,6 +127,11 @@ class SurfaceClosestPoint:
         lo, hi = v.min(axis=0), v.max(axis=0)
         self.center = 0.5 * (lo + hi)
         self.extent = float(max(np.max(hi - lo), 1e-30))
+        if outer_only:
+            keep = ~_buried_faces(v - self.center, f, buried_threshold, self.device)
+            if keep.sum() >= max(1, len(f) // 100):
+                f = f[keep]
+        self.face_count = len(f)
         self._points = wp.array((v - self.center).astype(np.float32), dtype=wp.vec3, device=self.device)
         self._indices = wp.array(f.astype(np.int32).ravel(), dtype=wp.int32, device=self.device)
         self.mesh = wp.Mesh(points=self._points, indices=self._indices)

@@ -69,7 +69,9 @@ class DeformConfig:
         min_det_ratio: Floor of the step bound: no step lowers a tet's det below this fraction of the
             template cell det (far above float32 round-off), so the guarantee survives float32.
         snap_final: After the last step, move the surface vertices onto their closest points as far as
-            the flip-free bound allows (one guarded step).
+            the flip-free bound allows.
+        snap_rounds: Guarded rounds of that final snap (per-vertex fractions, then the exact global
+            bound; 1 round with every vertex free is the plain guarded step of earlier versions).
         check_gradient_eps: Finite-difference step of ``deform(check_gradients=True)`` [cells].
         flip_guard: Apply the exact flip-free step bound.  ``False`` only for ablations (paper table 3):
             tets may then invert and :func:`~nvmg_warp.optim.deform` returns them as they are.
@@ -86,7 +88,7 @@ class DeformConfig:
 
     steps: int = 80
     learning_rate: float = 0.1
-    learning_rate_final: float = 0.0005
+    learning_rate_final: float = 0.005
     weight_projection: float = 5.0
     weight_edge: float = 0.05
     weight_laplacian: float = 0.5
@@ -94,17 +96,18 @@ class DeformConfig:
     laplacian_beta: float = 0.5
     weight_normal: float = 0.05
     weight_orientation: float = 100.0
-    weight_distortion: float = 0.0
-    barrier_v0_ratio: float = 0.8
-    barrier_v0_ratio_final: float = 0.8
-    weight_projection_final: float = 5.0
-    noise_k0: float = 0.1
+    weight_distortion: float = 3.0
+    barrier_v0_ratio: float = 0.1
+    barrier_v0_ratio_final: float = 0.1
+    weight_projection_final: float = 15.0
+    noise_k0: float = 0.02
     noise_halving_steps: int = 10
     noise_free_steps: int = 0
     projection_eps: float = 1e-3
     keep_fraction: float = 0.1
     min_det_ratio: float = 1e-3
-    snap_final: bool = True
+    snap_final: bool = False
+    snap_rounds: int = 1
     check_gradient_eps: float = 1e-2
     flip_guard: bool = True
 
@@ -117,6 +120,8 @@ class DeformConfig:
             raise ConfigError(f"deform.steps must be >= 0, got {self.steps}")
         if self.noise_halving_steps < 1:
             raise ConfigError(f"deform.noise_halving_steps must be >= 1, got {self.noise_halving_steps}")
+        if self.snap_rounds < 1:
+            raise ConfigError(f"deform.snap_rounds must be >= 1, got {self.snap_rounds}")
         if self.noise_free_steps < 0:
             raise ConfigError(f"deform.noise_free_steps must be >= 0, got {self.noise_free_steps}")
         for name in ("learning_rate", "learning_rate_final", "barrier_v0_ratio", "barrier_v0_ratio_final", "min_det_ratio",

@@ -201,10 +201,14 @@ class DeformProblem:
         self.targets = wp.zeros(len(s), dtype=wp.vec3, device=dev)
         self.noise = wp.zeros(len(s), dtype=wp.vec3, device=dev)
         self.alpha = wp.zeros(1, dtype=float, device=dev)
+        self.vertex_alpha = wp.zeros(len(p), dtype=float, device=dev)
+        self.snap_direction = wp.zeros_like(self.x)
+        self.minus_one = wp.full(1, -1.0, dtype=float, device=dev)
         self.det = wp.zeros(len(t), dtype=float, device=dev)
         self.e = {
             "projection": wp.zeros(len(s), dtype=float, device=dev),
             "edge": wp.zeros(len(edges), dtype=float, device=dev),
+            "edge_rows": wp.zeros(len(p), dtype=float, device=dev),  # per-vertex halves (fused kernel)
             "laplacian_volume": wp.zeros(len(p), dtype=float, device=dev),
             "laplacian_surface": wp.zeros(len(s), dtype=float, device=dev),
             "normal": wp.zeros(len(pairs), dtype=float, device=dev),
@@ -262,9 +266,15 @@ class DeformProblem:
             self.grad.zero_()
         projection.launch_projection_energy_grad(x, self.surface_vertices, self.targets, self.noise, self.noise_k,
                                                  c.projection_eps, self.weight_projection, self.e["projection"], g)
-        smoothness.launch_edge_energy_grad(x, self.edges, c.weight_edge, self.e["edge"], g)
-        smoothness.launch_laplacian_energy_grad(x, self.rows_v, self.off_v, self.nb_v,
-                                                c.weight_laplacian * c.laplacian_alpha, self.e["laplacian_volume"], g)
+        if grad:  # volume Laplacian + edge term in one pass over the vertex CSR
+            smoothness.launch_laplacian_edge_energy_grad(x, self.off_v, self.nb_v, c.weight_laplacian * c.laplacian_alpha,
+                                                         c.weight_edge, self.e["laplacian_volume"],
+                                                         self.e["edge_rows"], g)
+        else:
+            smoothness.launch_edge_energy_grad(x, self.edges, c.weight_edge, self.e["edge"], g)
+            smoothness.launch_laplacian_energy_grad(x, self.rows_v, self.off_v, self.nb_v,
+                                                    c.weight_laplacian * c.laplacian_alpha,
+                                                    self.e["laplacian_volume"], g)
         smoothness.launch_laplacian_energy_grad(x, self.rows_s, self.off_s, self.nb_s,
                                                 c.weight_laplacian * c.laplacian_beta, self.e["laplacian_surface"], g)
         smoothness.launch_normal_energy_grad(x, self.faces, self.pairs, c.weight_normal, self.e["normal"], g)
@@ -278,7 +288,10 @@ class DeformProblem:
                                                          self.e["distortion"])
         if not energy:
             return None
-        return {k: _sum(a) for k, a in self.e.items()}
+        out = {k: _sum(self.e[k]) for k in TERMS}
+        if grad:
+            out["edge"] = _sum(self.e["edge_rows"])
+        return out
 
     def min_det(self, x: wp.array) -> float:
         """Smallest tet det at ``x`` [cells^3]."""
@@ -295,6 +308,32 @@ class DeformProblem:
         update.launch_axpy(self.x, direction, self.alpha, self.x_trial)
         self.x, self.x_trial = self.x_trial, self.x
         return float(self.alpha.numpy()[0])
+
+
+    def snap(self, direction: wp.array, *, rounds: int = 1) -> float:
+        """Move ``self.x`` toward ``self.x + direction`` in ``rounds`` guarded steps with per-vertex fractions.
+
+        Each round scales every vertex's move by the smallest bound of its tets (so one badly placed
+        tet holds back only its own vertices), then applies the scaled move through the exact global
+        flip-free bound (:meth:`flip_free_step`), which keeps the no-flip guarantee; the remaining
+        move is retried in the next round.  Returns the global fraction of the last round.
+        """
+        c = self.config
+        alpha = 1.0
+        for _ in range(max(int(rounds), 1)):
+            if c.flip_guard:
+                barrier.launch_tet_step_bound_vertex(self.x, direction, self.tets, c.keep_fraction, 1.0,
+                                                     self.vertex_alpha, det_floor=c.min_det_ratio)
+                update.launch_scale_rows(direction, self.vertex_alpha, self.x_trial)
+                wp.copy(self.snap_direction, self.x_trial)
+            else:
+                wp.copy(self.snap_direction, direction)
+            x_before = wp.clone(self.x)
+            alpha = self.flip_free_step(self.snap_direction)
+            # remaining move: direction -= (x_after - x_before)
+            update.launch_axpy(self.x, x_before, self.minus_one, self.x_trial)
+            update.launch_axpy(direction, self.x_trial, self.minus_one, direction)
+        return alpha
 
 
 def _sum(a: wp.array) -> float:
@@ -328,17 +367,21 @@ _WEIGHTS = ("weight_projection", "weight_edge", "weight_laplacian", "laplacian_a
             "weight_normal", "weight_orientation", "weight_distortion")
 
 
-def gradient_check(problem: DeformProblem, *, eps: float = 1e-3, seed: int = 0) -> dict[str, float]:
+def gradient_check(problem: DeformProblem, *, eps: float = 1e-3, seed: int = 0,
+                   jitter: float = 0.05) -> dict[str, float]:
     """Central finite-difference check of every term's analytic gradient along a random unit direction.
 
-    Each term is checked alone (the other weights set to 0) at ``problem.x`` with the current targets
-    and noise.  Energies are float32 per element (summed in float64), so expect ~1e-3 agreement.
+    Each term is checked alone (the other weights set to 0) at ``problem.x`` plus a random jitter of
+    ``jitter`` cells per coordinate (the template itself is the distortion's minimum, where the gradient
+    is 0 and a relative check is meaningless), with the current targets and noise; ``problem.x`` is
+    restored afterwards.  Energies are float32 per element (summed in float64), so expect ~1e-3 agreement.
 
     Returns:
         ``{term: |fd - analytic| / max(|fd|, |analytic|, 1e-6)}``.
     """
     rng = np.random.default_rng(seed)
-    x0 = problem.x.numpy().copy()
+    x_saved = problem.x.numpy().copy()
+    x0 = (x_saved + jitter * rng.uniform(-1.0, 1.0, x_saved.shape)).astype(np.float32)
     u = rng.standard_normal(x0.shape)
     u /= np.linalg.norm(u)
     saved = problem.config
@@ -360,7 +403,7 @@ def gradient_check(problem: DeformProblem, *, eps: float = 1e-3, seed: int = 0) 
             problem.weight_projection = wp_saved
     finally:
         problem.config = saved
-        problem.x.assign(x0)
+        problem.x.assign(x_saved)
     return out
 
 
@@ -430,7 +473,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         dloc = np.zeros((prob.vertex_count, 3), dtype=np.float32)
         dloc[prob.surface_vertices_np] = (prob.to_local(h) - prob.to_local(xs)).astype(np.float32)
         prob.direction.assign(dloc)
-        prob.flip_free_step(prob.direction)
+        prob.snap(prob.direction, rounds=cfg.snap_rounds)
     out = prob.points_world()
     d = _dets64(prob.to_local(out), np.asarray(tets, dtype=np.int64))
     if cfg.flip_guard and not (d > 0).all():  # pragma: no cover - guarded by the step bound; float32 -> float64 round-off only

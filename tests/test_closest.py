@@ -53,6 +53,32 @@ def test_open_multipart_surface_vs_brute_force(device):
     np.testing.assert_allclose(np.linalg.norm(got - q, axis=1), np.linalg.norm(want - q, axis=1), atol=1e-5)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_outer_only_drops_buried_faces_and_stays_exact(device):
+    """Two overlapping closed boxes: ``outer_only`` drops the faces inside the other box, and the
+    query is exact on the remaining (outer) faces; a repeated query (warm start) gives the same points."""
+    box = trimesh.creation.box()
+    v1, f1 = np.asarray(box.vertices), np.asarray(box.faces)
+    v = np.vstack([v1, v1 + 0.5])
+    f = np.vstack([f1, f1 + len(v1)])
+    cp = SurfaceClosestPoint(v, f, device=device, outer_only=True)
+    assert 0 < cp.face_count < len(f)
+    kept = np.asarray(cp._indices.numpy()).reshape(-1, 3)
+    c = v[kept].mean(axis=1)
+    inside_other = np.where(kept[:, :1] < 8, np.all(np.abs(c - 0.5) < 0.5 - 1e-9, axis=1, keepdims=True),
+                            np.all(np.abs(c) < 0.5 - 1e-9, axis=1, keepdims=True))[:, 0]
+    assert not inside_other.any()
+    rng = np.random.default_rng(2)
+    q = rng.uniform(-1.0, 1.5, (50, 3))
+    got = cp(q)
+    want = _brute_force(q, v, kept)
+    np.testing.assert_allclose(np.linalg.norm(got - q, axis=1), np.linalg.norm(want - q, axis=1), atol=1e-5)
+    again = cp(q + 1e-3)
+    want2 = _brute_force(q + 1e-3, v, kept)
+    np.testing.assert_allclose(np.linalg.norm(again - q - 1e-3, axis=1),
+                               np.linalg.norm(want2 - q - 1e-3, axis=1), atol=1e-5)
+
+
 def test_rejects_bad_input_and_handles_empty_query():
     with pytest.raises(InvalidMeshError):
         SurfaceClosestPoint(np.zeros((3, 2)), np.array([[0, 1, 2]]))

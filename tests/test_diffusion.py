@@ -105,7 +105,8 @@ def test_loss_is_scalar_and_near_one_at_init():
     """With zero-initialised output layers eps_phi = 0, so L_ddpm starts at E[eps²] = 1."""
     d = GaussianDiffusion()
     x0, y = _fixed_batch()
-    loss = d.loss(_tiny(), x0, y, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        loss = d.loss(_tiny(), x0, y, generator=torch.Generator().manual_seed(0))
     assert loss.shape == () and 0.8 < float(loss) < 1.2
 
 

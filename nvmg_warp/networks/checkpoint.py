@@ -24,7 +24,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..errors import CheckpointError
+from nvmg_warp.errors import CheckpointError
+
 from .diffusion import GaussianDiffusion
 from .unet3d import build_model
 
@@ -77,7 +78,7 @@ def save_checkpoint(
         "ema_updates": int(ema_updates),
         "extra": extra or {},
     }
-    from .._io import write_atomic
+    from nvmg_warp._io import write_atomic
 
     return write_atomic(path, lambda p: torch.save(payload, p))
 

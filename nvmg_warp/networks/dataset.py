@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InvalidVoxelError
+from nvmg_warp.errors import InvalidVoxelError
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,7 @@ class VoxelDataset:
 
 def save_dataset(path: str | os.PathLike, data: VoxelDataset) -> Path:
     """Write ``data`` as a bit-packed ``.npz`` atomically; returns the path."""
-    from .._io import write_atomic
+    from nvmg_warp._io import write_atomic
 
     n = data.occupancy.shape[0]
     packed = np.packbits(data.occupancy.reshape(n, -1), axis=1)
@@ -95,5 +95,7 @@ def concat(datasets: list[VoxelDataset]) -> VoxelDataset:
     for d in datasets:
         classes += [c for c in d.classes if c not in classes]
     occ = np.concatenate([d.occupancy for d in datasets])
-    lab = np.concatenate([np.array([classes.index(d.classes[i]) for i in d.labels], np.int64) for d in datasets])
+    lab = np.concatenate(
+        [np.array([classes.index(d.classes[i]) for i in d.labels], np.int64) for d in datasets]
+    )
     return VoxelDataset(occ, lab, tuple(classes))

@@ -183,7 +183,9 @@ class GaussianDiffusion:
             beta, alpha = float(self.betas[t]), float(self.alphas[t])
             if clip:
                 x0 = self.predict_x0(x, t, eps).clamp(-1.0, 1.0)
-                mean = (abar_prev**0.5 * beta / (1 - abar)) * x0 + (alpha**0.5 * (1 - abar_prev) / (1 - abar)) * x
+                c0 = abar_prev**0.5 * beta / (1 - abar)
+                ct = alpha**0.5 * (1 - abar_prev) / (1 - abar)
+                mean = c0 * x0 + ct * x
             else:
                 mean = (x - beta / (1 - abar) ** 0.5 * eps) / alpha**0.5
             if t > 0:

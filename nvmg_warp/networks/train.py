@@ -24,7 +24,8 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from ..errors import CheckpointError
+from nvmg_warp.errors import CheckpointError
+
 from .checkpoint import check_compatible, load_checkpoint, save_checkpoint
 from .diffusion import GaussianDiffusion
 from .ema import EMA
@@ -291,14 +292,16 @@ def train_diffusion(
     if ddp:
         from torch.nn.parallel import DistributedDataParallel
 
-        train_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        ids = [device.index] if device.type == "cuda" else None
+        train_model = DistributedDataParallel(model, device_ids=ids)
 
     data = torch.from_numpy(occupancy.astype(np.uint8)).to(device)
     lab = torch.from_numpy(np.asarray(labels, np.int64)).to(device) if labels is not None else None
     val_data = val_lab = None
     if val_occupancy is not None:
         val_data = torch.from_numpy(val_occupancy.astype(np.uint8)).to(device)
-        val_lab = torch.from_numpy(np.asarray(val_labels, np.int64)).to(device) if val_labels is not None else None
+        if val_labels is not None:
+            val_lab = torch.from_numpy(np.asarray(val_labels, np.int64)).to(device)
     per_rank = max(1, cfg.batch_size // world)
     gen = torch.Generator(device=device).manual_seed(cfg.seed * 1000003 + rank * 7919 + step)
     out_dir = Path(out_dir)

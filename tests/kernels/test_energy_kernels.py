@@ -235,3 +235,21 @@ def test_step_bound_never_crosses_zero(device, mesh):
     barrier.launch_tet_step_bound(vec3(x, device), vec3(np.tile([5.0, 0, 0], (len(x), 1)), device), i32(t, device),
                                   0.1, 1.0, alpha)
     assert float(alpha.numpy()[0]) == 1.0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_fused_laplacian_edge_kernel_equals_separate_terms(device, mesh):
+    """The fused volume Laplacian + edge kernel gives the two terms' totals and their summed gradient."""
+    x = mesh["x"]
+    V = len(x)
+    g = _grad_buf(V, device)
+    el = wp.zeros(V, dtype=float, device=device)
+    ee = wp.zeros(V, dtype=float, device=device)
+    smoothness.launch_laplacian_edge_energy_grad(vec3(x, device), i32(mesh["off_v"], device), i32(mesh["nb_v"], device),
+                                                 0.6, 0.3, el, ee, g)
+    rl, gl = ref.laplacian(x, np.arange(V), mesh["off_v"], mesh["nb_v"], 0.6)
+    re, ge = ref.edge(x, mesh["edges"], 0.3)
+    np.testing.assert_allclose(el.numpy(), rl, rtol=1e-5, atol=1e-6 * rl.max())
+    np.testing.assert_allclose(np.sum(ee.numpy(), dtype=np.float64), re.sum(), rtol=1e-5)
+    rg = gl + ge
+    np.testing.assert_allclose(g.numpy(), rg, rtol=1e-4, atol=1e-5 * np.abs(rg).max())

@@ -1,0 +1,41 @@
+"""``nvmg-warp generate`` with the shipped default weights (fresh install, no training), few steps."""
+
+import numpy as np
+import pytest
+
+from nvmg_warp.cli import main
+from nvmg_warp.generate import DEFAULT_WEIGHTS, available_categories
+
+
+def test_shipped_weights_load_and_know_the_five_classes():
+    assert DEFAULT_WEIGHTS.is_file(), "shipped weights missing from nvmg_warp/assets"
+    assert DEFAULT_WEIGHTS.stat().st_size < 10e6  # small fp16 export
+    assert available_categories() == ["chair", "table", "lamp", "bench", "airplane"]
+
+
+def test_generate_cli_writes_npy_and_preview(tmp_path):
+    rc = main(["generate", "--category", "chair", "-n", "2", "-o", str(tmp_path), "--steps", "3",
+               "--seed", "1", "--quiet"])
+    assert rc == 0
+    for i in range(2):
+        g = np.load(tmp_path / f"chair_{i}.npy")
+        assert g.shape == (32, 32, 32) and g.dtype == bool
+    assert (tmp_path / "chair_preview.png").stat().st_size > 500
+    assert not list(tmp_path.glob(".*tmp*"))  # atomic writes leave no temporaries
+    # same seed -> same grids
+    rc = main(["generate", "--category", "chair", "-n", "1", "-o", str(tmp_path / "again"), "--steps", "3",
+               "--seed", "1", "--quiet"])
+    assert rc == 0
+    again = np.load(tmp_path / "again" / "chair_0.npy")
+    np.testing.assert_array_equal(again, np.load(tmp_path / "chair_0.npy"))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--category", "spaceship"], "unknown category"),
+    (["--category", "chair", "-n", "0"], "-n must be"),
+    (["--category", "chair", "--weights", "/nonexistent.pt"], "not found"),
+])
+def test_generate_cli_bad_input_exits_2(tmp_path, capsys, argv, message):
+    rc = main(["generate", "-o", str(tmp_path), "--steps", "2", *argv])
+    assert rc == 2
+    assert message in capsys.readouterr().err
