@@ -565,7 +565,7 @@ def _mesh_it(kind: str, data, resolution: int, *, device, seed, config, deform: 
 
 def generate_sim_body(source, *, resolution: int | None = None, target_tets: int | None = None,
                       device: str | None = None, seed: int = 0, scale: float = 1.0,
-                      density: float = 1000.0, mass: float | None = None, young: float = 2e5,
+                      density: float = 1000.0, mass: float | None = None, young: float = 1e6,
                       poisson: float = 0.3, damping: float = 1e-3,
                       min_volume_ratio: float = DEFAULT_MIN_VOLUME_RATIO, name: str | None = None,
                       config=None, deform: bool = True, check: bool = True,

@@ -40,8 +40,11 @@ class FlexMaterial:
     """Material and contact parameters of a flexcomp soft body (SI units).
 
     Defaults chosen by measurement (benchmarks/bench_sim.py, tests/test_sim.py): a 0.1 m body at
-    1000 kg/m^3 with ``young=2e5`` sags about 1 % under its own weight, never inverts a tet when
-    dropped from 5 cm, and its rest volume stays within 2 % of the exported volume.
+    1000 kg/m^3 with ``young=1e6`` (a soft rubber) holds its shape under its own weight, keeps every
+    tet above 90 % of its rest volume when dropped from 5 cm, and its rest volume stays within 0.1 %
+    of the exported volume. At ``2e5`` one of 22 benchmark bodies (random_urdfs/456, 450 tets)
+    inverted a tet on impact and another dipped to 35 % of a tet's rest volume; at ``1e6`` the
+    same body stays above 93 %, for about 1.4x the time per step.
 
     Attributes:
         young: Young's modulus [Pa]. Higher: stiffer, less sag; past ~1e7 Pa at a 2 ms step the
@@ -63,7 +66,7 @@ class FlexMaterial:
         rgba: Colour.
     """
 
-    young: float = 2e5
+    young: float = 1e6
     poisson: float = 0.3
     damping: float = 1e-3
     density: float = 1000.0
