@@ -15,10 +15,19 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from .cli import add_common_args
 from .errors import NvmgError
 
 VOXEL_SUFFIXES = (".npy", ".binvox")
+
+#: Proper rotations taking the named axis onto +z (y-up: (x, y, z) -> (x, -z, y)).
+UP_ROTATIONS = {
+    "x": np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
+    "y": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]),
+    "z": np.eye(3),
+}
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -33,6 +42,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format", default="vtu",
                         help="tet mesh format without --for-sim: vtu, msh (gmsh 4.1), gmsh22, abaqus, medit")
     parser.add_argument("--scale", type=float, default=1.0, help="factor from input units to metres (--for-sim)")
+    parser.add_argument("--up", choices=("x", "y", "z"), default="z",
+                        help="--for-sim: the input's up axis, rotated onto MuJoCo's +z (default z)")
     parser.add_argument("--config", default=None, help="TOML file with a [deform] table")
     parser.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
@@ -80,7 +91,11 @@ def mesh_one(path: Path, outdir: Path, args, cfg, callback=None) -> dict:
     if args.for_sim:
         from .sim import generate_sim_body, write_sim_outputs
 
-        body = generate_sim_body(str(path), resolution=args.resolution, target_tets=args.target_tets,
+        source = str(path)
+        if getattr(args, "up", "z") != "z" and path.suffix.lower() not in VOXEL_SUFFIXES:
+            v, f = load_surface(path)
+            source = (v @ UP_ROTATIONS[args.up].T, f)
+        body = generate_sim_body(source, resolution=args.resolution, target_tets=args.target_tets,
                                  device=args.device, seed=args.seed, scale=args.scale, config=cfg, name=name)
         files = write_sim_outputs(body, outdir, name)
         q = body.quality if isinstance(body.quality, dict) else body.quality.to_dict()
@@ -112,7 +127,7 @@ def mesh_one(path: Path, outdir: Path, args, cfg, callback=None) -> dict:
             "tri_aspect_ratio_mean": report["tri_aspect_ratio"]["mean"]}
 
 
-_JOB_KEYS = ("for_sim", "resolution", "target_tets", "device", "seed", "scale", "format")
+_JOB_KEYS = ("for_sim", "resolution", "target_tets", "device", "seed", "scale", "format", "up")
 
 
 def _mesh_job(path: str, outdir: str, opts: dict, cfg) -> tuple[str, object]:

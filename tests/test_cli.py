@@ -169,3 +169,19 @@ def test_batch_on_dask_cluster_matches_local_processes(tmp_path, data_dir, capsy
     local, dask_ = _reports(tmp_path / "local"), _reports(tmp_path / "dask")
     assert sorted(local) == ["cone.quality.json", "cube.quality.json"]
     assert local == dask_
+
+
+def test_for_sim_up_axis_rotates_onto_z(tmp_path, data_dir, capsys):
+    import meshio
+    import trimesh
+
+    out = tmp_path / "sim"
+    rc = main(["mesh", str(data_dir / "racecar_meshes_cone.obj"), "-o", str(out), "--for-sim", "--up", "y",
+               "--target-tets", "400", "--steps", "10", "--quiet"])
+    assert rc == 0
+    for suffix in (".msh", ".xml", ".body.xml", ".vtu", "_surface.obj", ".quality.json", ".png"):
+        assert (out / f"racecar_meshes_cone{suffix}").is_file(), suffix
+    src = trimesh.load(data_dir / "racecar_meshes_cone.obj", force="mesh").extents
+    got = np.ptp(meshio.read(out / "racecar_meshes_cone.vtu").points, axis=0)
+    # the input's y extent is now along z (proportions kept; the mesh is within a voxel of the input)
+    np.testing.assert_allclose(got / got.max(), src[[0, 2, 1]] / src.max(), atol=0.12)
