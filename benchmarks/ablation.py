@@ -1,7 +1,8 @@
 """Loss ablation of the deformation (paper appendix, tables 3 and 4) on real meshes.
 
 Variants: one-step closest-point mapping; L_proj; robust L_proj (noise); L_proj + R_smooth;
-L_proj + R_orientation; L_proj + R_smooth + R_orientation; All (+ noise).  The variants without the
+L_proj + R_orientation; L_proj + R_smooth + R_orientation; All (+ noise) -- the paper's energy -- and
+All + R_distortion (the scale-invariant AMIPS shape term, our defaults).  The variants without the
 orientation term also run without the flip-free step bound (``flip_guard=False``), as in the paper,
 where only the barrier prevents flips.  Table: triangle and tet aspect ratio (mean of means / median of
 mins / median of maxes, as in the paper), min dihedral (median), flipped triangles and tets and
@@ -28,19 +29,25 @@ from nvmg_warp.config import DeformConfig  # noqa: E402
 from nvmg_warp.optim import deform  # noqa: E402
 
 _OFF = dict(weight_edge=0.0, weight_laplacian=0.0, weight_normal=0.0)
+_NO_DIST = dict(weight_distortion=0.0)
 
 
 def variants(base: DeformConfig) -> dict[str, DeformConfig | None]:
-    """The paper's ablation rows as configs (None = one-step closest-point mapping)."""
+    """The paper's ablation rows as configs (None = one-step closest-point mapping), plus our distortion term.
+
+    The paper's rows run without the distortion term (the paper's energy); "All (paper)" is the paper's
+    full energy with our schedule, "All + R_distortion" the defaults.
+    """
     no_orient = dict(weight_orientation=0.0, flip_guard=False)
     return {
         "one-step closest-point mapping": None,
-        "L_proj": base.replace(**_OFF, **no_orient, noise_k0=0.0),
-        "robust L_proj": base.replace(**_OFF, **no_orient),
-        "L_proj + R_smooth": base.replace(**no_orient, noise_k0=0.0),
-        "L_proj + R_orientation": base.replace(**_OFF, noise_k0=0.0),
-        "L_proj + R_smooth + R_orientation": base.replace(noise_k0=0.0),
-        "All": base,
+        "L_proj": base.replace(**_OFF, **no_orient, **_NO_DIST, noise_k0=0.0),
+        "robust L_proj": base.replace(**_OFF, **no_orient, **_NO_DIST),
+        "L_proj + R_smooth": base.replace(**no_orient, **_NO_DIST, noise_k0=0.0),
+        "L_proj + R_orientation": base.replace(**_OFF, **_NO_DIST, noise_k0=0.0),
+        "L_proj + R_smooth + R_orientation": base.replace(**_NO_DIST, noise_k0=0.0),
+        "All (paper)": base.replace(**_NO_DIST),
+        "All + R_distortion (defaults)": base,
     }
 
 

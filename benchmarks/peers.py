@@ -414,6 +414,26 @@ def summary_rows(results: list[dict], peers: list[str]) -> list[dict]:
     return rows
 
 
+def common_meshes(results: list[dict], peers: list[str]) -> list[str]:
+    """Meshes on which every peer succeeded (a like-for-like subset for the medians)."""
+    meshes = sorted({r["mesh"] for r in results})
+    return [m for m in meshes
+            if all(any(r["mesh"] == m and r["peer"] == p and r.get("ok") for r in results) for p in peers)]
+
+
+def print_tables(results: list[dict], peers: list[str], header: str) -> None:
+    """Summary over all meshes, summary over the meshes every peer meshed, and the per-mesh table."""
+    print(header + "\n")
+    print("All meshes (medians over each peer's successful runs):\n")
+    print(markdown(summary_rows(results, peers)))
+    common = common_meshes(results, peers)
+    print(f"\nMeshes every peer meshed ({len(common)}: {', '.join(common) or 'none'}):\n")
+    if common:
+        print(markdown(summary_rows([r for r in results if r["mesh"] in common], peers)))
+    print()
+    print(per_mesh_markdown(results, peers))
+
+
 def markdown(rows: list[dict]) -> str:
     cols = [("peer", "peer"), ("success", "success"), ("wall_s", "wall [s]"), ("tets", "tets"),
             ("tet_ar_mean", "tetAR mean"), ("tet_ar_max", "tetAR max"),
@@ -482,11 +502,10 @@ def main(argv=None) -> int:
         return worker(args)
     if args.report:
         d = json.loads(Path(args.report).read_text())
-        print(f"Peers on {len(d['meshes'])} meshes at resolution {d['resolution']}; "
-              f"machine: {d['machine']}\n")
-        print(markdown(d["summary"]))
-        print()
-        print(per_mesh_markdown(d["runs"], [r["peer"] for r in d["summary"]]))
+        print_tables(d["runs"], [r["peer"] for r in d["summary"]],
+                     f"Peers on {len(d['meshes'])} meshes at resolution {d['resolution']} "
+                     f"(L = longest bbox side of the input; timeout {d['timeout_s']} s). "
+                     f"Machine: {d['machine']}")
         return 0
     meshes = args.meshes or sorted(glob.glob(DEFAULT_MESHES), key=os.path.getsize)  # small first
     if not meshes:
@@ -512,13 +531,8 @@ def main(argv=None) -> int:
             print(f"{peer:9s} {Path(m).name:45s} {status}", file=sys.stderr, flush=True)
             if args.out:
                 _write_json(args, meshes, peers, results)
-    rows = summary_rows(results, peers)
-    machine = _machine()
-    print(f"Peers on {len(meshes)} meshes at resolution {args.resolution} (medians over successful runs; "
-          f"L = longest bbox side of the input). Machine: {machine}\n")
-    print(markdown(rows))
-    print()
-    print(per_mesh_markdown(results, peers))
+    print_tables(results, peers, f"Peers on {len(meshes)} meshes at resolution {args.resolution} "
+                 f"(L = longest bbox side of the input; timeout {args.timeout} s). Machine: {_machine()}")
     if args.out:
         _write_json(args, meshes, peers, results)
     return 0

@@ -57,6 +57,26 @@ def orientation_barrier_deriv(x: float, v0: float):
 
 
 @wp.func
+def det_cubic(e1: wp.vec3, e2: wp.vec3, e3: wp.vec3, f1: wp.vec3, f2: wp.vec3, f3: wp.vec3):
+    """Return ``(c0, c1, c2, c3)`` with ``det[e1 + s f1, e2 + s f2, e3 + s f3] = c0 + c1 s + c2 s^2 + c3 s^3``.
+
+    Six cross products: the cofactor columns ``n_i`` of ``E`` and ``m_i`` of ``F`` give
+    ``c1 = sum f_i . n_i`` and ``c2 = sum e_i . m_i``.
+    """
+    n1 = wp.cross(e2, e3)
+    n2 = wp.cross(e3, e1)
+    n3 = wp.cross(e1, e2)
+    m1 = wp.cross(f2, f3)
+    m2 = wp.cross(f3, f1)
+    m3 = wp.cross(f1, f2)
+    c0 = wp.dot(e1, n1)
+    c1 = wp.dot(f1, n1) + wp.dot(f2, n2) + wp.dot(f3, n3)
+    c2 = wp.dot(e1, m1) + wp.dot(e2, m2) + wp.dot(e3, m3)
+    c3 = wp.dot(f1, m1)
+    return c0, c1, c2, c3
+
+
+@wp.func
 def cubic_lower_root(c0: float, c1: float, c2: float, c3: float, target: float, alpha_max: float):
     """Largest step ``t`` in ``[0, alpha_max]`` with ``c0 + c1 t - |c2| t^2 - |c3| t^3 >= target`` on all of [0, t].
 

@@ -12,6 +12,7 @@ import warp as wp
 
 from ._tet import (
     cubic_lower_root,
+    det_cubic,
     orientation_barrier,
     orientation_barrier_deriv,
     tet_det,
@@ -118,13 +119,10 @@ def eval_tet_step_bound(
     f1 = direction[tets[t, 1]] - pa
     f2 = direction[tets[t, 2]] - pa
     f3 = direction[tets[t, 3]] - pa
-    c0 = wp.dot(e1, wp.cross(e2, e3))
+    c0, c1, c2, c3 = det_cubic(e1, e2, e3, f1, f2, f3)
     if c0 <= 0.0:
         wp.atomic_min(alpha_out, 0, 0.0)
         return
-    c1 = wp.dot(f1, wp.cross(e2, e3)) + wp.dot(e1, wp.cross(f2, e3)) + wp.dot(e1, wp.cross(e2, f3))
-    c2 = wp.dot(e1, wp.cross(f2, f3)) + wp.dot(f1, wp.cross(e2, f3)) + wp.dot(f1, wp.cross(f2, e3))
-    c3 = wp.dot(f1, wp.cross(f2, f3))
     target = wp.max(keep_fraction * c0, wp.min(det_floor, c0))
     s = cubic_lower_root(c0, c1, c2, c3, target, alpha_max)
     if s < alpha_max:
@@ -160,12 +158,9 @@ def eval_tet_step_bound_vertex(
     f1 = direction[i1] - pa
     f2 = direction[i2] - pa
     f3 = direction[i3] - pa
-    c0 = wp.dot(e1, wp.cross(e2, e3))
+    c0, c1, c2, c3 = det_cubic(e1, e2, e3, f1, f2, f3)
     s = float(0.0)
     if c0 > 0.0:
-        c1 = wp.dot(f1, wp.cross(e2, e3)) + wp.dot(e1, wp.cross(f2, e3)) + wp.dot(e1, wp.cross(e2, f3))
-        c2 = wp.dot(e1, wp.cross(f2, f3)) + wp.dot(f1, wp.cross(e2, f3)) + wp.dot(f1, wp.cross(f2, e3))
-        c3 = wp.dot(f1, wp.cross(f2, f3))
         target = wp.max(keep_fraction * c0, wp.min(det_floor, c0))
         s = cubic_lower_root(c0, c1, c2, c3, target, alpha_max)
     if s < alpha_max:

@@ -86,7 +86,7 @@ class DeformConfig:
 
     SECTION: ClassVar[str] = "deform"
 
-    steps: int = 80
+    steps: int = 60
     learning_rate: float = 0.1
     learning_rate_final: float = 0.005
     weight_projection: float = 5.0
@@ -99,7 +99,7 @@ class DeformConfig:
     weight_distortion: float = 3.0
     barrier_v0_ratio: float = 0.1
     barrier_v0_ratio_final: float = 0.1
-    weight_projection_final: float = 15.0
+    weight_projection_final: float = 20.0
     noise_k0: float = 0.02
     noise_halving_steps: int = 10
     noise_free_steps: int = 0

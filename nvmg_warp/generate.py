@@ -19,6 +19,8 @@ from .errors import CheckpointError, ConfigError
 #: The shipped default checkpoint.
 DEFAULT_WEIGHTS = Path(__file__).parent / "assets" / "diffusion_voxels32_fp16.pt"
 SAMPLERS = ("ddim", "ddpm")
+#: Grid size returned by :func:`generate_voxels` (models trained coarser are upsampled to it).
+OUTPUT_RESOLUTION = 32
 
 
 def default_weights_path() -> Path:
@@ -84,7 +86,8 @@ def generate_voxels(
         callback: Called as ``callback(grids_done, n)``.
 
     Returns:
-        Occupancy, shape (n, 32, 32, 32), bool.
+        Occupancy, shape (n, 32, 32, 32), bool (a model trained at r < 32 is upsampled by voxel
+        repetition; one trained at r > 32 returns (n, r, r, r)).
 
     Raises:
         ConfigError: Unknown category or sampler, bad ``n``/``steps``.
@@ -121,6 +124,9 @@ def generate_voxels(
         if callback is not None:
             callback(start + count, n)
     grids = np.concatenate(out).astype(bool)
+    if r < OUTPUT_RESOLUTION:  # a coarse model (the interim CPU default): repeat voxels up to 32³
+        f = OUTPUT_RESOLUTION // r
+        grids = grids.repeat(f, axis=1).repeat(f, axis=2).repeat(f, axis=3)
     if clean:
         grids = np.stack([keep_largest_component(g) for g in grids])
     return grids

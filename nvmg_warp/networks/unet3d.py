@@ -80,14 +80,21 @@ class PaperConvNet(nn.Module):
 
     Encoder: a stride-1 conv at 32³, then three stride-2 convs 32 -> 16 -> 8 -> 4 (the paper's "from 32
     to 4" with four layers). Decoder: a stride-1 transposed conv at 4³, then three stride-2 transposed
-    convs 4 -> 32. No skip connections (the paper names none). Each layer gets the timestep (and class)
-    embedding as a per-channel bias; a final 1x1x1 conv maps 32 channels to the noise.
+    convs 4 -> 32. Each layer gets the timestep (and class) embedding as a per-channel bias; a final
+    1x1x1 conv maps 32 channels to the noise.
+
+    ``skips=True`` (default) adds each encoder output to the decoder output of the same resolution
+    (the widths pair up exactly: 32|32, 64|64, 128|128, 256|256), as in the PVD-style network the
+    paper cites. ``skips=False`` is the literal 8-layer reading; it cannot predict ε: white noise at
+    32³ does not pass a 4³ bottleneck, and L_ddpm stays at ~1.0 (measured on CPU: 1.00 after 100
+    steps, while the skip version falls at once).
 
     Args:
         resolution: Grid size R (divisible by 8).
         class_count: 0 for unconditional, else the number of classes.
         widths: The eight layer widths.
         emb_dim: Sinusoid size of the timestep embedding.
+        skips: Add encoder outputs to the decoder outputs of the same resolution.
     """
 
     def __init__(
@@ -96,12 +103,16 @@ class PaperConvNet(nn.Module):
         class_count: int = 0,
         widths: tuple[int, ...] = (32, 64, 128, 256, 256, 128, 64, 32),
         emb_dim: int = 64,
+        skips: bool = True,
     ):
         super().__init__()
         if len(widths) != 8:
             raise ValueError(f"expected 8 widths, got {widths}")
         if resolution % 8:
             raise ValueError(f"resolution must be divisible by 8, got {resolution}")
+        if skips and any(widths[i] != widths[7 - i] for i in range(4)):
+            raise ValueError(f"skips need mirrored widths, got {widths}")
+        self.skips = skips
         self.emb = ConditionEmbedding(emb_dim, class_count)
         w = list(widths)
         self.layers = nn.ModuleList()
@@ -126,9 +137,14 @@ class PaperConvNet(nn.Module):
         """Predicted noise, shape of ``x``."""
         emb = F.silu(self.emb(t, y))
         h = x
-        for layer, bias, norm in zip(self.layers, self.bias, self.norms):
+        enc = []
+        for i, (layer, bias, norm) in enumerate(zip(self.layers, self.bias, self.norms)):
             h = layer(h)
             h = F.silu(norm(h + bias(emb)[:, :, None, None, None].to(h.dtype)))
+            if i < 4:
+                enc.append(h)
+            elif self.skips:
+                h = h + enc[7 - i]
         return self.out(h)
 
 

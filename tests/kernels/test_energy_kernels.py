@@ -253,3 +253,31 @@ def test_fused_laplacian_edge_kernel_equals_separate_terms(device, mesh):
     np.testing.assert_allclose(np.sum(ee.numpy(), dtype=np.float64), re.sum(), rtol=1e-5)
     rg = gl + ge
     np.testing.assert_allclose(g.numpy(), rg, rtol=1e-4, atol=1e-5 * np.abs(rg).max())
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_step_bound_matches_reference_lower_bound(device, mesh):
+    """The kernel's alpha equals (to bisection resolution) the first crossing of the concave lower bound
+    ``c0 + c1 s - |c2| s^2 - |c3| s^3 = keep c0`` computed in float64 from the exact det cubic, and the
+    per-vertex bound of every vertex is >= the global one."""
+    rng = np.random.default_rng(5)
+    x = mesh["x"]
+    t = mesh["tets"]
+    dirn = _f32(rng.standard_normal(x.shape) * 1.5)
+    alpha = wp.zeros(1, dtype=float, device=device)
+    barrier.launch_tet_step_bound(vec3(x, device), vec3(dirn, device), i32(t, device), 0.1, 1.0, alpha)
+    # det(x + s d) sampled at 4 points -> exact cubic coefficients per tet
+    ss = np.array([0.0, 1.0, 2.0, 3.0])
+    vals = np.stack([ref.tet_det(x + s * dirn, t) for s in ss], axis=1)
+    coef = np.linalg.solve(np.vander(ss, 4, increasing=True), vals.T).T  # (T, 4): c0..c3
+    c0, c1, c2, c3 = coef.T
+    grid = np.linspace(0.0, 1.0, 200001)
+    g = c0[:, None] + c1[:, None] * grid - np.abs(c2)[:, None] * grid**2 - np.abs(c3)[:, None] * grid**3
+    ok = g >= 0.1 * c0[:, None]
+    first_bad = np.where(ok.all(axis=1), 1.0, grid[np.argmin(ok, axis=1)])
+    want = float(first_bad.min())
+    assert want < 1.0
+    np.testing.assert_allclose(float(alpha.numpy()[0]), want, atol=2e-5)
+    va = wp.zeros(len(x), dtype=float, device=device)
+    barrier.launch_tet_step_bound_vertex(vec3(x, device), vec3(dirn, device), i32(t, device), 0.1, 1.0, va)
+    assert (va.numpy() >= float(alpha.numpy()[0]) - 1e-7).all() and va.numpy().min() < 1.0
