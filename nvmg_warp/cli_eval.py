@@ -2,7 +2,8 @@
 
 Usage::
 
-    nvmg-warp eval generation --samples A --reference B [--json] [--points 2048] [--emd exact|approx|none]
+    nvmg-warp eval generation --samples A --reference B [--json] [--points 2048]
+                              [--emd auto|exact|approx|none] [--device cuda] [--cache-dir DIR]
     nvmg-warp eval quality DIR [--json] [--reference-dir SURFACES]
 
 ``A`` and ``B`` are folders of meshes, of ``.npy`` clouds (N, 3), of ``.npz`` batches, or single
@@ -34,9 +35,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--samples", required=True, help="generated shapes: folder or .npz")
     g.add_argument("--reference", required=True, help="reference shapes: folder or .npz")
     g.add_argument("--points", type=int, default=2048, help="points per shape (default 2048)")
-    g.add_argument("--emd", choices=("approx", "exact", "none"), default="approx",
-                   help="EMD: approx (Sinkhorn dual bound, torch, GPU-capable), exact (scipy Hungarian, "
-                        "slow), none (default approx); the two give different numbers")
+    g.add_argument("--emd", choices=("auto", "approx", "exact", "none"), default="auto",
+                   help="EMD: approx (Sinkhorn dual bound, torch; for CUDA devices), exact (scipy Hungarian, "
+                        "CPU), none; auto (default) = approx on a CUDA --device, else exact. "
+                        "The two give different numbers: report which one")
     g.add_argument("--batch-size", type=int, default=32, help="clouds per torch call (default 32)")
     g.add_argument("--cache-dir", default=None, help="cache distance matrices here (.npz, content-hashed)")
     g.add_argument("--ties", choices=("fractional", "first"), default="fractional",
@@ -109,7 +111,10 @@ def run_generation(args: argparse.Namespace) -> int:
             bar.update(done - state["done"])
             state["done"] = done
 
-    res = evaluate_generation(samples, reference, emd=None if args.emd == "none" else args.emd,
+    emd = args.emd
+    if emd == "auto":
+        emd = "approx" if str(args.device or "cpu").startswith("cuda") else "exact"
+    res = evaluate_generation(samples, reference, emd=None if emd == "none" else emd,
                               device=args.device, batch_size=args.batch_size, cache_dir=args.cache_dir,
                               ties=args.ties, progress=progress)
     if bar is not None:

@@ -76,12 +76,19 @@ class DeformConfig:
         flip_guard: Apply the exact flip-free step bound.  ``False`` only for ablations (paper table 3):
             tets may then invert and :func:`~nvmg_warp.optim.deform` returns them as they are.
 
-    Defaults were chosen by measurement at 32^3 on 7 dev meshes (calf, domino, laikago, urdf 001/456,
-    bunny, tray; medians): v0 ratio 0.3 / w_o 10 gave tet AR max 30.7, min dihedral 1.8 deg; v0 ratio
-    0.8 / w_o 100 / w_p 5 / final lr 5e-4 gives tet AR max 3.8, min dihedral 12.6 deg (worst mesh 10.3),
-    surface triangle AR mean 1.27, 0 flips -- at the price of a looser fit (Chamfer ~9e-3 vs ~5e-3):
-    the barrier resists the volume change the projection asks for.  Late v0/weight schedules
-    (``*_final``) fit better but bring back slivers (see the report of issue 3).
+    Defaults were chosen by measurement at 32^3 on the 15 dev meshes (``nvmg_warp.pipeline.mesh_surface``
+    and its report; median / worst mesh).  The previous defaults (v0 ratio 0.8, w_o 100, w_p 5, no
+    distortion, 80 steps, k0 0.1, final snap) gave tet AR max 4.39 / 15.2, min dihedral 12.6 / 4.2 deg,
+    tri AR mean 1.28 / 1.44, Chamfer 6.7e-3 / 1.9e-2: the barrier with v0 at 80% of the cell det
+    forbids the volume change the fit needs, and lowering v0 alone brings slivers back (AR max 8-30).
+    Now the barrier is only a flip guard (v0 ratio 0.1) and the scale-invariant distortion term
+    (w_d 3) carries the shape quality, so the data term can be stronger late (w_p 5 -> 20): tet AR max
+    3.66 / 4.44, min dihedral 15.4 / 12.2 deg, tri AR mean 1.27 / 1.36, Chamfer 2.9e-3 / 1.2e-2 (marching
+    cubes on the exact SDF at 32^3: 4.5e-3), 0 inverted tets, 0 self-intersections, 0 flipped triangles
+    on every mesh.  ``k0 = 0.02`` (the paper's 0.1 is 3 cells of noise at 32^3) and ``lr_final = 5e-3``
+    fit better; 60 steps fit as well as 80 (50: Chamfer 3.1e-3).  ``snap_final`` is off: snapping the
+    surface onto its closest points lowers the Chamfer to ~2.5e-3 but brings slivers (AR max ~16)
+    and self-intersections back.
     """
 
     SECTION: ClassVar[str] = "deform"

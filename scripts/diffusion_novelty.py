@@ -48,11 +48,20 @@ def main():
     ap.add_argument("--train", default=".train/train.npz")
     ap.add_argument("--val", default=".train/val.npz")
     ap.add_argument("--samples", required=True)
-    ap.add_argument("--key", default="ddim50")
+    ap.add_argument("--key", default="samples")
+    ap.add_argument("--pool", type=int, default=1, help="compare at 32/pool (any-pooling), e.g. 2 for a 16³ model")
     a = ap.parse_args()
     tr, va = load_dataset(a.train), load_dataset(a.val)
     z = np.load(a.samples)
-    s_occ, s_lab = unpack(z[a.key]), z[a.key.split("_")[0] + "_labels"] if a.key + "_labels" not in z else z[a.key + "_labels"]
+    s_occ, s_lab = unpack(z[a.key]), z[a.key + "_labels"]
+
+    def pool(o):
+        f, r = a.pool, o.shape[1] // a.pool
+        return o.reshape(len(o), r, f, r, f, r, f).any(axis=(2, 4, 6)) if f > 1 else o
+
+    s_occ = pool(s_occ)
+    tr = type(tr)(pool(tr.occupancy), tr.labels, tr.classes)
+    va = type(va)(pool(va.occupancy), va.labels, va.classes)
     out = {}
     for k, c in enumerate(tr.classes):
         t = tr.occupancy[tr.labels == k]

@@ -14,12 +14,14 @@ Two EMDs are implemented, and **their numbers are not interchangeable** (report 
   :func:`scipy.optimize.linear_sum_assignment` (CPU, float64). About 0.2-1 s per pair of
   2048-point clouds: fine for tests and small sets, slow for 500 x 500 matrices.
 * ``"approx"``: :func:`emd_approx`, entropic optimal transport (log-domain Sinkhorn with
-  epsilon-scaling) in torch, batched, on CPU or GPU (meant for the GPU: a 2048-point pair costs
-  ~250 sweeps over a 2048 x 2048 matrix). The final potentials are c-transformed into a feasible
-  dual solution of the *unregularised* problem, so the value is a certified **lower bound**:
-  ``emd_approx <= emd_exact`` up to round-off, typically 0.2-1 % below at the default settings
-  (tested: within 2 %). PointFlow/PVD use a third one (the CUDA ``approxmatch`` of Fan et al. 2017),
-  an *upper* bound usually a few percent above exact; none of the three give identical numbers.
+  epsilon-scaling) in torch, batched, **meant for the GPU**: a 2048-point pair costs ~250 sweeps
+  over a 2048 x 2048 matrix, which on a CPU is far slower than the exact solver (measured on a
+  loaded 2-CPU VM, one thread: 141 s vs 4.2 s per 2048-point pair). The final potentials are
+  c-transformed into a feasible dual solution of the *unregularised* problem, so the value is a
+  certified **lower bound**: ``emd_approx <= emd_exact`` up to round-off, 0.1-1.5 % below at the
+  default settings (measured: 0.2 % at 256-512 points, 1.1-1.4 % at 2048; tests require 2 %).
+  PointFlow/PVD use a third one (the CUDA ``approxmatch`` of Fan et al. 2017), an *upper* bound
+  usually a few percent above exact; none of the three give identical numbers.
 """
 
 from __future__ import annotations
@@ -159,7 +161,7 @@ def emd_approx_batch(a, b, *, eps: float = 1e-3, scaling: float = 0.7, iters_per
     multiplied by ``scaling`` down to ``eps * diameter`` (epsilon-scaling), with ``iters_per_eps``
     Sinkhorn sweeps per level and ``final_iters`` at the last one. The final potentials are
     c-transformed into a feasible solution of the *unregularised* dual, whose value is returned: a
-    certified lower bound of the exact EMD (``<= emd_exact``), typically 0.2-1 % below it.
+    certified lower bound of the exact EMD (``<= emd_exact``), 0.1-1.5 % below it at the defaults.
 
     Args:
         a: Points [m], shape (B, N, 3), torch tensor or array.

@@ -155,7 +155,7 @@ def metrics_from_distances(d_ss, d_rr, d_sr, *, ties: str = "fractional") -> dic
             "cov": 100.0 * coverage(d_sr)}
 
 
-def evaluate_generation(samples, reference, *, emd: str | None = "approx", cd: bool = True,
+def evaluate_generation(samples, reference, *, emd: str | None = "auto", cd: bool = True,
                         points: int = 2048, seed: int = 0, device=None, batch_size: int = 32,
                         cache_dir: str | Path | None = None, ties: str = "fractional",
                         progress: Callable[[str, int, int], None] | None = None,
@@ -171,8 +171,9 @@ def evaluate_generation(samples, reference, *, emd: str | None = "approx", cd: b
             of meshes / ``.npy`` / ``.npz``, or one ``.npz``) read by
             :func:`nvmg_warp.metrics.io.load_point_sets`.
         reference: Reference clouds, same forms, same point count N.
-        emd: ``"approx"`` (Sinkhorn dual bound, torch, GPU-capable), ``"exact"`` (scipy Hungarian,
-            CPU) or None (skip EMD). The two are not comparable (see :mod:`.distances`).
+        emd: ``"approx"`` (Sinkhorn dual bound, torch, for CUDA devices), ``"exact"`` (scipy
+            Hungarian, CPU), ``"auto"`` (approx on a CUDA ``device``, else exact) or None (skip EMD).
+            The two are not comparable (see :mod:`.distances`); ``meta["emd"]`` records which ran.
         cd: Compute the Chamfer-distance metrics.
         points: Points sampled per shape when loading from a path.
         seed: Sampling seed when loading from a path (references use ``seed + REFERENCE_SEED_OFFSET``).
@@ -189,8 +190,10 @@ def evaluate_generation(samples, reference, *, emd: str | None = "approx", cd: b
     """
     from .io import REFERENCE_SEED_OFFSET, load_point_sets
 
-    if emd not in (None, "approx", "exact"):
-        raise MetricInputError(f"emd must be 'approx', 'exact' or None, got {emd!r}")
+    if emd not in (None, "auto", "approx", "exact"):
+        raise MetricInputError(f"emd must be 'auto', 'approx', 'exact' or None, got {emd!r}")
+    if emd == "auto":
+        emd = "approx" if str(device or "cpu").startswith("cuda") else "exact"
     if isinstance(samples, (str, Path)):
         samples = load_point_sets(samples, points=points, seed=seed)
     if isinstance(reference, (str, Path)):
