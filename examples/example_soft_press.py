@@ -86,7 +86,9 @@ class Example:
     def test_final(self):
         assert np.isfinite(self.data.flexvert_xpos).all() and np.isfinite(self.data.qpos).all()
         assert self.min_ratio > 0, f"a tet inverted (min volume ratio {self.min_ratio:.3f})"
-        assert self.data.flexvert_xpos[:, 2].min() > -self.model.flex_radius[0]
+        # soft contact (solref timeconst 0.01 s) lets loaded vertices sink into the floor by about
+        # one collision radius; more than two radii would mean the ball is falling through
+        assert self.data.flexvert_xpos[:, 2].min() > -2.0 * self.model.flex_radius[0]
         if self.iters >= 100:  # long runs must actually squeeze the ball (by > 5 %)
             assert self.min_height < 0.95 * self.height, (self.min_height, self.height)
 

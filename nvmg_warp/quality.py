@@ -341,8 +341,12 @@ def self_intersections(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- Chamfer distance
 
 
-def sample_surface(points: np.ndarray, faces: np.ndarray, n: int, *, seed: int = 0) -> np.ndarray:
-    """``n`` area-uniform random points on a triangle mesh, shape (n, 3), float64."""
+def sample_surface(points: np.ndarray, faces: np.ndarray, n: int, *, seed: int = 0,
+                   return_faces: bool = False):
+    """``n`` area-uniform random points on a triangle mesh, shape (n, 3), float64.
+
+    With ``return_faces`` also the index of the face of each point, (n,) int64.
+    """
     p = np.asarray(points, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     area = 0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]), axis=1)
@@ -352,7 +356,8 @@ def sample_surface(points: np.ndarray, faces: np.ndarray, n: int, *, seed: int =
     flip = u + v > 1
     u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
     t = p[f[idx]]
-    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    out = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    return (out, idx) if return_faces else out
 
 
 def _closest_distance(query: np.ndarray, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -369,13 +374,21 @@ def _closest_distance(query: np.ndarray, points: np.ndarray, faces: np.ndarray) 
     return np.linalg.norm(np.asarray(cp) - query, axis=1)
 
 
-def outer_surface_mask(query: np.ndarray, points: np.ndarray, faces: np.ndarray, *,
-                       threshold: float = 0.75) -> np.ndarray:
-    """Which points of a surface lie on its outer surface, (N,) bool.
+def outer_surface_mask(query: np.ndarray, points: np.ndarray, faces: np.ndarray, query_faces: np.ndarray, *,
+                       offset: float = 1e-4) -> np.ndarray:
+    """Which sample points of a surface lie on its outer surface, (N,) bool.
 
-    A point on a face buried inside another part of the same mesh (overlapping convex pieces,
-    self-intersecting unions) has generalized winding number >= 1; a point on the outer surface has
-    about 0.5. Points with winding number above ``threshold`` are reported as buried.
+    A face buried inside another part of the same mesh (overlapping convex pieces, self-intersecting
+    unions) has solid on both sides: the generalized winding number is above 0.5 just off either
+    side of it, while a point of the outer surface has outside space (winding number ~0) on one
+    side. The test is made at ``offset * extent`` off each side along the face normal, because the
+    winding number exactly on the surface is ill-defined.
+
+    Args:
+        query: Sample points on the surface, (N, 3).
+        points, faces: The surface.
+        query_faces: Index of the face each sample lies on, (N,).
+        offset: Offset as a fraction of the bounding box's longest side.
     """
     import warp as wp
 
@@ -384,14 +397,17 @@ def outer_surface_mask(query: np.ndarray, points: np.ndarray, faces: np.ndarray,
 
     f = orient_consistently(points, faces)
     c = points.mean(axis=0)
+    extent = float(np.ptp(points, axis=0).max())
     mesh = wp.Mesh(points=wp.array(points - c, dtype=wp.vec3),
                    indices=wp.array(f.astype(np.int32).ravel(), dtype=wp.int32), support_winding_number=True)
-    q = wp.array((query - c).astype(np.float32), dtype=wp.vec3)
-    inside = wp.zeros(len(query), dtype=wp.int32)
-    dist = wp.zeros(len(query), dtype=float)
-    extent = float(np.ptp(points, axis=0).max())
-    launch_point_occupancy(mesh, q, 4.0 * extent, inside, dist, accuracy=2.0, threshold=threshold)
-    return inside.numpy() == 0
+    n = face_normals(points, f)[query_faces]
+    both = np.concatenate([query + offset * extent * n, query - offset * extent * n]) - c
+    q = wp.array(both.astype(np.float32), dtype=wp.vec3)
+    inside = wp.zeros(len(both), dtype=wp.int32)
+    dist = wp.zeros(len(both), dtype=float)
+    launch_point_occupancy(mesh, q, 4.0 * extent, inside, dist, accuracy=2.0, threshold=0.5)
+    ins = inside.numpy().reshape(2, -1).astype(bool)
+    return ~(ins[0] & ins[1])
 
 
 def chamfer_distance(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], *,
@@ -407,9 +423,9 @@ def chamfer_distance(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.n
     still measure their distance to all of ``b``.
     """
     pa = sample_surface(*a, samples, seed=seed)
-    pb = sample_surface(*b, samples, seed=seed + 1)
+    pb, fb = sample_surface(*b, samples, seed=seed + 1, return_faces=True)
     if outer_only:
-        keep = outer_surface_mask(pb, np.asarray(b[0], dtype=np.float64), np.asarray(b[1]))
+        keep = outer_surface_mask(pb, np.asarray(b[0], dtype=np.float64), np.asarray(b[1]), fb)
         if keep.sum() >= max(16, samples // 100):
             pb = pb[keep]
     d = 0.5 * (_closest_distance(pa, *b).mean() + _closest_distance(pb, *a).mean())

@@ -31,13 +31,14 @@ def test_mesh_writes_vtu_and_quality(tmp_path, data_dir, capsys):
 
     m = meshio.read(out / "racecar_meshes_cone.vtu")
     assert m.cells_dict["tetra"].shape[0] == q["tet_count"]
-    # the tet mesh is in the input's frame: its bbox matches the cone's within a voxel
+    # the tet mesh is in the input's frame: its bbox matches the cone's within a voxel and a half
+    # (the cone's tip, thinner than a voxel, is cut off at 12^3)
     import trimesh
 
     cone = trimesh.load(data_dir / "racecar_meshes_cone.obj", force="mesh")
     pitch = cone.extents.max() / 10
-    np.testing.assert_allclose(m.points.min(0), cone.bounds[0], atol=pitch)
-    np.testing.assert_allclose(m.points.max(0), cone.bounds[1], atol=pitch)
+    np.testing.assert_allclose(m.points.min(0), cone.bounds[0], atol=1.5 * pitch)
+    np.testing.assert_allclose(m.points.max(0), cone.bounds[1], atol=1.5 * pitch)
 
     # quality FILE reads it back; --json has the documented keys
     assert main(["quality", str(out / "racecar_meshes_cone.vtu"), "--json"]) == 0

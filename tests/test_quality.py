@@ -153,8 +153,8 @@ def test_chamfer_ignores_faces_buried_inside_overlapping_parts():
     b = a.copy()
     b.apply_translation([0.5, 0, 0])
     parts = trimesh.util.concatenate([a, b])  # two overlapping boxes, not unioned
-    pts = sample_surface(parts.vertices, parts.faces, 4000, seed=1)
-    keep = outer_surface_mask(pts, parts.vertices, parts.faces)
+    pts, fi = sample_surface(parts.vertices, parts.faces, 4000, seed=1, return_faces=True)
+    keep = outer_surface_mask(pts, parts.vertices, parts.faces, fi)
     # buried: a's +x face (x = 0.5) and b's -x face (x = 0), away from their borders
     interior = (np.isclose(pts[:, 0], 0.5) | np.isclose(pts[:, 0], 0.0)) & (np.abs(pts[:, 1:]) < 0.49).all(1)
     border = (np.abs(np.abs(pts[:, 1:]) - 0.5) < 0.01).any(1)
@@ -165,3 +165,7 @@ def test_chamfer_ignores_faces_buried_inside_overlapping_parts():
     pb = (parts.vertices, parts.faces)
     assert chamfer_distance(ua, pb, samples=4000) < 1e-6
     assert chamfer_distance(ua, pb, samples=4000, outer_only=False) > 1e-3
+    # on a closed single-part mesh every sample is on the outer surface
+    s = trimesh.creation.icosphere(subdivisions=3)
+    p, fi = sample_surface(s.vertices, s.faces, 4000, return_faces=True)
+    assert outer_surface_mask(p, s.vertices, s.faces, fi).all()
