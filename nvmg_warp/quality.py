@@ -374,40 +374,36 @@ def _closest_distance(query: np.ndarray, points: np.ndarray, faces: np.ndarray) 
     return np.linalg.norm(np.asarray(cp) - query, axis=1)
 
 
-def outer_surface_mask(query: np.ndarray, points: np.ndarray, faces: np.ndarray, query_faces: np.ndarray, *,
-                       offset: float = 1e-4) -> np.ndarray:
-    """Which sample points of a surface lie on its outer surface, (N,) bool.
+def buried_faces(points: np.ndarray, faces: np.ndarray, *, offset: float = 1e-4) -> np.ndarray:
+    """Faces of a surface that lie buried inside other parts of it, (F,) bool.
 
-    A face buried inside another part of the same mesh (overlapping convex pieces, self-intersecting
-    unions) has solid on both sides: the generalized winding number is above 0.5 just off either
-    side of it, while a point of the outer surface has outside space (winding number ~0) on one
-    side. The test is made at ``offset * extent`` off each side along the face normal, because the
-    winding number exactly on the surface is ill-defined.
-
-    Args:
-        query: Sample points on the surface, (N, 3).
-        points, faces: The surface.
-        query_faces: Index of the face each sample lies on, (N,).
-        offset: Offset as a fraction of the bounding box's longest side.
+    A face inside another part (overlapping convex pieces, self-intersecting unions) has solid on
+    both sides: the generalized winding number is above 0.5 just off either side of it, while a
+    face of the outer surface has outside space (winding number ~0) on one side. Each face is
+    tested once, at its centroid, ``offset * extent`` off each side along its normal (the winding
+    number exactly on the surface is ill-defined).
     """
     import warp as wp
 
     from .kernels.winding import launch_point_occupancy
     from .surface import orient_consistently
 
-    f = orient_consistently(points, faces)
-    c = points.mean(axis=0)
-    extent = float(np.ptp(points, axis=0).max())
-    mesh = wp.Mesh(points=wp.array(points - c, dtype=wp.vec3),
+    p = np.asarray(points, dtype=np.float64)
+    f = orient_consistently(p, faces)
+    c = p.mean(axis=0)
+    extent = float(np.ptp(p, axis=0).max())
+    mesh = wp.Mesh(points=wp.array(p - c, dtype=wp.vec3),
                    indices=wp.array(f.astype(np.int32).ravel(), dtype=wp.int32), support_winding_number=True)
-    n = face_normals(points, f)[query_faces]
-    both = np.concatenate([query + offset * extent * n, query - offset * extent * n]) - c
+    n = face_normals(p, f)
+    cen = p[f].mean(axis=1)
+    both = np.concatenate([cen + offset * extent * n, cen - offset * extent * n]) - c
     q = wp.array(both.astype(np.float32), dtype=wp.vec3)
     inside = wp.zeros(len(both), dtype=wp.int32)
     dist = wp.zeros(len(both), dtype=float)
-    launch_point_occupancy(mesh, q, 4.0 * extent, inside, dist, accuracy=2.0, threshold=0.5)
+    # accuracy 1 (the dipole expansion's beta): off-surface points need no more, and it is ~3x faster
+    launch_point_occupancy(mesh, q, 4.0 * extent, inside, dist, accuracy=1.0, threshold=0.5)
     ins = inside.numpy().reshape(2, -1).astype(bool)
-    return ~(ins[0] & ins[1])
+    return ins[0] & ins[1]
 
 
 def chamfer_distance(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], *,
@@ -419,13 +415,13 @@ def chamfer_distance(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.n
     surface and exact closest points. With ``normalize`` it is divided by the longest side of
     ``b``'s bounding box (so it is in units of the reference's unit cube). With ``outer_only``, the
     samples of ``b`` (the reference) that lie on faces buried inside other parts of ``b`` are left
-    out (:func:`outer_surface_mask`): a solid's boundary cannot pass through them. ``a``'s samples
+    out (:func:`buried_faces`): a solid's boundary cannot pass through them. ``a``'s samples
     still measure their distance to all of ``b``.
     """
     pa = sample_surface(*a, samples, seed=seed)
     pb, fb = sample_surface(*b, samples, seed=seed + 1, return_faces=True)
     if outer_only:
-        keep = outer_surface_mask(pb, np.asarray(b[0], dtype=np.float64), np.asarray(b[1]), fb)
+        keep = ~buried_faces(np.asarray(b[0], dtype=np.float64), np.asarray(b[1]))[fb]
         if keep.sum() >= max(16, samples // 100):
             pb = pb[keep]
     d = 0.5 * (_closest_distance(pa, *b).mean() + _closest_distance(pb, *a).mean())

@@ -147,18 +147,17 @@ def test_report_json_has_required_keys():
 def test_chamfer_ignores_faces_buried_inside_overlapping_parts():
     import trimesh
 
-    from nvmg_warp.quality import outer_surface_mask, sample_surface
+    from nvmg_warp.quality import buried_faces, sample_surface
 
     a = trimesh.creation.box(extents=[1, 1, 1])
     b = a.copy()
     b.apply_translation([0.5, 0, 0])
     parts = trimesh.util.concatenate([a, b])  # two overlapping boxes, not unioned
     pts, fi = sample_surface(parts.vertices, parts.faces, 4000, seed=1, return_faces=True)
-    keep = outer_surface_mask(pts, parts.vertices, parts.faces, fi)
-    # buried: a's +x face (x = 0.5) and b's -x face (x = 0), away from their borders
-    interior = (np.isclose(pts[:, 0], 0.5) | np.isclose(pts[:, 0], 0.0)) & (np.abs(pts[:, 1:]) < 0.49).all(1)
-    border = (np.abs(np.abs(pts[:, 1:]) - 0.5) < 0.01).any(1)
-    np.testing.assert_array_equal(keep[~border], ~interior[~border])
+    keep = ~buried_faces(parts.vertices, parts.faces)[fi]
+    # buried: a's +x face (x = 0.5) and b's -x face (x = 0)
+    interior = np.isclose(pts[:, 0], 0.5) | np.isclose(pts[:, 0], 0.0)
+    np.testing.assert_array_equal(keep, ~interior)
     union = trimesh.creation.box(extents=[1.5, 1, 1])
     union.apply_translation([0.25, 0, 0])
     ua = (union.vertices, union.faces)
@@ -167,5 +166,4 @@ def test_chamfer_ignores_faces_buried_inside_overlapping_parts():
     assert chamfer_distance(ua, pb, samples=4000, outer_only=False) > 1e-3
     # on a closed single-part mesh every sample is on the outer surface
     s = trimesh.creation.icosphere(subdivisions=3)
-    p, fi = sample_surface(s.vertices, s.faces, 4000, return_faces=True)
-    assert outer_surface_mask(p, s.vertices, s.faces, fi).all()
+    assert not buried_faces(s.vertices, s.faces).any()
