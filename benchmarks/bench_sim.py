@@ -50,7 +50,12 @@ def main() -> int:
     args = ap.parse_args()
 
     from nvmg_warp.errors import NvmgError
-    from nvmg_warp.sim import check_in_mujoco, generate_sim_body, resolution_for_target_tets, write_sim_outputs
+    from nvmg_warp.sim import (
+        check_in_mujoco,
+        generate_sim_body,
+        resolution_for_target_tets,
+        write_sim_outputs,
+    )
 
     out = Path(args.out)
     rows = []

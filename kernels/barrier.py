@@ -144,7 +144,8 @@ def eval_tet_step_bound_vertex(
     """Per-vertex version of :func:`eval_tet_step_bound`: each tet lowers ``vertex_alpha_out`` of its 4 vertices
     to its own bound.  Not a guarantee by itself (vertices then move by different fractions): the scaled
     direction must go through :func:`eval_tet_step_bound` again; it only keeps one bad tet from
-    stopping every other vertex."""
+    stopping every other vertex.
+    """
     t = wp.tid()
     i0 = tets[t, 0]
     i1 = tets[t, 1]

@@ -80,8 +80,8 @@ def _inputs(path: Path) -> list[Path]:
 
 def mesh_one(path: Path, outdir: Path, args, cfg, callback=None) -> dict:
     """Mesh one input file; returns the JSON summary of what was written."""
-    from .export import export
     from ._io import write_text_atomic
+    from .export import export
     from .pipeline import mesh_surface, mesh_voxels
     from .surface import load_surface
     from .voxelize import load_voxels

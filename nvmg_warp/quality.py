@@ -75,8 +75,8 @@ def dihedral_angles(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     # Edge (i, j) is shared by the faces opposite the two other vertices k, l.
     out = np.zeros((len(t), 6))
     for e, (i, j) in enumerate(TET_EDGES):
-        k, l = [x for x in range(4) if x not in (i, j)]
-        cosang = np.clip(-np.einsum("ij,ij->i", n[:, k], n[:, l]), -1.0, 1.0)
+        k, m = [x for x in range(4) if x not in (i, j)]
+        cosang = np.clip(-np.einsum("ij,ij->i", n[:, k], n[:, m]), -1.0, 1.0)
         out[:, e] = np.degrees(np.arccos(cosang))
     return out
 

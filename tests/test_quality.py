@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 
 from nvmg_warp.mesh import TetMesh
-from nvmg_warp.quality import (chamfer_distance, dihedral_angles, flipped_triangles, quality_report,
-                               self_intersections, surface_topology, tet_aspect_ratio, tri_aspect_ratio)
+from nvmg_warp.quality import (
+    chamfer_distance,
+    dihedral_angles,
+    flipped_triangles,
+    quality_report,
+    self_intersections,
+    surface_topology,
+    tet_aspect_ratio,
+    tri_aspect_ratio,
+)
 from nvmg_warp.tetra import voxels_to_tets
 from nvmg_warp.voxelize import VoxelGrid
 

@@ -79,7 +79,7 @@ def test_distortion_kernel_on_random_tets(kind, device):
     np.testing.assert_allclose(e, re, rtol=rtol, atol=1e-6)
     scale = np.abs(rg).reshape(-1, 12).max(axis=1)  # per tet (each tet has its own 4 vertices)
     err = np.abs(g - rg).reshape(-1, 12).max(axis=1)
-    assert (err <= rtol * scale).all(), f"worst relative gradient error {np.max(err / scale):.2e}" 
+    assert (err <= rtol * scale).all(), f"worst relative gradient error {np.max(err / scale):.2e}"
 
 
 def test_distortion_invariant_under_similarity():
