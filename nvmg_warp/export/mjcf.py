@@ -116,8 +116,10 @@ class SceneOptions:
         floor_size: Half-size of the floor plane [m]; ``None``: 5x the body size, at least 1 m.
         iterations: Solver iteration cap. The discrete integrator's effective-metric solve shares it;
             MuJoCo's default 100 is too few for stiff flex bodies (``mjWARN_INERTIA`` "effective-metric
-            solve failed to converge" on every step at young >= 1e5 Pa for a 0.1 m body), 500 removes it
-            (measured); CG stops at its tolerance, so the cap costs nothing when not needed.
+            solve failed to converge" on every step at young >= 1e5 Pa for a 0.1 m body); 500 was
+            enough at 500 tets but not for a 3000-tet thin part (a1 calf) at 5e5-1e6 Pa, which 2000
+            fixes (measured, same time per step: CG stops at its tolerance, so the cap costs nothing
+            when not needed).
     """
 
     timestep: float = 0.002
@@ -126,7 +128,7 @@ class SceneOptions:
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
     drop_height: float = 0.05
     floor_size: float | None = None
-    iterations: int = 500
+    iterations: int = 2000
 
 
 def _fmt(x: float) -> str:
