@@ -62,8 +62,10 @@ def _for_sim(grid: np.ndarray, name: str, outdir: Path, args) -> dict:
         from .sim import generate_sim_body, write_sim_outputs
     except ImportError as exc:
         raise NvmgError(f"--for-sim needs the meshing pipeline (nvmg_warp.sim): {exc}") from exc
+    # without --target-tets the grid is meshed as generated (one Kuhn cell per voxel)
+    resolution = None if args.target_tets else int(grid.shape[0])
     body = generate_sim_body(grid, device=args.device, seed=args.seed, name=name, size=args.size,
-                             target_tets=args.target_tets)
+                             target_tets=args.target_tets, resolution=resolution)
     files = write_sim_outputs(body, outdir, name)
     return {"tet_count": int(body.tet_count), "files": {k: str(v) for k, v in files.items()}}
 

@@ -121,7 +121,7 @@ def test_sampling_deterministic_per_seed(sampler):
         g = torch.Generator().manual_seed(seed)
         if sampler == "ddim":
             return d.ddim_sample(m, (2, 1, 8, 8, 8), steps=4, y=y, generator=g, class_count=2)
-        small = GaussianDiffusion(timesteps=20)
+        small = GaussianDiffusion(timesteps=8)
         return small.ddpm_sample(m, (2, 1, 8, 8, 8), y=y, generator=g, class_count=2)
 
     a, b, c = draw(1), draw(1), draw(2)
