@@ -33,6 +33,11 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="ddim: deterministic, fast (default); ddpm: ancestral, 1000 steps (paper)")
     parser.add_argument("--guidance", type=float, default=1.0,
                         help="classifier-free guidance scale (default 1 = plain class-conditional)")
+    parser.add_argument("--eta", type=float, default=1.0,
+                        help="DDIM noise re-injection: 1 (default, far fewer noise grids with the shipped "
+                             "model) or 0 (deterministic DDIM)")
+    parser.add_argument("--no-redraw", action="store_true",
+                        help="keep implausible (noise-cube) samples instead of redrawing them")
     parser.add_argument("--weights", default=None, help="checkpoint file (default: the shipped weights)")
     parser.add_argument("--batch-size", type=int, default=16, help="grids denoised together (default 16)")
     parser.add_argument("--no-clean", action="store_true",
@@ -103,7 +108,8 @@ def run(args: argparse.Namespace) -> int:
                 bar.refresh()
 
         grids = generate_voxels(cat, args.n, steps=args.steps, sampler=args.sampler, seed=args.seed,
-                                device=device, weights=args.weights, guidance=args.guidance,
+                                device=device, weights=args.weights, guidance=args.guidance, eta=args.eta,
+                                redraw=not args.no_redraw,
                                 batch_size=args.batch_size, clean=not args.no_clean, callback=progress)
         if bar is not None:
             bar.close()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import os
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -43,6 +44,41 @@ def available_categories(weights: str | os.PathLike | None = None) -> list[str]:
     return list(config["classes"])
 
 
+#: Plausibility bounds of a generated grid (the training data: occupancy 0.7 %..34 %, one component,
+#: at most 47 % of filled voxels with fewer than 10 of 26 filled neighbours, 99th percentile 18 %).
+PLAUSIBLE_OCCUPANCY = (0.002, 0.35)
+PLAUSIBLE_LARGEST_SHARE = 0.9
+PLAUSIBLE_SPECKLE = 0.35
+#: Redraws of an implausible sample before it is returned as it is (with a warning).
+MAX_TRIES = 8
+
+
+def grid_plausibility(occupancy: np.ndarray) -> dict[str, float]:
+    """Occupancy fraction, largest-component share and speckle share of one grid (R, R, R), bool.
+
+    ``speckle`` is the share of filled voxels with fewer than 10 of their 26 neighbours filled: near 0
+    for solid parts, about 0.5 and above for the sign pattern of a noise grid.
+    """
+    from scipy import ndimage
+
+    g = np.asarray(occupancy, bool)
+    filled = int(g.sum())
+    if filled == 0:
+        return {"occupancy": 0.0, "largest_share": 0.0, "speckle": 0.0}
+    lab, count = ndimage.label(g, structure=np.ones((3, 3, 3), bool))
+    largest = int(np.bincount(lab.ravel())[1:].max())
+    nb = ndimage.convolve(g.astype(np.int8), np.ones((3, 3, 3), np.int8), mode="constant") - g
+    return {"occupancy": filled / g.size, "largest_share": largest / filled, "speckle": float((nb[g] < 10).mean())}
+
+
+def is_plausible(occupancy: np.ndarray) -> bool:
+    """Whether a generated grid looks like a shape rather than a noise cube (see :func:`grid_plausibility`)."""
+    s = grid_plausibility(occupancy)
+    lo, hi = PLAUSIBLE_OCCUPANCY
+    return lo <= s["occupancy"] <= hi and s["largest_share"] >= PLAUSIBLE_LARGEST_SHARE and (
+        s["speckle"] <= PLAUSIBLE_SPECKLE)
+
+
 def keep_largest_component(occupancy: np.ndarray) -> np.ndarray:
     """The largest 26-connected component of a grid, shape (R, R, R), bool (empty stays empty)."""
     from scipy import ndimage
@@ -66,6 +102,8 @@ def generate_voxels(
     guidance: float = 1.0,
     batch_size: int = 16,
     clean: bool = True,
+    eta: float = 1.0,
+    redraw: bool = True,
     callback: Callable[[int, int], None] | None = None,
 ) -> np.ndarray:
     """Sample occupancy grids of one category from the diffusion model.
@@ -83,6 +121,12 @@ def generate_voxels(
         guidance: Classifier-free guidance scale (1 = plain class-conditional).
         batch_size: Grids denoised together.
         clean: Keep only the largest 26-connected component of each grid (sim meshes need one body).
+        eta: DDIM stochasticity: 1 (default) re-injects noise like DDPM, 0 is deterministic DDIM.
+            The shipped model gives 3 plausible grids in 4 at eta=1 and 1 in 4 at eta=0 (DDIM-20, CPU).
+        redraw: Redraw (new noise, up to :data:`MAX_TRIES` times) each sample that
+            :func:`is_plausible` rejects: the shipped model turns a share of its starting noises into
+            noise cubes (about 4 in 10 with DDIM-50, 2 in 10 with DDPM-1000, on GPU and CPU alike; see
+            ``assets/TRAINING.md``). Try ``k`` of sample ``i`` depends only on ``(seed, i, k)``.
         callback: Called as ``callback(grids_done, n)``.
 
     Returns:
@@ -109,21 +153,39 @@ def generate_voxels(
     r = int(config["resolution"])
     label = classes.index(category)
     class_count = int(config["model"].get("class_count", 0))
-    out = []
-    for start in range(0, n, batch_size):
-        count = min(batch_size, n - start)
-        gens = [torch.Generator().manual_seed(int(seed) * 1_000_003 + start + i) for i in range(count)]
+
+    def draw(index: list[int], tries: list[int]) -> np.ndarray:
+        count = len(index)
+        gens = [torch.Generator().manual_seed(int(seed) * 1_000_003 + i + k * (1 << 40))
+                for i, k in zip(index, tries)]
         y = torch.full((count,), label, dtype=torch.long) if class_count else None
         shape = (count, 1, r, r, r)
         kw = {"y": y, "generator": gens, "device": device, "guidance": guidance, "class_count": class_count}
         if sampler == "ddim":
-            x = diffusion.ddim_sample(model, shape, steps=steps, **kw)
+            x = diffusion.ddim_sample(model, shape, steps=steps, eta=eta, **kw)
         else:
             x = diffusion.ddpm_sample(model, shape, **kw)
-        out.append((x[:, 0] > 0).cpu().numpy())
+        return (x[:, 0] > 0).cpu().numpy()
+
+    grids = np.zeros((n, r, r, r), bool)
+    pending = [(i, 0) for i in range(n)]
+    done = 0
+    while pending:
+        batch, pending = pending[:batch_size], pending[batch_size:]
+        result = draw([i for i, _ in batch], [k for _, k in batch])
+        retry = []
+        for (i, k), g in zip(batch, result):
+            grids[i] = g
+            if redraw and k + 1 < MAX_TRIES and not is_plausible(g):
+                retry.append((i, k + 1))
+            else:
+                if redraw and not is_plausible(g):
+                    warnings.warn(f"{category} sample {i}: still implausible after {MAX_TRIES} draws",
+                                  RuntimeWarning, stacklevel=2)
+                done += 1
+        pending = retry + pending
         if callback is not None:
-            callback(start + count, n)
-    grids = np.concatenate(out).astype(bool)
+            callback(done, n)
     if r < OUTPUT_RESOLUTION:  # a coarse model (the interim CPU default): repeat voxels up to 32³
         f = OUTPUT_RESOLUTION // r
         grids = grids.repeat(f, axis=1).repeat(f, axis=2).repeat(f, axis=3)

@@ -39,3 +39,28 @@ def test_generate_cli_bad_input_exits_2(tmp_path, capsys, argv, message):
     rc = main(["generate", "-o", str(tmp_path), "--steps", "2", *argv])
     assert rc == 2
     assert message in capsys.readouterr().err
+
+
+def test_shipped_weights_few_step_samples_are_shapes_not_noise():
+    """Regression: deterministic DDIM turned 3 of 4 starting noises into full noise cubes."""
+    import warnings
+
+    from nvmg_warp.generate import generate_voxels, grid_plausibility
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no sample may stay implausible
+        grids = generate_voxels("chair", 2, steps=6, seed=0, clean=False, batch_size=2)
+    for g in grids:
+        s = grid_plausibility(g)
+        assert 0.002 <= s["occupancy"] <= 0.35, s
+        assert s["largest_share"] >= 0.9 and s["speckle"] <= 0.35, s
+
+
+def test_plausibility_rejects_a_noise_cube():
+    from nvmg_warp.generate import is_plausible
+
+    rng = np.random.default_rng(0)
+    assert not is_plausible(rng.random((32, 32, 32)) < 0.5)
+    box = np.zeros((32, 32, 32), bool)
+    box[8:24, 4:10, 8:24] = True
+    assert is_plausible(box)
