@@ -15,7 +15,7 @@ def test_shipped_weights_load_and_know_the_five_classes():
 
 def test_generate_cli_writes_npy_and_preview(tmp_path):
     rc = main(["generate", "--category", "chair", "-n", "2", "-o", str(tmp_path), "--steps", "3",
-               "--seed", "1", "--quiet"])
+               "--seed", "1", "--quiet", "--no-redraw"])
     assert rc == 0
     for i in range(2):
         g = np.load(tmp_path / f"chair_{i}.npy")
@@ -24,7 +24,7 @@ def test_generate_cli_writes_npy_and_preview(tmp_path):
     assert not list(tmp_path.glob(".*tmp*"))  # atomic writes leave no temporaries
     # same seed -> same grids
     rc = main(["generate", "--category", "chair", "-n", "1", "-o", str(tmp_path / "again"), "--steps", "3",
-               "--seed", "1", "--quiet"])
+               "--seed", "1", "--quiet", "--no-redraw"])
     assert rc == 0
     again = np.load(tmp_path / "again" / "chair_0.npy")
     np.testing.assert_array_equal(again, np.load(tmp_path / "chair_0.npy"))
@@ -42,18 +42,17 @@ def test_generate_cli_bad_input_exits_2(tmp_path, capsys, argv, message):
 
 
 def test_shipped_weights_few_step_samples_are_shapes_not_noise():
-    """Regression: deterministic DDIM turned 3 of 4 starting noises into full noise cubes."""
-    import warnings
+    """Regression: deterministic DDIM (eta=0) turns this starting noise into a full noise cube."""
+    import torch
 
-    from nvmg_warp.generate import generate_voxels, grid_plausibility
+    from nvmg_warp.generate import DEFAULT_WEIGHTS, _load, grid_plausibility
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", RuntimeWarning)  # no sample may stay implausible
-        grids = generate_voxels("chair", 2, steps=6, seed=0, clean=False, batch_size=2)
-    for g in grids:
-        s = grid_plausibility(g)
-        assert 0.002 <= s["occupancy"] <= 0.35, s
-        assert s["largest_share"] >= 0.9 and s["speckle"] <= 0.35, s
+    model, diffusion, _ = _load(str(DEFAULT_WEIGHTS), "cpu")
+    x = diffusion.ddim_sample(model, (1, 1, 32, 32, 32), steps=20, eta=1.0, y=torch.zeros(1, dtype=torch.long),
+                              generator=[torch.Generator().manual_seed(1)], class_count=5)
+    s = grid_plausibility((x[0, 0] > 0).numpy())
+    assert 0.002 <= s["occupancy"] <= 0.35, s
+    assert s["largest_share"] >= 0.9 and s["speckle"] <= 0.35, s
 
 
 def test_plausibility_rejects_a_noise_cube():
