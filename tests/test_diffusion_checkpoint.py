@@ -134,14 +134,14 @@ def test_dataset_round_trip(tmp_path):
 def test_generate_voxels_shapes_and_seed(ckpt):
     from nvmg_warp.generate import generate_voxels
 
-    a = generate_voxels("box", 3, steps=3, seed=4, weights=ckpt, batch_size=2)
+    a = generate_voxels("box", 3, steps=3, seed=4, weights=ckpt, batch_size=2, redraw=False)
     assert a.shape == (3, 32, 32, 32) and a.dtype == bool  # an 8³ model is upsampled to 32³
-    b = generate_voxels("box", 2, steps=3, seed=4, weights=ckpt, batch_size=1)
+    b = generate_voxels("box", 2, steps=3, seed=4, weights=ckpt, batch_size=1, redraw=False)
     np.testing.assert_array_equal(a[:2], b)  # sample i depends on (seed, i) only
     short = torch.load(ckpt, weights_only=True)
     short["config"]["diffusion"]["timesteps"] = 20  # ancestral sampling over all T steps: keep T small
     torch.save(short, ckpt.with_name("short.pt"))
-    d = generate_voxels("box", 1, sampler="ddpm", seed=0, weights=ckpt.with_name("short.pt"), clean=False)
+    d = generate_voxels("box", 1, sampler="ddpm", seed=0, weights=ckpt.with_name("short.pt"), clean=False, redraw=False)
     assert d.shape == (1, 32, 32, 32)
     with pytest.raises(ConfigError, match="unknown category"):
         generate_voxels("spaceship", 1, weights=ckpt)
