@@ -29,6 +29,7 @@ import warp as wp
 from .config import DeformConfig
 from .errors import InvalidMeshError, InvertedTetError
 from .kernels import barrier, distortion, projection, smoothness, update
+from .mesh import unique_edges  # noqa: F401  (re-exported for benchmarks)
 
 TERMS = ("projection", "edge", "laplacian_volume", "laplacian_surface", "normal", "orientation", "distortion")
 
@@ -83,15 +84,6 @@ class DeformResult:
 
 # ----------------------------------------------------------------------------------------------------
 # topology (numpy, once per template)
-
-
-def unique_edges(tets: np.ndarray) -> np.ndarray:
-    """Unique undirected edges ``(i < j)`` of the tets, shape (E, 2), int64."""
-    pairs = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
-    e = np.sort(tets[:, pairs].reshape(-1, 2), axis=1).astype(np.int64)
-    n = int(tets.max()) + 1 if tets.size else 0
-    key = np.unique(e[:, 0] * n + e[:, 1])
-    return np.stack([key // n, key % n], axis=1)
 
 
 def neighbor_csr(edges: np.ndarray, rows: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:

@@ -39,25 +39,10 @@ DEFAULT_MIN_VOLUME_RATIO = 1e-3
 
 
 def tet_aspect_ratios(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """Tet aspect ratio ``h_max / (2 sqrt(6) r)`` (paper appendix; 1 for a regular tet).
+    """Tet aspect ratio ``h_max / (2 sqrt(6) r)``, (T,) float64: :func:`nvmg_warp.quality.tet_aspect_ratio`."""
+    from .quality import tet_aspect_ratio
 
-    Args:
-        points: Vertex positions [m], (V,3) float64.
-        tets: (T,4) int.
-
-    Returns:
-        (T,) float64; ``inf`` for zero-volume tets, negative volumes use ``|V|``.
-    """
-    p = np.asarray(points, dtype=np.float64)[np.asarray(tets)]
-    edges = p[:, [1, 2, 3, 2, 3, 3]] - p[:, [0, 0, 0, 1, 1, 2]]
-    hmax = np.linalg.norm(edges, axis=2).max(axis=1)
-    f = p[:, TET_FACES]  # (T,4,3,3)
-    area = 0.5 * np.linalg.norm(np.cross(f[:, :, 1] - f[:, :, 0], f[:, :, 2] - f[:, :, 0]), axis=2).sum(axis=1)
-    vol = np.abs(np.einsum("ij,ij->i", edges[:, 0], np.cross(edges[:, 1], edges[:, 2]))) / 6.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = 3.0 * vol / area
-        ar = hmax / (2.0 * np.sqrt(6.0) * r)
-    return np.where(vol > 0, ar, np.inf)
+    return tet_aspect_ratio(points, tets)
 
 
 def weld_vertices(points: np.ndarray, tets: np.ndarray, *, tol: float | None = None,
