@@ -69,6 +69,8 @@ def _for_sim(grid: np.ndarray, name: str, outdir: Path, args) -> dict:
         raise NvmgError(f"--for-sim needs the meshing pipeline (nvmg_warp.sim): {exc}") from exc
     # without --target-tets the grid is meshed as generated (one Kuhn cell per voxel)
     resolution = None if args.target_tets else int(grid.shape[0])
+    # the shape data (and so the samples) are y-up; MuJoCo is z-up: (x, y, z) -> (x, -z, y)
+    grid = np.ascontiguousarray(np.flip(np.swapaxes(grid, 1, 2), axis=1))
     body = generate_sim_body(grid, device=args.device, seed=args.seed, name=name, size=args.size,
                              target_tets=args.target_tets, resolution=resolution)
     files = write_sim_outputs(body, outdir, name)
