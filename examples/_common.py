@@ -97,3 +97,18 @@ class StripRecorder:
         if self.renderer is not None:
             self.renderer.close()
             self.renderer = None
+
+
+class FlexVolumeWatch:
+    """Smallest tet volume ratio (current / rest) seen so far, over every flex of a model."""
+
+    def __init__(self, model, data):
+        self.elems = [flex_elements(model, i) for i in range(model.nflex)]
+        self.vol0 = [tet_volumes(data.flexvert_xpos, e) for e in self.elems]
+        self.min_ratio = 1.0
+
+    def update(self, data) -> float:
+        """Fold the current state in; returns the running minimum (< 0: a tet inverted)."""
+        for e, v0 in zip(self.elems, self.vol0):
+            self.min_ratio = min(self.min_ratio, float((tet_volumes(data.flexvert_xpos, e) / v0).min()))
+        return self.min_ratio

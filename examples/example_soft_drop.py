@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import StripRecorder, flex_elements, make_parser, tet_volumes  # noqa: E402
+from _common import FlexVolumeWatch, StripRecorder, make_parser  # noqa: E402
 
 
 def peanut(radius: float = 0.04):
@@ -45,9 +45,7 @@ class Example:
         self.model = mujoco.MjModel.from_xml_path(str(self.paths["xml"]))
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
-        self.elems = flex_elements(self.model, 0)
-        self.vol0 = tet_volumes(self.data.flexvert_xpos, self.elems)
-        self.min_ratio = 1.0
+        self.watch = FlexVolumeWatch(self.model, self.data)
         self.recorder = StripRecorder(self.model, camera="side")
         self.recorder.capture(self.data)
         self.frame = 0
@@ -57,8 +55,7 @@ class Example:
 
         for _ in range(self.substeps):
             mujoco.mj_step(self.model, self.data)
-        ratio = tet_volumes(self.data.flexvert_xpos, self.elems) / self.vol0
-        self.min_ratio = min(self.min_ratio, float(ratio.min()))
+        self.watch.update(self.data)
         self.frame += 1
         self.recorder.capture(self.data)
 
@@ -70,7 +67,7 @@ class Example:
     def test_final(self):
         x = self.data.flexvert_xpos
         assert np.isfinite(x).all(), "non-finite state"
-        assert self.min_ratio > 0, f"a tet inverted (min volume ratio {self.min_ratio:.3f})"
+        assert self.watch.min_ratio > 0, f"a tet inverted (min volume ratio {self.watch.min_ratio:.3f})"
         assert x[:, 2].min() > -self.model.flex_radius[0], "body fell through the floor"
         warnings = [int(self.data.warning[i].number) for i in range(len(self.data.warning))]
         assert not any(warnings), f"MuJoCo warnings {warnings}"
@@ -82,7 +79,7 @@ if __name__ == "__main__":
     for _ in range(args.iters):
         ex.step()
     strip = ex.render()
-    print(f"{ex.body.tet_count} tets, {ex.frame * ex.substeps} steps, min tet volume ratio {ex.min_ratio:.3f}, "
+    print(f"{ex.body.tet_count} tets, {ex.frame * ex.substeps} steps, min tet volume ratio {ex.watch.min_ratio:.3f}, "
           f"lowest point {ex.data.flexvert_xpos[:, 2].min():.4f} m; strip: {strip} ({ex.recorder.backend})")
     if args.test:
         ex.test_final()

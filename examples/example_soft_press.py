@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import StripRecorder, flex_elements, make_parser, tet_volumes  # noqa: E402
+from _common import FlexVolumeWatch, StripRecorder, make_parser  # noqa: E402
 
 
 class Example:
@@ -51,10 +51,8 @@ class Example:
         self.model = mujoco.MjModel.from_xml_path(str(self.xml_path))
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
-        self.elems = flex_elements(self.model, 0)
-        self.vol0 = tet_volumes(self.data.flexvert_xpos, self.elems)
+        self.watch = FlexVolumeWatch(self.model, self.data)
         self.plate_z0 = top
-        self.min_ratio = 1.0
         self.min_height = self.height
         self.recorder = StripRecorder(self.model, camera="side")
         self.recorder.capture(self.data)
@@ -73,7 +71,7 @@ class Example:
         for _ in range(self.substeps):
             mujoco.mj_step(self.model, self.data)
         x = self.data.flexvert_xpos
-        self.min_ratio = min(self.min_ratio, float((tet_volumes(x, self.elems) / self.vol0).min()))
+        self.watch.update(self.data)
         self.min_height = min(self.min_height, float(np.ptp(x[:, 2])))
         self.frame += 1
         self.recorder.capture(self.data)
@@ -85,7 +83,7 @@ class Example:
 
     def test_final(self):
         assert np.isfinite(self.data.flexvert_xpos).all() and np.isfinite(self.data.qpos).all()
-        assert self.min_ratio > 0, f"a tet inverted (min volume ratio {self.min_ratio:.3f})"
+        assert self.watch.min_ratio > 0, f"a tet inverted (min volume ratio {self.watch.min_ratio:.3f})"
         # soft contact (solref timeconst 0.01 s) lets loaded vertices sink into the floor by about
         # one collision radius; more than two radii would mean the ball is falling through
         assert self.data.flexvert_xpos[:, 2].min() > -2.0 * self.model.flex_radius[0]
@@ -99,7 +97,7 @@ if __name__ == "__main__":
     for _ in range(args.iters):
         ex.step()
     strip = ex.render()
-    print(f"{ex.body.tet_count} tets, {ex.frame * ex.substeps} steps, min tet volume ratio {ex.min_ratio:.3f}, "
+    print(f"{ex.body.tet_count} tets, {ex.frame * ex.substeps} steps, min tet volume ratio {ex.watch.min_ratio:.3f}, "
           f"height {ex.height:.4f} -> min {ex.min_height:.4f} m; strip: {strip} ({ex.recorder.backend})")
     if args.test:
         ex.test_final()

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import StripRecorder, flex_elements, make_parser, tet_volumes  # noqa: E402
+from _common import FlexVolumeWatch, StripRecorder, make_parser  # noqa: E402
 
 
 class Example:
@@ -54,9 +54,7 @@ class Example:
         self.model = mujoco.MjModel.from_xml_path(str(self.xml_path))
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
-        self.elems = [flex_elements(self.model, i) for i in range(self.model.nflex)]
-        self.vol0 = [tet_volumes(self.data.flexvert_xpos, e) for e in self.elems]
-        self.min_ratio = 1.0
+        self.watch = FlexVolumeWatch(self.model, self.data)
         self.recorder = StripRecorder(self.model, camera="side")
         self.recorder.capture(self.data)
         self.frame = 0
@@ -66,8 +64,7 @@ class Example:
 
         for _ in range(self.substeps):
             mujoco.mj_step(self.model, self.data)
-        for e, v0 in zip(self.elems, self.vol0):
-            self.min_ratio = min(self.min_ratio, float((tet_volumes(self.data.flexvert_xpos, e) / v0).min()))
+        self.watch.update(self.data)
         self.frame += 1
         self.recorder.capture(self.data)
 
@@ -88,7 +85,7 @@ class Example:
         x = self.data.flexvert_xpos
         assert self.model.nflex == 2
         assert np.isfinite(x).all(), "non-finite state"
-        assert self.min_ratio > 0, f"a tet inverted (min volume ratio {self.min_ratio:.3f})"
+        assert self.watch.min_ratio > 0, f"a tet inverted (min volume ratio {self.watch.min_ratio:.3f})"
         assert x[:, 2].min() > -float(self.model.flex_radius.max()), "fell through the floor"
         # the cube never passes through the slab
         assert self.cube_bottom() > self.slab_top() - 0.01, (self.cube_bottom(), self.slab_top())
@@ -101,7 +98,7 @@ if __name__ == "__main__":
         ex.step()
     strip = ex.render()
     print(f"slab {ex.slab.tet_count} + cube {ex.cube.tet_count} tets, {ex.frame * ex.substeps} steps, "
-          f"min tet volume ratio {ex.min_ratio:.3f}, cube bottom {ex.cube_bottom():.4f} m, "
+          f"min tet volume ratio {ex.watch.min_ratio:.3f}, cube bottom {ex.cube_bottom():.4f} m, "
           f"slab top {ex.slab_top():.4f} m; strip: {strip} ({ex.recorder.backend})")
     if args.test:
         ex.test_final()
