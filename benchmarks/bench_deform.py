@@ -1,4 +1,4 @@
-"""Deformation benchmark: Warp kernels vs a torch-autograd implementation of the same energy (CPU).
+"""Deformation benchmark: Warp kernels vs a torch-autograd implementation of the same energy (CPU or CUDA).
 
 Prints one table: per resolution (filled ball in an r^3 grid, Kuhn template, BVH closest points to an
 icosphere), the time of one energy+gradient evaluation and of the full deformation (``--steps``,
@@ -6,6 +6,13 @@ default 80), for Warp and for torch autograd.  Where ``--max-steps-at`` limits t
 at a resolution, the full time is extrapolated linearly from the measured steps (marked ``*``).
 
     /work/venv/bin/python benchmarks/bench_deform.py [--res 32 64 128] [--device cpu] [--threads 2]
+    python benchmarks/bench_deform.py --device cuda:0 --max-steps-at ""      # GPU: Warp CUDA vs torch CUDA
+
+On CUDA it also prints a memory-traffic floor per step: every array that a step's kernels read or write,
+counted once per launch (recorded by wrapping ``wp.launch`` during one step; BVH traversal and cache
+re-reads of gathered vertices not counted), divided by the card's peak DRAM bandwidth.  Real kernels
+gather vertices through the tet/edge indices, so this floor is optimistic: it says how far the step is
+from streaming its data once, not what a perfect kernel would reach.
 """
 
 from __future__ import annotations
@@ -30,11 +37,12 @@ from tests.reference.grid import ball_occupancy, icosphere, kuhn_template  # noq
 class TorchEnergy:
     """The same energy as :class:`nvmg_warp.optim.DeformProblem`, in torch (autograd gradients)."""
 
-    def __init__(self, prob: DeformProblem, tets, faces, svert, cfg: DeformConfig):
+    def __init__(self, prob: DeformProblem, tets, faces, svert, cfg: DeformConfig, device: str = "cpu"):
         import torch
 
         self.torch = torch
         self.cfg = cfg
+        self.dev = torch.device("cuda" if str(device).startswith("cuda") else "cpu")
         t = torch.as_tensor(np.asarray(tets, dtype=np.int64))
         self.tets = t
         V = prob.vertex_count
@@ -49,6 +57,12 @@ class TorchEnergy:
         self.v0 = cfg.barrier_v0_ratio
         x0 = torch.as_tensor(prob.x.numpy().astype(np.float64))  # the template = rest shape of the distortion
         self.dm_inv = torch.linalg.inv(self._edge_matrix(x0)).to(torch.float32)
+        d = self.dev
+        self.tets, self.edges, self.s, self.faces, self.pairs = (a.to(d) for a in
+                                                                 (self.tets, self.edges, self.s, self.faces, self.pairs))
+        self.lap_v = tuple(a.to(d) if hasattr(a, "to") else a for a in self.lap_v)
+        self.lap_s = tuple(a.to(d) if hasattr(a, "to") else a for a in self.lap_s)
+        self.dm_inv = self.dm_inv.to(d)
 
     def _edge_matrix(self, x):
         """``D = [b - a, c - a, d - a]`` (edges as columns), shape (T, 3, 3)."""
@@ -66,7 +80,7 @@ class TorchEnergy:
 
     def _mean(self, lap, x):
         rows, row_of, nb, inv = lap
-        return self.torch.zeros((rows, 3), dtype=x.dtype).index_add_(0, row_of, x[nb]) * inv
+        return self.torch.zeros((rows, 3), dtype=x.dtype, device=x.device).index_add_(0, row_of, x[nb]) * inv
 
     def __call__(self, x, targets, noise, k):
         torch = self.torch
@@ -131,18 +145,19 @@ class TorchEnergy:
 def torch_deform(prob: DeformProblem, te: TorchEnergy, cp, cfg: DeformConfig, steps: int, seed=0):
     """Adam + the same flip-free bound, energy/gradient by torch autograd; returns seconds."""
     torch = te.torch
-    rng = np.random.default_rng(seed)
-    x = torch.tensor(prob.x.numpy().copy(), requires_grad=True)
+    gen = torch.Generator(device=te.dev).manual_seed(seed)
+    dev = te.dev
+    x = torch.tensor(prob.x.numpy().copy(), requires_grad=True, device=dev)
     opt_m = torch.zeros_like(x)
     opt_v = torch.zeros_like(x)
     S = len(prob.surface_vertices_np)
     s_idx = te.s
     t0 = time.perf_counter()
     for step in range(steps):
-        xs = prob.to_world(x.detach().numpy()[prob.surface_vertices_np])
-        h = torch.as_tensor(prob.to_local(cp(xs)).astype(np.float32))
+        xs = prob.to_world(x.detach()[s_idx].cpu().numpy())
+        h = torch.as_tensor(prob.to_local(cp(xs)).astype(np.float32), device=dev)
         k = cfg.noise_scale(step) * prob.extent
-        n = torch.as_tensor(rng.standard_normal((S, 3)).astype(np.float32))
+        n = torch.randn((S, 3), generator=gen, device=dev)
         x.grad = None
         e = te(x, h, n, k)
         e.backward()
@@ -155,8 +170,47 @@ def torch_deform(prob: DeformProblem, te: TorchEnergy, cp, cfg: DeformConfig, st
             d = -lr * (opt_m / (1 - b1 ** (step + 1))) / ((opt_v / (1 - b2 ** (step + 1))).sqrt() + 1e-8)
             alpha = te.step_bound(x, d, cfg.keep_fraction)
             x.add_(alpha * d)
-    del s_idx
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
     return time.perf_counter() - t0
+
+
+class LaunchTraffic:
+    """Context manager wrapping ``wp.launch``: bytes of every array argument, summed over the launches."""
+
+    def __init__(self, wp):
+        self.wp, self.bytes, self.launches = wp, 0, 0
+
+    def __enter__(self):
+        wp = self.wp
+        self._orig = wp.launch
+
+        def launch(kernel, dim, inputs=(), outputs=(), *a, **kw):
+            for arg in list(inputs) + list(outputs):
+                if isinstance(arg, wp.array):
+                    self.bytes += arg.size * wp.types.type_size_in_bytes(arg.dtype)
+            self.launches += 1
+            return self._orig(kernel, dim, inputs, outputs, *a, **kw)
+
+        wp.launch = launch
+        return self
+
+    def __exit__(self, *exc):
+        self.wp.launch = self._orig
+
+
+def peak_bandwidth(device: str) -> tuple[str, float]:
+    """(card name, peak DRAM bandwidth [B/s]) from the vendor data sheets; NaN when unknown."""
+    import torch
+
+    if not str(device).startswith("cuda") or not torch.cuda.is_available():
+        return "cpu", float("nan")
+    name = torch.cuda.get_device_name(torch.device(device))
+    for key, bw in (("H200", 4.8e12), ("H100 PCIe", 2.0e12), ("H100 NVL", 3.9e12), ("H100", 3.35e12),
+                    ("A100", 2.0e12)):
+        if key in name:
+            return name, bw
+    return name, float("nan")
 
 
 def timed(fn, repeat=3):
@@ -182,7 +236,7 @@ def main(argv=None):
     import warp as wp
 
     torch.set_num_threads(args.threads)
-    wp.config.quiet = True
+    wp.config.log_level = 30  # warnings only
     wp.init()
     limits = {int(a): int(b) for a, b in (p.split(":") for p in args.max_steps_at.split(",") if p)}
     cfg = DeformConfig(steps=args.steps)
@@ -206,17 +260,23 @@ def main(argv=None):
 
         t_w_eval = timed(warp_eval)
         n_steps = min(args.steps, limits.get(r, args.steps))
+        deform(tpl, cp, config=cfg.replace(steps=2, snap_final=False), device=args.device)  # compile/warm
+        with LaunchTraffic(wp) as traffic:
+            deform(tpl, cp, config=cfg.replace(steps=1, snap_final=False), device=args.device)
+        wp.synchronize()
         t = time.perf_counter()
         deform(tpl, cp, config=cfg.replace(steps=n_steps, snap_final=False), device=args.device)
         wp.synchronize()
         t_w_full = (time.perf_counter() - t) * args.steps / n_steps
         row = dict(res=r, V=prob.vertex_count, T=prob.tet_count, S=S, w_eval=t_w_eval, w_full=t_w_full,
-                   extrap=n_steps < args.steps)
+                   extrap=n_steps < args.steps, step_bytes=traffic.bytes, step_launches=traffic.launches)
+        if str(args.device).startswith("cuda"):  # Warp's pool high-water mark (all arrays of this process so far)
+            row["warp_mem_high_mb"] = wp.get_mempool_used_mem_high(args.device) / 2**20
         if not args.no_torch:
-            te = TorchEnergy(prob, tpl.mesh.tets, tpl.surface_faces, tpl.surface_vertices, cfg)
-            x = torch.tensor(prob.x.numpy().copy(), requires_grad=True)
-            h = torch.as_tensor(prob.targets.numpy().copy())
-            nz = torch.as_tensor(prob.noise.numpy().copy())
+            te = TorchEnergy(prob, tpl.mesh.tets, tpl.surface_faces, tpl.surface_vertices, cfg, args.device)
+            x = torch.tensor(prob.x.numpy().copy(), requires_grad=True, device=te.dev)
+            h = torch.as_tensor(prob.targets.numpy().copy(), device=te.dev)
+            nz = torch.as_tensor(prob.noise.numpy().copy(), device=te.dev)
             e_t = te(x, h, nz, 0.1)
             e_w = sum(prob.evaluate(prob.x, grad=True).values())
             e_t.backward()
@@ -227,19 +287,33 @@ def main(argv=None):
             def torch_eval():
                 x.grad = None
                 te(x, h, nz, 0.1).backward()
+                if te.dev.type == "cuda":
+                    torch.cuda.synchronize()
 
             row["t_eval"] = timed(torch_eval)
             row["t_full"] = torch_deform(prob, te, cp, cfg, n_steps) * args.steps / n_steps
         rows.append(row)
         print(_fmt_row(row), flush=True) if len(rows) == 1 else None
     print()
-    print(f"device={args.device} steps={args.steps} torch_threads={args.threads} (* = extrapolated from fewer steps)")
+    card, bw = peak_bandwidth(args.device)
+    print(f"device={args.device} ({card}) steps={args.steps} torch_threads={args.threads} "
+          f"(* = extrapolated from fewer steps)")
     hdr = f"{'res':>4} {'V':>8} {'T':>9} {'S':>7} | {'warp eval':>10} {'torch eval':>10} {'x':>5} | " \
           f"{'warp 80-step':>12} {'torch 80-step':>13} {'x':>5} | {'E/grad rel diff':>16}"
     print(hdr)
     print("-" * len(hdr))
     for row in rows:
         print(_fmt_row(row))
+    if bw == bw:  # known card: the memory-traffic floor of one step
+        print()
+        print(f"memory-traffic floor at {bw / 1e12:.2f} TB/s peak ({card}):")
+        print(f"{'res':>4} {'launches/step':>13} {'MB/step':>9} {'floor/step':>11} {'measured/step':>14} "
+              f"{'x floor':>8} {'Warp pool peak':>15}")
+        for row in rows:
+            floor = row["step_bytes"] / bw
+            step = row["w_full"] / args.steps
+            print(f"{row['res']:>4} {row['step_launches']:>13} {row['step_bytes'] / 1e6:>9.1f} {floor * 1e3:>9.3f}ms "
+                  f"{step * 1e3:>12.3f}ms {step / floor:>8.1f} {row.get('warp_mem_high_mb', float('nan')):>12.0f} MB")
 
 
 def _fmt_row(row):

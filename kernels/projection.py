@@ -61,3 +61,22 @@ def launch_projection_energy_grad(points: wp.array, surface_vertices: wp.array, 
               inputs=[points, surface_vertices, targets, noise, float(noise_scale), float(eps), float(weight),
                       int(grad_out is not None)],
               outputs=[energy_out, g], device=device or points.device)
+
+
+@wp.kernel
+def eval_gaussian_noise(
+    # inputs:
+    seed: int,
+    # outputs:
+    noise_out: wp.array[wp.vec3],
+):
+    """Standard normal 3-vectors, one per element; stream ``seed``, element ``i`` at offset ``i``."""
+    i = wp.tid()
+    state = wp.rand_init(seed, i)
+    noise_out[i] = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state))
+
+
+def launch_gaussian_noise(seed: int, noise_out: wp.array, *, device=None) -> None:
+    """Fill ``noise_out`` (shape (n,), wp.vec3) with N(0, I) samples on its device (no host round trip)."""
+    wp.launch(eval_gaussian_noise, dim=noise_out.shape[0], inputs=[int(seed) & 0x7FFFFFFF], outputs=[noise_out],
+              device=device or noise_out.device)

@@ -11,59 +11,7 @@ import numpy as np
 import warp as wp
 
 from .errors import InvalidMeshError
-
-wp.set_module_options({"enable_backward": False})
-
-
-@wp.kernel
-def eval_closest_point(
-    # inputs:
-    mesh: wp.uint64,
-    queries: wp.array[wp.vec3],
-    max_dist: float,
-    # outputs:
-    closest_out: wp.array[wp.vec3],
-    found_out: wp.array[wp.int32],
-):
-    """Closest point on the mesh to every query (``found_out = 0`` beyond ``max_dist``)."""
-    i = wp.tid()
-    q = queries[i]
-    res = wp.mesh_query_point_no_sign(mesh, q, max_dist)
-    if res.result:
-        closest_out[i] = wp.mesh_eval_position(mesh, res.face, res.u, res.v)
-        found_out[i] = 1
-    else:
-        closest_out[i] = q
-        found_out[i] = 0
-
-
-@wp.kernel
-def eval_closest_point_hinted(
-    # inputs:
-    mesh: wp.uint64,
-    queries: wp.array[wp.vec3],
-    hints: wp.array[wp.vec3],
-    margin: float,
-    # outputs:
-    closest_out: wp.array[wp.vec3],
-    found_out: wp.array[wp.int32],
-):
-    """Exact closest point, searched first within ``|q - hint| + margin`` (``hint`` any point on the mesh).
-
-    The closest point is never farther than a point of the mesh, so the bounded query returns the same
-    answer as an unbounded one while pruning most of the BVH; a miss (round-off) falls back to it.
-    """
-    i = wp.tid()
-    q = queries[i]
-    res = wp.mesh_query_point_no_sign(mesh, q, wp.length(q - hints[i]) * 1.0001 + margin)
-    if not res.result:
-        res = wp.mesh_query_point_no_sign(mesh, q, 1.0e30)
-    if res.result:
-        closest_out[i] = wp.mesh_eval_position(mesh, res.face, res.u, res.v)
-        found_out[i] = 1
-    else:
-        closest_out[i] = q
-        found_out[i] = 0
+from .kernels.closest import eval_closest_point, eval_closest_point_hinted, launch_surface_targets
 
 
 def _buried_faces(v: np.ndarray, f: np.ndarray, threshold: float, device) -> np.ndarray:
@@ -154,6 +102,17 @@ class SurfaceClosestPoint:
         md = float(max_dist) if max_dist is not None else 1e30
         wp.launch(eval_closest_point, dim=n, inputs=[self.mesh.id, queries, md],
                   outputs=[closest_out, self._found], device=self.device)
+
+    def device_targets(self, points: wp.array, surface_vertices: wp.array, scale: float, origin, targets_out: wp.array,
+                       *, hinted: bool) -> None:
+        """Closest points of ``points[surface_vertices]`` into ``targets_out``, on the device, in the caller's frame.
+
+        The caller's frame maps to the input frame as ``world = scale * x + origin`` (``origin`` (3,) [m]);
+        with ``hinted`` the current ``targets_out`` (last call's answers) bound the search.
+        """
+        shift = np.asarray(origin, dtype=np.float64) - self.center
+        launch_surface_targets(self.mesh.id, points, surface_vertices, scale, shift, 1e-5 * self.extent, hinted,
+                               targets_out, device=self.device)
 
     def __call__(self, points) -> np.ndarray:
         """Closest points to ``points`` [m], shape (N, 3), float64 -> (N, 3), float64."""

@@ -234,6 +234,14 @@ class DeformProblem:
         """Upload the closest points ``h(v_s)`` [input frame], shape (S, 3)."""
         self.targets.assign(self.to_local(targets_world).astype(np.float32))
 
+    def draw_noise(self, seed: int, k_cells: float) -> None:
+        """Draw ``n ~ N(0, I)`` (shape (S, 3)) on the device from stream ``seed``; scale ``k`` [cells]."""
+        if k_cells > 0 and self.noise.shape[0]:
+            projection.launch_gaussian_noise(seed, self.noise)
+        elif self.noise.shape[0]:
+            self.noise.zero_()
+        self.noise_k = float(k_cells)
+
     def set_noise(self, noise: np.ndarray, k_cells: float) -> None:
         """Upload ``n ~ N(0, I)`` (shape (S, 3)) and its scale ``k`` [cells]."""
         self.noise.assign(np.asarray(noise, dtype=np.float32))
@@ -290,8 +298,12 @@ class DeformProblem:
         barrier.launch_tet_det(x, self.tets, self.det)
         return float(np.min(self.det.numpy()))
 
-    def flip_free_step(self, direction: wp.array, alpha_max: float = 1.0) -> float:
-        """Move ``self.x`` by ``alpha direction``, ``alpha <= alpha_max`` the exact flip-free bound; return alpha."""
+    def flip_free_step(self, direction: wp.array, alpha_max: float = 1.0, *, sync: bool = True) -> float:
+        """Move ``self.x`` by ``alpha direction``, ``alpha <= alpha_max`` the exact flip-free bound; return alpha.
+
+        With ``sync=False`` alpha stays on the device (``self.alpha``) and NaN is returned: reading it back
+        would stall a GPU once per step.
+        """
         if self.config.flip_guard:
             barrier.launch_tet_step_bound(self.x, direction, self.tets, self.config.keep_fraction, alpha_max,
                                           self.alpha, det_floor=self.config.min_det_ratio)
@@ -299,7 +311,7 @@ class DeformProblem:
             self.alpha.fill_(float(alpha_max))
         update.launch_axpy(self.x, direction, self.alpha, self.x_trial)
         self.x, self.x_trial = self.x_trial, self.x
-        return float(self.alpha.numpy()[0])
+        return float(self.alpha.numpy()[0]) if sync else float("nan")
 
 
     def snap(self, direction: wp.array, *, rounds: int = 1) -> float:
@@ -326,6 +338,11 @@ class DeformProblem:
             update.launch_axpy(self.x, x_before, self.minus_one, self.x_trial)
             update.launch_axpy(direction, self.x_trial, self.minus_one, direction)
         return alpha
+
+
+def _step_seed(seed: int, step: int) -> int:
+    """Noise stream of one step: distinct per (seed, step), reproducible, int32."""
+    return (int(seed) * 1_000_003 + int(step) * 7919 + 12345) % 2_147_483_647
 
 
 def _sum(a: wp.array) -> float:
@@ -428,16 +445,19 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
     t_start = time.perf_counter()
     points, tets, sfaces, svert, cell = _template_arrays(template)
     prob = DeformProblem(points, tets, sfaces, svert, cell, cfg, device)
-    rng = np.random.default_rng(seed)
     S = len(prob.surface_vertices_np)
+    # A BVH target on the optimiser's device answers there: no host round trip per step (what a GPU needs).
+    on_device = hasattr(closest_point, "device_targets") and getattr(closest_point, "device", None) == prob.device
     history: list[IterLog] = []
     grad_report = None
     for step in range(cfg.steps):
-        xs = prob.surface_points_world()
-        h = np.asarray(closest_point(xs), dtype=np.float64)
-        prob.set_targets(h)
+        if on_device:
+            closest_point.device_targets(prob.x, prob.surface_vertices, prob.cell_size, prob.center, prob.targets,
+                                         hinted=step > 0)
+        else:
+            prob.set_targets(np.asarray(closest_point(prob.surface_points_world()), dtype=np.float64))
         k_cells = cfg.noise_scale(step) * prob.extent
-        prob.set_noise(rng.standard_normal((S, 3)) if k_cells > 0 else np.zeros((S, 3)), k_cells)
+        prob.draw_noise(_step_seed(seed, step), k_cells)
         if check_gradients and step == 0:
             grad_report = gradient_check(prob, eps=cfg.check_gradient_eps, seed=seed)
             bad = {k: v for k, v in grad_report.items() if v > 5e-2}
@@ -448,8 +468,11 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         terms = prob.evaluate(prob.x, grad=True, energy=callback is not None)
         lr = cfg.learning_rate_at(step)
         update.launch_adam_direction(prob.grad, step + 1, lr, prob.m, prob.v, prob.direction)
-        min_det = prob.min_det(prob.x) if callback is not None else float("nan")
-        alpha = prob.flip_free_step(prob.direction)
+        if callback is not None:
+            min_det = prob.min_det(prob.x)
+            xs = prob.surface_points_world()
+            h = prob.to_world(prob.targets.numpy())
+        alpha = prob.flip_free_step(prob.direction, sync=callback is not None)
         if callback is not None:
             dist = np.linalg.norm(xs - h, axis=1)
             log = IterLog(step=step, energy=float(sum(terms.values())), terms=terms,
@@ -461,7 +484,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
             callback(log)
     if cfg.snap_final and S:
         xs = prob.surface_points_world()
-        h = np.asarray(closest_point(xs), dtype=np.float64)
+        h = np.asarray(closest_point(xs), dtype=np.float64)  # host path: the snap runs once
         dloc = np.zeros((prob.vertex_count, 3), dtype=np.float32)
         dloc[prob.surface_vertices_np] = (prob.to_local(h) - prob.to_local(xs)).astype(np.float32)
         prob.direction.assign(dloc)

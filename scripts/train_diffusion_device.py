@@ -78,6 +78,11 @@ def main():
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--tiny", action="store_true", help="CPU dry run: tiny models, few samples")
+    ap.add_argument("--continue-from", default=None,
+                    help="skip the comparison phases: initialise the main UNet from this checkpoint (weights, "
+                         "EMA if present; fresh optimizer) and train it for the whole deadline")
+    ap.add_argument("--eval-per-class", type=int, default=100,
+                    help="grids per class sampled by nvmg_warp.generate.generate_voxels -> samples_eval.npz")
     a = ap.parse_args()
     global UNET, PAPER
     n_ddim, n_ddpm = (1, 1) if a.tiny else (16, 8)
@@ -115,6 +120,9 @@ def main():
 
     chair = train.labels == 0
     vsub = np.random.default_rng(0).permutation(len(val.labels))[:250]
+    if a.continue_from:
+        return continue_main(a, cfg, tp, channels_last, train, val, vsub, classes, work, out, summary,
+                             n_ddim, n_ddpm)
     # 1. paper baseline
     r = train_diffusion(train.occupancy, train.labels, classes, model_config=PAPER, train_config=cfg(a.compare_s),
                         out_dir=work / "paper", val_occupancy=val.occupancy[vsub], val_labels=val.labels[vsub],
@@ -174,11 +182,63 @@ def main():
     log("done", json.dumps(summary))
 
 
-def evaluate(work, val, channels_last, n_ddim, n_ddpm, summary, out):
-    """Validation losses of the three models, sampling times, samples per class."""
+def continue_main(a, cfg, tp, channels_last, train, val, vsub, classes, work, out, summary, n_ddim, n_ddpm):
+    """Longer main run from an earlier export (the comparison phases were run once already)."""
+    budget = a.deadline - (time.perf_counter() - T0) - a.sample_reserve_s
+    c = cfg(budget)
+    c.ckpt_every = max(200, int(tp[channels_last] * 60 / a.batch))
+    c.warmup_steps = 100
+    c.min_lr_ratio = 0.05
+    last_export = [time.time()]
+
+    def cb(rec):
+        log("main", rec)
+        p = work / "main" / "last.pt"
+        if p.exists() and p.stat().st_mtime > last_export[0]:
+            export_fp16(p, out / "diffusion_fp16.pt")
+            last_export[0] = time.time()
+
+    r = train_diffusion(train.occupancy, train.labels, classes, model_config=UNET, train_config=c,
+                        out_dir=work / "main", val_occupancy=val.occupancy[vsub], val_labels=val.labels[vsub],
+                        init_weights=a.continue_from, callback=cb,
+                        extra={"command": "scripts/train_diffusion_device.py " + json.dumps(vars(a))})
+    shutil.copy(work / "main" / "loss.csv", out / "loss_continued.csv")
+    export_fp16(work / "main" / "last.pt", out / "diffusion_fp16.pt")
+    summary["continued"] = {"from": a.continue_from, "steps": r.step, "seconds": budget, "batch": a.batch,
+                            "lr": a.lr}
+    log("main done", r.step)
+    try:
+        evaluate(work, val, channels_last, n_ddim, n_ddpm, summary, out, names=("main",))
+        sample_eval(out, classes, a.eval_per_class, summary)
+    except Exception:  # noqa: BLE001 - report and keep what was trained
+        import traceback
+
+        traceback.print_exc()
+    summary["wall_s"] = time.perf_counter() - T0
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    log("done", json.dumps(summary))
+
+
+def sample_eval(out, classes, per_class, summary):
+    """The evaluation samples, drawn exactly as users get them (generate_voxels defaults, exported fp16)."""
+    from nvmg_warp.generate import generate_voxels
+
+    grids, labels, t0 = [], [], time.perf_counter()
+    for k, name in enumerate(classes):
+        g = generate_voxels(name, per_class, device=DEV, weights=out / "diffusion_fp16.pt", seed=0, batch_size=100)
+        grids.append(np.packbits(g.reshape(len(g), -1), axis=1))
+        labels.append(np.full(len(g), k))
+    summary["eval_sampling_s"] = time.perf_counter() - t0
+    np.savez_compressed(out / "samples_eval.npz", packed=np.concatenate(grids), labels=np.concatenate(labels),
+                        classes=np.array(classes), resolution=np.array(32))
+    log("eval samples", summary["eval_sampling_s"])
+
+
+def evaluate(work, val, channels_last, n_ddim, n_ddpm, summary, out, names=("paper", "chair", "main")):
+    """Validation losses of the models in ``names``, sampling times, samples per class."""
     amp = _amp_dtype("bf16", torch.device(DEV))
     models = {}
-    for name in ("paper", "chair", "main"):
+    for name in names:
         m, diff = build_from_checkpoint(load_checkpoint(work / name / "last.pt"))
         models[name] = m.to(DEV)
     vd = {k: torch.from_numpy(v).to(DEV) for k, v in

@@ -88,3 +88,41 @@ def test_rejects_bad_input_and_handles_empty_query():
     assert cp(np.zeros((0, 3))).shape == (0, 3)
     with pytest.raises(ValueError):
         cp(np.zeros((4, 2)))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_targets_match_host_query_in_a_scaled_frame(device):
+    """``device_targets`` (the optimiser's on-device path) == the host call, cold and warm-started."""
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    v = np.asarray(s.vertices) + np.array([5.0, -2.0, 1.0])
+    cp = SurfaceClosestPoint(v, s.faces, device=device)
+    rng = np.random.default_rng(1)
+    scale, origin = 0.02, np.array([5.1, -2.0, 0.9])
+    x = rng.normal(0.0, 20.0, (300, 3))  # optimiser frame: world = scale * x + origin
+    sv = np.arange(0, 300, 2)
+    xw = wp.array(x.astype(np.float32), dtype=wp.vec3, device=device)
+    svw = wp.array(sv.astype(np.int32), dtype=wp.int32, device=device)
+    out = wp.zeros(len(sv), dtype=wp.vec3, device=device)
+    cp.device_targets(xw, svw, scale, origin, out, hinted=False)
+    want = cp(scale * x[sv] + origin)
+    np.testing.assert_allclose(scale * out.numpy() + origin, want, atol=2e-5)
+    # warm start from the answers of slightly different points: same exact answer
+    x2 = x + rng.normal(0.0, 0.5, x.shape)
+    xw.assign(x2.astype(np.float32))
+    cp.device_targets(xw, svw, scale, origin, out, hinted=True)
+    np.testing.assert_allclose(scale * out.numpy() + origin, cp(scale * x2[sv] + origin), atol=2e-5)
+
+
+def test_device_noise_is_standard_normal_and_seeded():
+    from nvmg_warp.kernels.projection import launch_gaussian_noise
+
+    a = wp.zeros(20000, dtype=wp.vec3, device="cpu")
+    b = wp.zeros(20000, dtype=wp.vec3, device="cpu")
+    launch_gaussian_noise(7, a)
+    launch_gaussian_noise(7, b)
+    na, nb = a.numpy(), b.numpy()
+    np.testing.assert_array_equal(na, nb)
+    assert abs(na.mean()) < 0.02 and abs(na.std() - 1.0) < 0.02
+    assert abs(np.corrcoef(na[:, 0], na[:, 1])[0, 1]) < 0.03  # components independent
+    launch_gaussian_noise(8, b)
+    assert not np.allclose(na, b.numpy())
