@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import DeformConfig
-from .errors import InvalidVoxelError
+from .errors import ConfigError, InvalidVoxelError
 from .mesh import TetMesh
 from .quality import QualityReport, quality_report
 from .surface import validate_surface
@@ -119,25 +119,39 @@ def smooth_voxel_surface(grid: VoxelGrid, *, sigma: float = 1.0) -> tuple[np.nda
 
 def mesh_voxels(grid: VoxelGrid, closest_point: Callable[[np.ndarray], np.ndarray] | None = None, *,
                 config: DeformConfig | None = None, device: str | None = None, seed: int = 0,
-                callback: Callable | None = None, quality: bool = True, sigma: float = 1.0) -> MeshResult:
+                callback: Callable | None = None, quality: bool = True, sigma: float = 1.0,
+                closest: str = "smooth", closest_weights=None) -> MeshResult:
     """Mesh an occupancy grid (paper pipeline, with a pluggable closest-point predictor).
 
     Args:
         grid: The voxels (e.g. sampled by the diffusion model), placed in space.
-        closest_point: ``(S,3) -> (S,3)`` target of each surface vertex. ``None``: exact closest
-            points on :func:`smooth_voxel_surface` (stand-in for the neural predictor).
+        closest_point: ``(S,3) -> (S,3)`` target of each surface vertex; overrides ``closest``.
         sigma: Blur of the stand-in surface [voxels].
+        closest: Predictor used when ``closest_point`` is ``None``: ``"smooth"`` (exact closest
+            points on :func:`smooth_voxel_surface`) or ``"neural"`` (the voxel-conditional network,
+            :class:`~nvmg_warp.neural_closest.NeuralClosestPoint`, on the torch twin of ``device``).
+        closest_weights: Checkpoint of the neural predictor (``None``: the shipped
+            ``nvmg_warp/assets/closest_fp16.pt``; a missing file raises ``CheckpointError``).
     """
     from .closest import SurfaceClosestPoint
 
     if not isinstance(grid, VoxelGrid):
         raise InvalidVoxelError(f"expected a VoxelGrid, got {type(grid).__name__}")
+    if closest not in ("smooth", "neural"):
+        raise ConfigError(f"closest must be 'smooth' or 'neural', got {closest!r}")
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     t = time.perf_counter()
     template = voxels_to_tets(grid)
     timings["template"] = time.perf_counter() - t
     target = None
+    if closest_point is None and closest == "neural":
+        from .neural_closest import NeuralClosestPoint, torch_device_for
+
+        t = time.perf_counter()
+        # conditioned on the grid as given (the diffusion model's kind), not the cleaned template grid
+        closest_point = NeuralClosestPoint.from_grid(grid, closest_weights, device=torch_device_for(device))
+        timings["closest_encode"] = time.perf_counter() - t
     if closest_point is None:
         target = smooth_voxel_surface(template.grid, sigma=sigma)
         closest_point = SurfaceClosestPoint(*target, device=device)

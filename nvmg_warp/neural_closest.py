@@ -1,0 +1,134 @@
+"""World-frame adapter of the neural closest-point predictor: the ``closest_point`` callable of ``deform``.
+
+:class:`NeuralClosestPoint` encodes one occupancy grid once, caches its feature grids, and maps world
+points ``(S, 3) float64`` to predicted closest points ``(S, 3) float64`` in the same frame, in
+batches, on the CPU or a CUDA device (torch). The frame is the grid's: voxel ``(i, j, k)`` spans
+``origin + pitch * [i, i+1] x [j, j+1] x [k, k+1]`` (:class:`nvmg_warp.voxelize.VoxelGrid`), and the
+network's normalized coordinates are ``u = 2 (p - origin) / (R pitch) - 1`` (see
+:mod:`nvmg_warp.networks.closest_net`).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CheckpointError, InvalidVoxelError
+
+#: The shipped weights (trained by scripts/train_closest_device.py).
+DEFAULT_WEIGHTS = Path(__file__).parent / "assets" / "closest_fp16.pt"
+
+
+def default_closest_weights() -> Path:
+    """Path of the shipped weights.
+
+    Raises:
+        CheckpointError: The file is not there (not trained/shipped yet).
+    """
+    if not DEFAULT_WEIGHTS.is_file():
+        raise CheckpointError(
+            f"no neural closest-point weights at {DEFAULT_WEIGHTS}: train them with "
+            "scripts/train_closest_device.py and copy closest_fp16.pt there, or pass closest_weights=..."
+        )
+    return DEFAULT_WEIGHTS
+
+
+def torch_device_for(device: str | None) -> str:
+    """Torch device matching a Warp device string (``None``: CUDA when torch sees one, else CPU)."""
+    import torch
+
+    if device is None:
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    device = str(device)
+    return device if device.startswith("cuda") else "cpu"
+
+
+class NeuralClosestPoint:
+    """Callable ``(S, 3) float64 -> (S, 3) float64``: predicted closest surface points of world points.
+
+    Args:
+        model: A ``ClosestPointNet``, or the path of a closest-net checkpoint (fp16 or fp32).
+        occupancy: The grid the surface is predicted from, shape (rx, ry, rz), bool or 0/1; each side
+            at most the model's resolution R (smaller grids are padded, centred, to R^3).
+        origin: Min corner of voxel (0, 0, 0) [world units], shape (3,).
+        pitch: Voxel edge [world units].
+        device: Torch device ("cpu", "cuda", "cuda:0"; ``None``: CUDA when available).
+        batch_size: Query points per network call.
+
+    Raises:
+        InvalidVoxelError: Bad grid shape or placement, or a grid larger than the model's.
+        CheckpointError: ``model`` is a path that is missing, corrupt or does not fit its config.
+    """
+
+    def __init__(self, model, occupancy, origin, pitch: float, *, device: str | None = None,
+                 batch_size: int = 65536):
+        import torch
+
+        from .networks.closest_net import ClosestPointNet, load_closest_net, occupancy_to_input
+
+        self.device = torch.device(torch_device_for(None if device is None else str(device)))
+        if isinstance(model, (str, os.PathLike)):
+            model = load_closest_net(model, device=self.device)
+        if not isinstance(model, ClosestPointNet):
+            raise TypeError(f"model: expected a ClosestPointNet or a checkpoint path, got {type(model).__name__}")
+        self.model = model.to(self.device).float().eval()
+        occ = np.asarray(occupancy)
+        if occ.ndim != 3:
+            raise InvalidVoxelError(f"occupancy: expected a 3-D grid, got shape {occ.shape}")
+        origin = np.asarray(origin, dtype=np.float64).reshape(3)
+        pitch = float(pitch)
+        if not (np.isfinite(origin).all() and np.isfinite(pitch) and pitch > 0):
+            raise InvalidVoxelError(f"grid placement must be finite with pitch > 0 (origin {origin}, pitch {pitch})")
+        r = self.model.resolution
+        if max(occ.shape) > r:
+            raise InvalidVoxelError(f"grid {occ.shape} is larger than the {r}^3 the closest-point model was "
+                                    "trained on")
+        # pad to the model's cube, centred (training grids have the shape centred): shift the origin
+        lo = (r - np.asarray(occ.shape)) // 2
+        full = np.zeros((r, r, r), dtype=bool)
+        full[lo[0]:lo[0] + occ.shape[0], lo[1]:lo[1] + occ.shape[1], lo[2]:lo[2] + occ.shape[2]] = occ.astype(bool)
+        self.origin = origin - lo * pitch
+        self.pitch = pitch
+        #: world length of one normalized unit, and the world position of u = 0
+        self.scale = 0.5 * r * pitch
+        self.center = self.origin + self.scale
+        self.batch_size = int(batch_size)
+        with torch.no_grad():
+            x = occupancy_to_input(torch.from_numpy(full)[None].to(self.device))
+            self._feats = self.model.encode(x)
+
+    @classmethod
+    def from_grid(cls, grid, weights: str | os.PathLike | None = None, *, device: str | None = None,
+                  **kwargs) -> NeuralClosestPoint:
+        """Adapter for a :class:`~nvmg_warp.voxelize.VoxelGrid` (``weights=None``: the shipped file)."""
+        path = default_closest_weights() if weights is None else weights
+        return cls(path, grid.occupancy, grid.origin, grid.pitch, device=device, **kwargs)
+
+    def to_normalized(self, points: np.ndarray) -> np.ndarray:
+        """World points (S, 3) -> normalized grid coordinates (S, 3), float64."""
+        return (np.asarray(points, dtype=np.float64) - self.center) / self.scale
+
+    def offsets(self, points: np.ndarray) -> np.ndarray:
+        """Predicted ``closest - point`` [world units], (S, 3) float64, for world points (S, 3)."""
+        import torch
+
+        p = np.asarray(points, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"expected (S, 3) points, got {p.shape}")
+        out = np.zeros_like(p)
+        if len(p) == 0:
+            return out
+        u = self.to_normalized(p).astype(np.float32)
+        with torch.no_grad():
+            for s in range(0, len(u), self.batch_size):
+                q = torch.from_numpy(u[s:s + self.batch_size])[None].to(self.device)
+                out[s:s + len(q[0])] = self.model.decode(self._feats, q)[0].double().cpu().numpy()
+        return out * self.scale
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """Predicted closest points of ``points`` [world units], (S, 3) float64 -> (S, 3) float64."""
+        p = np.asarray(points, dtype=np.float64)
+        # the offset is added in float64 so far-from-origin frames keep their precision
+        return p + self.offsets(p)
