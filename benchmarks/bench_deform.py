@@ -265,11 +265,12 @@ def main(argv=None):
             deform(tpl, cp, config=cfg.replace(steps=1, snap_final=False), device=args.device)
         wp.synchronize()
         t = time.perf_counter()
-        deform(tpl, cp, config=cfg.replace(steps=n_steps, snap_final=False), device=args.device)
+        res = deform(tpl, cp, config=cfg.replace(steps=n_steps, snap_final=False), device=args.device)
         wp.synchronize()
-        t_w_full = (time.perf_counter() - t) * args.steps / n_steps
+        t_w_full = (time.perf_counter() - t - res.setup_seconds) * args.steps / n_steps
         row = dict(res=r, V=prob.vertex_count, T=prob.tet_count, S=S, w_eval=t_w_eval, w_full=t_w_full,
-                   extrap=n_steps < args.steps, step_bytes=traffic.bytes, step_launches=traffic.launches)
+                   extrap=n_steps < args.steps, step_bytes=traffic.bytes, step_launches=traffic.launches,
+                   setup=res.setup_seconds, loop=res.loop_seconds * args.steps / n_steps)
         if str(args.device).startswith("cuda"):  # Warp's pool high-water mark (all arrays of this process so far)
             row["warp_mem_high_mb"] = wp.get_mempool_used_mem_high(args.device) / 2**20
         if not args.no_torch:
@@ -280,7 +281,7 @@ def main(argv=None):
             e_t = te(x, h, nz, 0.1)
             e_w = sum(prob.evaluate(prob.x, grad=True).values())
             e_t.backward()
-            gdiff = float((x.grad - torch.as_tensor(prob.grad.numpy())).abs().max() / x.grad.abs().max())
+            gdiff = float((x.grad - torch.as_tensor(prob.grad.numpy(), device=te.dev)).abs().max() / x.grad.abs().max())
             row["energy_rel_diff"] = abs(float(e_t.detach()) - e_w) / abs(e_w)
             row["grad_rel_diff"] = gdiff
 
@@ -304,14 +305,16 @@ def main(argv=None):
     print("-" * len(hdr))
     for row in rows:
         print(_fmt_row(row))
+    print("(80-step columns: the whole deform() call after problem setup, i.e. the loop plus the final float64 "
+          "det check; setup [s]: " + ", ".join(f"{r['res']}^3 {r['setup']:.2f}" for r in rows) + ")")
     if bw == bw:  # known card: the memory-traffic floor of one step
         print()
         print(f"memory-traffic floor at {bw / 1e12:.2f} TB/s peak ({card}):")
         print(f"{'res':>4} {'launches/step':>13} {'MB/step':>9} {'floor/step':>11} {'measured/step':>14} "
-              f"{'x floor':>8} {'Warp pool peak':>15}")
+              f"{'x floor':>8} {'Warp pool peak':>15}   (measured/step: the 80-step loop only)")
         for row in rows:
             floor = row["step_bytes"] / bw
-            step = row["w_full"] / args.steps
+            step = row["loop"] / args.steps
             print(f"{row['res']:>4} {row['step_launches']:>13} {row['step_bytes'] / 1e6:>9.1f} {floor * 1e3:>9.3f}ms "
                   f"{step * 1e3:>12.3f}ms {step / floor:>8.1f} {row.get('warp_mem_high_mb', float('nan')):>12.0f} MB")
 

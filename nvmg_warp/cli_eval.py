@@ -4,11 +4,17 @@ Usage::
 
     nvmg-warp eval generation --samples A --reference B [--json] [--points 2048]
                               [--emd auto|exact|approx|none] [--device cuda] [--cache-dir DIR]
-    nvmg-warp eval quality DIR [--json] [--reference-dir SURFACES]
+    nvmg-warp eval generation --category chair [--n 100] [--method nvmg|vox] [--samples-npz FILE]
+                              [--points 2048] [--emd-points P] [--emd ...] [--workers W] [--json]
+    nvmg-warp eval quality DIR [--json]
 
 ``A`` and ``B`` are folders of meshes, of ``.npy`` clouds (N, 3), of ``.npz`` batches, or single
-``.npz`` files. ``eval quality`` tabulates the ``*.quality.json`` reports the mesher writes, or
-measures the tet mesh files (``.vtu .msh .mesh``) of ``DIR`` with :func:`nvmg_warp.quality.quality_report`.
+``.npz`` files. With ``--category`` the samples are ``--n`` grids of the shipped diffusion model (or
+the grids of ``--samples-npz``), turned into surfaces by ``--method`` (``nvmg``: the NVMG tet mesh;
+``vox``: marching cubes on the voxels), against the held-out procedural meshes of the class; see
+:mod:`nvmg_warp.metrics.shapes` for the frames and the normalization. ``eval quality`` tabulates
+the ``*.quality.json`` reports the mesher writes, or measures the tet mesh files (``.vtu .msh .mesh``)
+of ``DIR`` with :func:`nvmg_warp.quality.quality_report`.
 """
 
 from __future__ import annotations
@@ -32,8 +38,31 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     g = sub.add_parser("generation", help="1-NN accuracy, MMD and COV under CD and EMD",
                        description="1-NN accuracy, MMD and COV of generated vs reference shapes "
                                    "(PointFlow/PVD conventions; see nvmg_warp.metrics.generation).")
-    g.add_argument("--samples", required=True, help="generated shapes: folder or .npz")
-    g.add_argument("--reference", required=True, help="reference shapes: folder or .npz")
+    g.add_argument("--samples", default=None, help="generated shapes: folder or .npz (with --reference)")
+    g.add_argument("--reference", default=None, help="reference shapes: folder or .npz (with --samples)")
+    g.add_argument("--category", default=None,
+                   help="instead of --samples/--reference: sample this class of the shipped diffusion model "
+                        "and compare with its held-out procedural shapes (chair, table, lamp, bench, airplane)")
+    g.add_argument("--n", type=int, default=100,
+                   help="--category: grids to sample (default 100); with --samples-npz the first n of the file")
+    g.add_argument("--references", type=int, default=None,
+                   help="--category: held-out shapes to compare with (default: as many as samples; the "
+                        "held-out split has 100 per class, further seeds are more unseen shapes)")
+    g.add_argument("--method", choices=("nvmg", "vox"), default="nvmg",
+                   help="--category: surface of a grid: nvmg (the NVMG tet mesh, default) or vox (marching "
+                        "cubes on the voxels, the Vox-diffusion baseline)")
+    g.add_argument("--samples-npz", default=None,
+                   help="--category: evaluate these grids instead of sampling: .npz with one (K, r, r, r) bool "
+                        "array per class named by the class (or a single array 'voxels'), or a folder of "
+                        "<category>_<i>.npy from nvmg-warp generate")
+    g.add_argument("--steps", type=int, default=50, help="--category: DDIM steps of the sampler (default 50)")
+    g.add_argument("--normalize", choices=("box", "grid"), default="box",
+                   help="--category: per-shape bounding box to [-1, 1]^3 (box, default) or the grid frame "
+                        "mapped to [-1, 1]^3 (grid)")
+    g.add_argument("--emd-points", type=int, default=None,
+                   help="--category: points per cloud for the EMD (seeded subset; default --points)")
+    g.add_argument("--workers", type=int, default=1,
+                   help="--category: processes for meshing, CD and exact EMD (default 1)")
     g.add_argument("--points", type=int, default=2048, help="points per shape (default 2048)")
     g.add_argument("--emd", choices=("auto", "approx", "exact", "none"), default="auto",
                    help="EMD: approx (Sinkhorn dual bound, torch; for CUDA devices), exact (scipy Hungarian, "
@@ -85,47 +114,135 @@ def generation_table(d: dict) -> str:
     return "\n".join(rows)
 
 
+class _Progress:
+    """tqdm bars per stage on a TTY stderr (``progress(stage, done, total)``); no-op otherwise."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.bar = None
+        self.key = None
+        self.done = 0
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if self.key != (stage, total):
+            from tqdm.auto import tqdm
+
+            self.close()
+            self.bar = tqdm(total=total, desc=stage, leave=False, file=sys.stderr)
+            self.key, self.done = (stage, total), 0
+        self.bar.update(done - self.done)
+        self.done = done
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        self.bar = None
+        self.key = None
+
+
+def _emd_choice(args) -> str | None:
+    emd = args.emd
+    if emd == "auto":
+        emd = "approx" if str(args.device or "cpu").startswith("cuda") else "exact"
+    return None if emd == "none" else emd
+
+
+def category_clouds(args, progress=None) -> tuple:
+    """Sample (or load) the grids of ``--category``, mesh them, sample clouds; build the references.
+
+    Returns:
+        ``(samples (S, P, 3), references (R, P, 3), meta dict)``.
+    """
+    from .metrics import shapes
+
+    cat = args.category
+    shapes.check_category(cat)
+    if args.n < 1:
+        raise EvalInputError(f"--n must be >= 1, got {args.n}")
+    meta = {"category": cat, "method": args.method, "normalize": args.normalize}
+    if args.samples_npz:
+        grids = shapes.load_sample_grids(args.samples_npz, cat)
+        if len(grids) < args.n:
+            raise EvalInputError(f"{args.samples_npz}: {len(grids)} {cat} grids, fewer than --n {args.n}")
+        grids = grids[: args.n]
+        meta["grids"] = f"file {args.samples_npz}"
+    else:
+        def cb(done, total):
+            if progress is not None:
+                progress("sample", done, total)
+
+        grids = shapes.sample_grids(cat, args.n, seed=args.seed, device=args.device, steps=args.steps, callback=cb)
+        meta["grids"] = f"shipped model, DDIM {args.steps} (eta 1, redraw, largest component)"
+    count = args.references if args.references is not None else len(grids)
+    if count < 1:
+        raise EvalInputError(f"--references must be >= 1, got {count}")
+    mesher_device = args.device if args.method == "nvmg" else None
+    samples, failed = shapes.grid_clouds(
+        grids, args.method, points=args.points, seed=args.seed, normalize=args.normalize, device=mesher_device,
+        workers=args.workers, cache_dir=args.cache_dir,
+        progress=None if progress is None else (lambda d, t: progress(args.method, d, t)))
+    reference = shapes.reference_clouds(
+        cat, count, points=args.points, seed=args.seed, normalize=args.normalize, workers=args.workers,
+        cache_dir=args.cache_dir, progress=None if progress is None else (lambda d, t: progress("reference", d, t)))
+    meta["failed"] = {str(k): v for k, v in failed.items()}
+    meta["reference_seeds"] = [shapes.VAL_SEED, shapes.VAL_SEED + count - 1]
+    return samples, reference, meta
+
+
 def run_generation(args: argparse.Namespace) -> int:
-    """``eval generation``: load both sets, compute, print."""
+    """``eval generation``: load (or generate) both sets, compute, print."""
     from .metrics.generation import evaluate_generation
     from .metrics.io import REFERENCE_SEED_OFFSET, load_point_sets
 
     if args.points <= 0:
         raise EvalInputError(f"--points must be positive, got {args.points}")
-    samples = load_point_sets(args.samples, points=args.points, seed=args.seed)
-    reference = load_point_sets(args.reference, points=args.points, seed=args.seed + REFERENCE_SEED_OFFSET)
-    bar = None
-    progress = None
-    if not args.quiet and sys.stderr.isatty():
-        from tqdm.auto import tqdm
+    if args.workers < 1:
+        raise EvalInputError(f"--workers must be >= 1, got {args.workers}")
+    if args.emd_points is not None and args.emd_points < 1:
+        raise EvalInputError(f"--emd-points must be >= 1, got {args.emd_points}")
+    if args.category is not None and (args.samples or args.reference):
+        raise EvalInputError("give either --category or --samples/--reference, not both")
+    if args.category is None and not (args.samples and args.reference):
+        raise EvalInputError("give --samples and --reference, or --category")
+    if args.category is None and args.samples_npz:
+        raise EvalInputError("--samples-npz needs --category")
+    progress = _Progress(not args.quiet and sys.stderr.isatty())
+    emd = _emd_choice(args)
+    extra = {}
+    try:
+        if args.category is not None:
+            from .metrics.parallel import evaluate_clouds
 
-        state = {}
-
-        def progress(stage, done, total):
-            nonlocal bar
-            if state.get("stage") != (stage, total):
-                if bar is not None:
-                    bar.close()
-                bar = tqdm(total=total, desc=stage, leave=False)
-                state["stage"], state["done"] = (stage, total), 0
-            bar.update(done - state["done"])
-            state["done"] = done
-
-    emd = args.emd
-    if emd == "auto":
-        emd = "approx" if str(args.device or "cpu").startswith("cuda") else "exact"
-    res = evaluate_generation(samples, reference, emd=None if emd == "none" else emd,
-                              device=args.device, batch_size=args.batch_size, cache_dir=args.cache_dir,
-                              ties=args.ties, progress=progress)
-    if bar is not None:
-        bar.close()
+            samples, reference, extra = category_clouds(args, progress)
+            res = evaluate_clouds(samples, reference, emd=emd, emd_points=args.emd_points, seed=args.seed,
+                                  workers=args.workers, cache_dir=args.cache_dir, device=args.device,
+                                  ties=args.ties, progress=progress)
+        else:
+            samples = load_point_sets(args.samples, points=args.points, seed=args.seed)
+            reference = load_point_sets(args.reference, points=args.points,
+                                        seed=args.seed + REFERENCE_SEED_OFFSET)
+            res = evaluate_generation(samples, reference, emd=emd, device=args.device,
+                                      batch_size=args.batch_size, cache_dir=args.cache_dir, ties=args.ties,
+                                      progress=progress)
+    finally:
+        progress.close()
     d = res.to_dict()
     if args.json:
         print(json.dumps(d))
     else:
         m = res.meta
+        if extra:
+            print(f"{extra['category']}: {extra['method']} surfaces of {extra['grids']}, {args.normalize} "
+                  f"normalization; references: held-out procedural meshes, seeds "
+                  f"{extra['reference_seeds'][0]}..{extra['reference_seeds'][1]}")
+            if extra["failed"]:
+                print(f"{len(extra['failed'])} grid(s) gave no surface and were left out: "
+                      + "; ".join(f"#{k} {v}" for k, v in list(extra["failed"].items())[:5]))
+        emd_pts = f" at {m['emd_points']} points" if m.get("emd_points") not in (None, m["points"]) else ""
         print(f"{m['samples']} samples vs {m['references']} references, {m['points']} points each, "
-              f"EMD: {m['emd'] or 'none'}, 1-NN ties: {m['ties']}\n")
+              f"EMD: {m['emd'] or 'none'}{emd_pts}, 1-NN ties: {m['ties']}\n")
         print(generation_table(d))
     return 0
 

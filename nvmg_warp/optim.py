@@ -73,6 +73,8 @@ class DeformResult:
         min_det_ratio: Smallest final det / ``cell_size^3`` (float64 check on ``points``), > 0.
         gradient_check: ``{term: relative error}`` of the runtime finite-difference check, or None.
         seconds: Wall time [s].
+        setup_seconds: Of which building the problem (topology on the host, upload) [s].
+        loop_seconds: Of which the ``steps`` optimisation steps, device synchronised [s].
     """
 
     points: np.ndarray
@@ -80,6 +82,8 @@ class DeformResult:
     min_det_ratio: float = float("nan")
     gradient_check: dict[str, float] | None = None
     seconds: float = 0.0
+    setup_seconds: float = 0.0
+    loop_seconds: float = 0.0
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -450,6 +454,8 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
     on_device = hasattr(closest_point, "device_targets") and getattr(closest_point, "device", None) == prob.device
     history: list[IterLog] = []
     grad_report = None
+    wp.synchronize_device(prob.device)
+    t_loop = time.perf_counter()
     for step in range(cfg.steps):
         if on_device:
             closest_point.device_targets(prob.x, prob.surface_vertices, prob.cell_size, prob.center, prob.targets,
@@ -482,6 +488,8 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
                           learning_rate=lr, seconds=time.perf_counter() - t_start)
             history.append(log)
             callback(log)
+    wp.synchronize_device(prob.device)
+    loop_s = time.perf_counter() - t_loop
     if cfg.snap_final and S:
         xs = prob.surface_points_world()
         h = np.asarray(closest_point(xs), dtype=np.float64)  # host path: the snap runs once
@@ -495,4 +503,4 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         bad = np.flatnonzero(~(d > 0))
         raise InvertedTetError(f"{bad.size} tets inverted after deformation", indices=bad)
     return DeformResult(points=out, history=history, min_det_ratio=float(d.min()), gradient_check=grad_report,
-                        seconds=time.perf_counter() - t_start)
+                        seconds=time.perf_counter() - t_start, setup_seconds=t_loop - t_start, loop_seconds=loop_s)
