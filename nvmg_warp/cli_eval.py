@@ -56,6 +56,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         "array per class named by the class (or a single array 'voxels'), or a folder of "
                         "<category>_<i>.npy from nvmg-warp generate")
     g.add_argument("--steps", type=int, default=50, help="--category: DDIM steps of the sampler (default 50)")
+    g.add_argument("--closest", choices=("smooth", "neural"), default="smooth",
+                   help="--category --method nvmg: closest-point targets of the mesher, smooth (the blurred voxel "
+                        "surface, default) or neural (the shipped predictor)")
     g.add_argument("--normalize", choices=("box", "grid"), default="box",
                    help="--category: per-shape bounding box to [-1, 1]^3 (box, default) or the grid frame "
                         "mapped to [-1, 1]^3 (grid)")
@@ -161,7 +164,8 @@ def category_clouds(args, progress=None) -> tuple:
     shapes.check_category(cat)
     if args.n < 1:
         raise EvalInputError(f"--n must be >= 1, got {args.n}")
-    meta = {"category": cat, "method": args.method, "normalize": args.normalize}
+    meta = {"category": cat, "method": args.method if args.method == "vox" else f"nvmg ({args.closest} closest)",
+            "normalize": args.normalize}
     if args.samples_npz:
         grids = shapes.load_sample_grids(args.samples_npz, cat)
         if len(grids) < args.n:
@@ -181,7 +185,7 @@ def category_clouds(args, progress=None) -> tuple:
     mesher_device = args.device if args.method == "nvmg" else None
     samples, failed = shapes.grid_clouds(
         grids, args.method, points=args.points, seed=args.seed, normalize=args.normalize, device=mesher_device,
-        workers=args.workers, cache_dir=args.cache_dir,
+        closest=args.closest, workers=args.workers, cache_dir=args.cache_dir,
         progress=None if progress is None else (lambda d, t: progress(args.method, d, t)))
     reference = shapes.reference_clouds(
         cat, count, points=args.points, seed=args.seed, normalize=args.normalize, workers=args.workers,

@@ -48,6 +48,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     parser.add_argument("--steps", type=int, default=None, help="deformation steps (overrides the config)")
+    parser.add_argument("--closest", choices=("smooth", "neural"), default="smooth",
+                        help="voxel inputs: closest points to a smoothed voxel surface (default) or from the "
+                             "shipped neural predictor (trained on 32^3 y-up grids of the shape families)")
     parser.add_argument("--workers", type=int, default=None,
                         help="folder input: local worker processes (default: all cores)")
     parser.add_argument("--scheduler", default=None,
@@ -104,7 +107,8 @@ def mesh_one(path: Path, outdir: Path, args, cfg, callback=None) -> dict:
                 "inverted_tets": q.get("report", q).get("inverted_tets", q.get("flipped_tets"))}
     resolution = args.resolution or 32
     if path.suffix.lower() in VOXEL_SUFFIXES:
-        res = mesh_voxels(load_voxels(path), config=cfg, device=args.device, seed=args.seed, callback=callback)
+        res = mesh_voxels(load_voxels(path), config=cfg, device=args.device, seed=args.seed, callback=callback,
+                          closest=getattr(args, "closest", "smooth"))
     else:
         v, f = load_surface(path)
         res = mesh_surface(v, f, resolution=resolution, config=cfg, device=args.device, seed=args.seed,

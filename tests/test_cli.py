@@ -59,6 +59,18 @@ def test_mesh_voxel_input(tmp_path, capsys):
     assert q["tet_count"] == 6 * occ.sum() and q["inverted_tets"] == 0
 
 
+def test_mesh_voxel_input_with_the_shipped_neural_predictor(tmp_path):
+    """``--closest neural`` runs the shipped network (32^3 grid) and still never flips a tet."""
+    occ = np.zeros((32, 32, 32), bool)
+    occ[8:24, 6:26, 10:22] = True
+    np.save(tmp_path / "box.npy", occ)
+    rc = main(["mesh", str(tmp_path / "box.npy"), "-o", str(tmp_path / "o"), "--steps", "8", "--quiet",
+               "--closest", "neural"])
+    assert rc == 0
+    q = json.loads((tmp_path / "o" / "box.quality.json").read_text())
+    assert q["tet_count"] == 6 * occ.sum() and q["inverted_tets"] == 0
+
+
 @pytest.mark.parametrize("content, match", [
     (b"", "no triangles|cannot read|empty"),
     (b"v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "NaN"),

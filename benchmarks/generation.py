@@ -1,0 +1,308 @@
+"""Generation metrics table (paper table 1 and appendix "MMD and COV"): Vox-diffusion vs NVMG per class.
+
+For each class: ``--n`` grids of the shipped diffusion model (or of ``--samples-npz``), their surfaces
+by marching cubes on the voxels ("Vox-diffusion") and by the NVMG mesh ("NVMG"), and as a reference
+row ``held-out voxels -> NVMG``: the voxel grids of *other* held-out shapes (seeds after the
+reference ones) meshed by NVMG, i.e. what NVMG scores if the generator were perfect (the mesher's
+ceiling; 1-NN near 50 % is the floor any method can reach). All sets are compared with the held-out
+procedural meshes of the class (``nvmg_warp.metrics.shapes``: per-shape bounding box to [-1, 1]^3,
+``--points`` uniform surface points). CD on all points; EMD (exact Hungarian or the Sinkhorn lower
+bound) on ``--emd-points`` of them and the first ``--emd-n`` shapes: **EMD at fewer than 2048 points
+is larger and not comparable with the paper's numbers** (the header says what was run).
+
+    python benchmarks/generation.py [--classes chair,table] [--n 100] [--points 2048] [--emd exact]
+        [--emd-points 256] [--emd-n 100] [--workers 2] [--cache DIR] [--out results/generation]
+        [--samples-npz FILE | --device cuda --save-samples FILE [--sample-only]]
+
+``--out X`` writes ``X.md`` (the table) and ``X.json`` (numbers, settings, per-stage timings).
+
+Cost (measured on a shared 2-CPU VM; per class at n = 100 and three rows there are 49 800 cloud pairs
+per metric): sampling 13.5 s per grid at DDIM 20 on the 2 CPUs (redraws included; ~34 s at the default
+50 steps), so sample on a GPU (``--device cuda --save-samples samples.npz --sample-only``) and evaluate
+with ``--samples-npz``; NVMG mesh + sampling ~1.1 s per grid per core, marching cubes 0.06 s;
+CD (KD-tree, 2048 points) 6.7 ms per pair per core; exact EMD per pair per core on surface clouds
+0.012 s at 256 points, 0.075 s at 512, 0.61 s at 1024, 4.1 s at 2048. The defaults (n = 100,
+CD at 2048, exact EMD at 256 points) take about 45 min on 2 cores from GPU-made samples; on 16 cores
+``--emd-points 512`` takes about 25 min. Exact EMD at 2048 points (the paper's count) is out of reach
+on CPUs (~18 h on 16 cores): use ``--emd approx --device cuda`` (the Sinkhorn lower bound) for that.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROWS = {"vox": "Vox-diffusion", "nvmg": "NVMG", "ceiling": "held-out voxels → NVMG",
+        "meshes": "held-out meshes (floor)"}
+CLASSES = ("chair", "table", "lamp", "bench", "airplane")
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+class Stopwatch:
+    """Accumulate wall time [s] and item counts per stage."""
+
+    def __init__(self):
+        self.stages: dict[str, dict] = {}
+
+    def add(self, stage: str, seconds: float, items: int = 0) -> None:
+        s = self.stages.setdefault(stage, {"seconds": 0.0, "items": 0})
+        s["seconds"] += seconds
+        s["items"] += items
+
+    def table(self) -> str:
+        lines = ["| stage | wall [s] | items | s / item |", "|---|---|---|---|"]
+        for k, v in self.stages.items():
+            per = f"{v['seconds'] / v['items']:.4f}" if v["items"] else "-"
+            lines.append(f"| {k} | {v['seconds']:.1f} | {v['items']} | {per} |")
+        return "\n".join(lines)
+
+
+def _grids(cat: str, args, watch: Stopwatch) -> np.ndarray:
+    from nvmg_warp.metrics import shapes
+
+    if args.samples_npz:
+        g = shapes.load_sample_grids(args.samples_npz, cat)
+        if len(g) < args.n:
+            raise SystemExit(f"{args.samples_npz}: only {len(g)} {cat} grids, --n is {args.n}")
+        return g[: args.n]
+    from nvmg_warp.generate import default_weights_path
+
+    weights = shapes.file_digest(default_weights_path())  # new weights, new samples
+    cached = None if args.cache is None else (
+        Path(args.cache) / f"samples-{cat}-n{args.n}-seed{args.seed}-ddim{args.steps}-{weights}.npz")
+    if cached is not None and cached.is_file():
+        return shapes.load_sample_grids(cached, cat)
+    t = time.perf_counter()
+    g = shapes.sample_grids(cat, args.n, seed=args.seed, device=args.device, batch_size=args.batch_size,
+                            steps=args.steps)
+    watch.add(f"sample (diffusion, DDIM {args.steps}, {args.device})", time.perf_counter() - t, len(g))
+    if cached is not None:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(cached, **{cat: g})
+    return g
+
+
+def _timed_matrices(fn, watch: Stopwatch, stage: str, pairs: int):
+    t = time.perf_counter()
+    out = fn()
+    watch.add(stage, time.perf_counter() - t, pairs)
+    return out
+
+
+def reference_matrices(reference: np.ndarray, args, cache: str, watch: Stopwatch) -> None:
+    """Reference-reference matrices, computed once per class (the rows then find them in the cache)."""
+    from nvmg_warp.metrics.parallel import distance_matrix, subsample
+
+    r = len(reference)
+    _timed_matrices(lambda: distance_matrix(reference, reference, metric="cd", symmetric=True,
+                                            workers=args.workers, cache_dir=cache),
+                    watch, f"CD matrices ({args.points} pts, KD-tree)", r * (r - 1) // 2)
+    if args.emd != "none":
+        # the subset evaluate_clouds takes of the references (seed + 1_000_003)
+        er = subsample(reference[: args.emd_n], min(args.emd_points, args.points), seed=args.seed + 1_000_003)
+        r = len(er)
+        _timed_matrices(lambda: distance_matrix(er, er, metric=f"emd_{args.emd}", symmetric=True,
+                                                workers=args.workers, cache_dir=cache, device=args.device),
+                        watch, f"EMD-{args.emd} matrices ({min(args.emd_points, args.points)} pts)", r * (r - 1) // 2)
+
+
+def evaluate_row(samples: np.ndarray, reference: np.ndarray, args, cache: str, watch: Stopwatch) -> dict:
+    """The six metrics of one sample set (CD on everything, EMD on the first --emd-n at --emd-points)."""
+    from nvmg_warp.metrics.parallel import evaluate_clouds
+
+    s, r = len(samples), len(reference)
+    pairs = s * (s - 1) // 2 + s * r  # rr was computed (and timed) by reference_matrices
+    d = _timed_matrices(lambda: evaluate_clouds(samples, reference, emd=None, workers=args.workers,
+                                                cache_dir=cache, device=args.device).to_dict(),
+                        watch, f"CD matrices ({args.points} pts, KD-tree)", pairs)
+    if args.emd != "none":
+        es, er = samples[: args.emd_n], reference[: args.emd_n]
+        s, r = len(es), len(er)
+        pairs = s * (s - 1) // 2 + s * r
+        e = _timed_matrices(lambda: evaluate_clouds(es, er, emd=args.emd, cd=False, emd_points=args.emd_points,
+                                                    seed=args.seed, workers=args.workers, cache_dir=cache,
+                                                    device=args.device).to_dict(),
+                            watch, f"EMD-{args.emd} matrices ({min(args.emd_points, args.points)} pts)", pairs)
+        for k in ("1nn_emd", "mmd_emd", "cov_emd"):
+            d[k] = e[k]
+    return d
+
+
+def run_class(cat: str, args, cache: str, watch: Stopwatch) -> dict:
+    from nvmg_warp.metrics import shapes
+
+    out: dict = {}
+    grids = _grids(cat, args, watch)
+    refs_n = args.n
+    kw = {"points": args.points, "seed": args.seed, "workers": args.workers, "cache_dir": cache}
+    t = time.perf_counter()
+    reference = shapes.reference_clouds(cat, refs_n, **kw)
+    watch.add("reference clouds (procedural mesh + sampling)", time.perf_counter() - t, refs_n)
+    reference_matrices(reference, args, cache, watch)
+    for row in args.rows:
+        t = time.perf_counter()
+        if row in ("vox", "nvmg"):
+            clouds, failed = shapes.grid_clouds(grids, row, device=args.mesh_device, closest=args.closest, **kw)
+            watch.add("NVMG mesh + sampling" if row == "nvmg" else "marching cubes + sampling",
+                      time.perf_counter() - t, len(grids))
+        elif row == "ceiling":
+            held = shapes.reference_grids(cat, refs_n, start=refs_n)
+            clouds, failed = shapes.grid_clouds(held, "nvmg", device=args.mesh_device, closest=args.closest, **kw)
+            watch.add("held-out grids + NVMG mesh + sampling", time.perf_counter() - t, refs_n)
+        else:
+            clouds, failed = shapes.reference_clouds(cat, refs_n, start=refs_n, **kw), {}
+            watch.add("reference clouds (procedural mesh + sampling)", time.perf_counter() - t, refs_n)
+        d = evaluate_row(clouds, reference, args, cache, watch)
+        d.update(n=len(clouds), references=refs_n, failed=len(failed))
+        if failed:
+            d["failures"] = {str(k): v for k, v in list(failed.items())[:10]}
+        out[row] = d
+        _log(f"{cat} {ROWS[row]}: " + ", ".join(f"{k} {v:.4g}" for k, v in d.items()
+                                                   if isinstance(v, float)))
+    return out
+
+
+def _f(x, scale=1.0, spec=".2f"):
+    return "-" if x is None else format(scale * x, spec)
+
+
+def markdown(results: dict, args) -> str:
+    emd = ("no EMD" if args.emd == "none" else
+           f"EMD {args.emd} on {min(args.emd_points, args.points)} points of the first "
+           f"{min(args.emd_n, args.n)} shapes" + ("" if args.emd_points >= 2048 else
+                                                 " (not comparable with 2048-point EMD)"))
+    head = (f"n = {args.n} samples per class vs {args.n} held-out procedural meshes, {args.points} surface points "
+            f"each, per-shape bounding box to [-1, 1]^3; NVMG with {args.closest} closest points; "
+            f"CD on all points (KD-tree, exact), {emd}. "
+            f"1-NN [%] (50 ideal), MMD-CD x 10^3, MMD-EMD x 10^2, COV [%].")
+    lines = [head, "", "| class | method | 1-NN-CD | 1-NN-EMD | MMD-CD | MMD-EMD | COV-CD | COV-EMD | n | points |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for cat, rows in results.items():
+        for row, d in rows.items():
+            n = f"{d['n']}" + (f" ({d['failed']} failed)" if d["failed"] else "")
+            lines.append(f"| {cat} | {ROWS[row]} | {_f(d['1nn_cd'])} | {_f(d['1nn_emd'])} | "
+                         f"{_f(d['mmd_cd'], 1e3, '.3f')} | {_f(d['mmd_emd'], 1e2, '.3f')} | {_f(d['cov_cd'])} | "
+                         f"{_f(d['cov_emd'])} | {n} | {args.points} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--classes", default=",".join(CLASSES), help="comma list (default: all five)")
+    ap.add_argument("--n", type=int, default=100, help="samples per class = held-out references (default 100)")
+    ap.add_argument("--points", type=int, default=2048, help="surface points per shape for CD (default 2048)")
+    ap.add_argument("--emd", choices=("exact", "approx", "none"), default="exact",
+                    help="exact (scipy Hungarian, CPU processes) or approx (Sinkhorn lower bound, torch; "
+                         "use with --device cuda) or none")
+    ap.add_argument("--emd-points", type=int, default=256,
+                    help="points per shape for the EMD (seeded subset; default 256; EMD at fewer points than "
+                         "2048 is larger than the paper's)")
+    ap.add_argument("--emd-n", type=int, default=None, help="EMD on the first N shapes of each set (default --n)")
+    ap.add_argument("--rows", default="vox,nvmg,ceiling",
+                    help=f"rows per class, comma list of {','.join(ROWS)} (default vox,nvmg,ceiling)")
+    ap.add_argument("--samples-npz", default=None,
+                    help="evaluate these grids (one (K,32,32,32) bool array per class, named by the class) "
+                         "instead of sampling")
+    ap.add_argument("--save-samples", default=None, help="write the sampled grids here (.npz, per class)")
+    ap.add_argument("--sample-only", action="store_true", help="stop after sampling (with --save-samples)")
+    ap.add_argument("--device", default="cpu", help="torch device for sampling and approximate EMD")
+    ap.add_argument("--mesh-device", default="cpu", help="Warp device of the NVMG mesher (default cpu)")
+    ap.add_argument("--batch-size", type=int, default=16, help="grids denoised together")
+    ap.add_argument("--steps", type=int, default=50, help="DDIM steps (default 50)")
+    ap.add_argument("--closest", choices=("smooth", "neural"), default="smooth",
+                    help="closest-point targets of the NVMG mesher: smooth voxel surface (default) or neural")
+    ap.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1),
+                    help="processes for meshing, CD and exact EMD (default: all cores)")
+    ap.add_argument("--cache", default=None,
+                    help="keep sampled grids, clouds and distance matrices here (rerun = cheap); default: a "
+                         "temporary folder")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="write OUT.md and OUT.json")
+    args = ap.parse_args(argv)
+    args.rows = [r.strip() for r in args.rows.split(",") if r.strip()]
+    for r in args.rows:
+        if r not in ROWS:
+            ap.error(f"unknown row {r!r}; choose from {', '.join(ROWS)}")
+    args.emd_n = args.n if args.emd_n is None else args.emd_n
+    classes = [c.strip() for c in args.classes.split(",") if c.strip()]
+
+    try:  # not needed to sample (a GPU box may lack Warp); quiet where the mesher will use it
+        import warp as wp
+
+        wp.config.quiet = True
+        if hasattr(wp.config, "log_level"):
+            wp.config.log_level = 30
+    except ImportError:
+        pass
+    from nvmg_warp.metrics import shapes
+
+    for c in classes:
+        if args.sample_only:  # the procedural generator (and its mesh libraries) is not needed to sample
+            if c not in shapes.model_categories():
+                ap.error(f"unknown class {c!r}; the model knows {', '.join(shapes.model_categories())}")
+        else:
+            shapes.check_category(c)
+    watch = Stopwatch()
+    t_all = time.perf_counter()
+    if args.save_samples or args.sample_only:
+        if args.samples_npz:
+            ap.error("--save-samples/--sample-only sample the model; drop --samples-npz")
+        grids = {}
+        for c in classes:
+            grids[c] = _grids(c, args, watch)
+            _log(f"{c}: {len(grids[c])} grids, mean fill {grids[c].mean():.3f}")
+        if args.save_samples:
+            Path(args.save_samples).parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(args.save_samples, **grids)
+            _log(f"wrote {args.save_samples}")
+        if args.sample_only:
+            print(watch.table())
+            return 0
+    tmp = None
+    cache = args.cache
+    if cache is None:
+        tmp = tempfile.TemporaryDirectory(prefix="nvmg-gen-bench-")
+        cache = tmp.name
+    try:
+        results = {c: run_class(c, args, cache, watch) for c in classes}
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    wall = time.perf_counter() - t_all
+    md = markdown(results, args)
+    timing = watch.table()
+    print(md)
+    print()
+    print(f"Timings ({args.workers} workers, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, "
+          f"total {wall:.0f} s; 'items' of matrix stages are cloud pairs):\n")
+    print(timing)
+    if args.out:
+        out = Path(args.out)
+        out = out.with_suffix("") if out.suffix in (".md", ".json") else out
+        out.parent.mkdir(parents=True, exist_ok=True)
+        Path(f"{out}.md").write_text(md + "\n\n" + timing + "\n", encoding="utf-8")
+        settings = dict(vars(args))
+        if not args.samples_npz:
+            from nvmg_warp.generate import default_weights_path
+
+            settings["diffusion_weights_sha256_16"] = shapes.file_digest(default_weights_path())
+        Path(f"{out}.json").write_text(json.dumps(
+            {"settings": settings, "results": results, "timings": watch.stages, "wall_s": wall,
+             "cpus": os.cpu_count()}, indent=1), encoding="utf-8")
+        _log(f"wrote {out}.md, {out}.json")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
