@@ -269,6 +269,17 @@ def cache_key(a: np.ndarray, b: np.ndarray, metric: str, params: dict) -> str:
     return h.hexdigest()
 
 
+def validated_pair_sets(a, b, metric: str, symmetric: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Both point-set stacks as ``(n, P, 3)`` float arrays, checked for what ``metric`` needs."""
+    a = as_point_sets(a, "a")
+    b = as_point_sets(b, "b")
+    if metric != "cd" and a.shape[1] != b.shape[1]:
+        raise MetricInputError(f"EMD needs equal point counts, got {a.shape[1]} and {b.shape[1]}")
+    if symmetric and a.shape != b.shape:
+        raise MetricInputError("symmetric=True needs two sets of the same shape")
+    return a, b
+
+
 def pairwise_distances(a, b, *, metric: str = "cd", batch_size: int = 32, device=None,
                        cache_dir: str | Path | None = None, symmetric: bool | None = None,
                        progress: Callable[[int, int], None] | None = None,
@@ -298,12 +309,7 @@ def pairwise_distances(a, b, *, metric: str = "cd", batch_size: int = 32, device
         raise MetricInputError(f"unknown metric {metric!r}; expected one of {METRICS}")
     if symmetric is None:
         symmetric = a is b
-    a = as_point_sets(a, "a")
-    b = as_point_sets(b, "b")
-    if metric != "cd" and a.shape[1] != b.shape[1]:
-        raise MetricInputError(f"EMD needs equal point counts, got {a.shape[1]} and {b.shape[1]}")
-    if symmetric and a.shape != b.shape:
-        raise MetricInputError("symmetric=True needs two sets of the same shape")
+    a, b = validated_pair_sets(a, b, metric, symmetric)
     emd_kwargs = dict(emd_kwargs or {})
     params = {"emd": emd_kwargs} if metric == "emd_approx" else {}
     path = None

@@ -25,7 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .distances import METRICS, MetricInputError, as_point_sets, cache_key, emd_exact, pairwise_distances
+from .distances import (
+    METRICS,
+    MetricInputError,
+    as_point_sets,
+    cache_key,
+    emd_exact,
+    pairwise_distances,
+    validated_pair_sets,
+)
 from .generation import GenerationMetrics, metrics_from_distances
 
 # per-worker state: the two sets and their (lazily built) KD-trees
@@ -88,12 +96,7 @@ def distance_matrix(a, b, *, metric: str = "cd", symmetric: bool = False, worker
     if metric == "emd_approx":
         return pairwise_distances(a, b, metric=metric, symmetric=symmetric, device=device, cache_dir=cache_dir,
                                   progress=progress, emd_kwargs=emd_kwargs)
-    a = as_point_sets(a, "a")
-    b = as_point_sets(b, "b")
-    if metric != "cd" and a.shape[1] != b.shape[1]:
-        raise MetricInputError(f"EMD needs equal point counts, got {a.shape[1]} and {b.shape[1]}")
-    if symmetric and a.shape != b.shape:
-        raise MetricInputError("symmetric=True needs two sets of the same shape")
+    a, b = validated_pair_sets(a, b, metric, symmetric)
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"{metric}-{cache_key(a, b, metric, {})[:20]}.npz"

@@ -40,6 +40,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from nvmg_warp.errors import CheckpointError
+from nvmg_warp.networks.checkpoint import _load_state
 
 FORMAT = "nvmg-warp/closest"
 VERSION = 1
@@ -312,16 +313,7 @@ def load_closest_net(path: str | os.PathLike, *, device: str | torch.device = "c
         model = build_closest_net(ckpt["config"])
     except (ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: bad closest-net config: {exc}") from exc
-    state = ckpt["model"]
-    if not isinstance(state, dict):
-        raise CheckpointError(f"{path}: weights are not a state_dict")
-    ref = model.state_dict()
-    state = {k: (v.to(ref[k].dtype) if k in ref and torch.is_tensor(v) else v) for k, v in state.items()}
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as exc:
-        first = " ".join(str(exc).splitlines()[:3])
-        raise CheckpointError(f"{path}: weights do not match the model config: {first}") from exc
+    _load_state(model, ckpt["model"], where=str(path))
     return model.eval().to(device)
 
 
