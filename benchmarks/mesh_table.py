@@ -86,6 +86,10 @@ def main() -> None:
           f"{med['dih_min']:.1f} | {med['tri_ar_mean']:.3f} | {sum(r['self_int'] for r in rows)} (sum) | "
           f"{sum(r['flipped_tri'] or 0 for r in rows)} (sum) | {med['chamfer']:.2e} | {med['chamfer_mc_sdf']:.2e} | "
           f"{med['t_deform']:.2f} | {med['wall_s']:.2f} |")
+    import resource
+
+    print(f"\npeak resident memory of the whole run (15 meshes, one process): "
+          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 

@@ -47,6 +47,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=float, default=None,
                         help="--for-sim: longest side of each body [m] (default: the unit cube's scale)")
     parser.add_argument("--target-tets", type=int, default=None, help="--for-sim: tet count to aim at")
+    parser.add_argument("--closest", choices=("neural", "smooth"), default=None,
+                        help="--for-sim: closest points from the shipped neural predictor (the default) or from "
+                             "a smoothed voxel surface (the default with --target-tets, which resamples the grid "
+                             "away from the 32^3 the network reads)")
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     add_common_args(parser)
 
@@ -62,6 +66,10 @@ def _torch_device(device: str | None) -> str:
     return device
 
 
+#: Directions of the z-up grid handed to MuJoCo -> the y-up frame of the data (inverse of (x, y, z) -> (x, -z, y)).
+Z_UP_TO_Y_UP = ((1, 0, 0), (0, 0, 1), (0, -1, 0))
+
+
 def _for_sim(grid: np.ndarray, name: str, outdir: Path, args) -> dict:
     try:
         from .sim import generate_sim_body, write_sim_outputs
@@ -71,8 +79,10 @@ def _for_sim(grid: np.ndarray, name: str, outdir: Path, args) -> dict:
     resolution = None if args.target_tets else int(grid.shape[0])
     # the shape data (and so the samples) are y-up; MuJoCo is z-up: (x, y, z) -> (x, -z, y)
     grid = np.ascontiguousarray(np.flip(np.swapaxes(grid, 1, 2), axis=1))
+    closest = getattr(args, "closest", None) or ("smooth" if args.target_tets else "neural")
     body = generate_sim_body(grid, device=args.device, seed=args.seed, name=name, size=args.size,
-                             target_tets=args.target_tets, resolution=resolution)
+                             target_tets=args.target_tets, resolution=resolution, closest=closest,
+                             closest_rotation=Z_UP_TO_Y_UP)
     files = write_sim_outputs(body, outdir, name)
     return {"tet_count": int(body.tet_count), "files": {k: str(v) for k, v in files.items()}}
 

@@ -56,6 +56,10 @@ class NeuralClosestPoint:
         pitch: Voxel edge [world units].
         device: Torch device ("cpu", "cuda", "cuda:0"; ``None``: CUDA when available).
         batch_size: Query points per network call.
+        rotation: Signed permutation matrix (3, 3) taking directions of this grid's frame to the frame
+            the network was trained in (the shape families are y-up); ``None``: the same frame. E.g.
+            a z-up grid made from a y-up one by ``(x, y, z) -> (x, -z, y)`` passes
+            ``[[1, 0, 0], [0, 0, 1], [0, -1, 0]]``.
 
     Raises:
         InvalidVoxelError: Bad grid shape or placement, or a grid larger than the model's.
@@ -63,7 +67,7 @@ class NeuralClosestPoint:
     """
 
     def __init__(self, model, occupancy, origin, pitch: float, *, device: str | None = None,
-                 batch_size: int = 65536):
+                 batch_size: int = 65536, rotation=None):
         import torch
 
         from .networks.closest_net import ClosestPointNet, load_closest_net, occupancy_to_input
@@ -91,6 +95,8 @@ class NeuralClosestPoint:
         full[lo[0]:lo[0] + occ.shape[0], lo[1]:lo[1] + occ.shape[1], lo[2]:lo[2] + occ.shape[2]] = occ.astype(bool)
         self.origin = origin - lo * pitch
         self.pitch = pitch
+        self.rotation = _signed_permutation(rotation)
+        full = _rotate_cube(full, self.rotation)
         #: world length of one normalized unit, and the world position of u = 0
         self.scale = 0.5 * r * pitch
         self.center = self.origin + self.scale
@@ -120,15 +126,40 @@ class NeuralClosestPoint:
         out = np.zeros_like(p)
         if len(p) == 0:
             return out
-        u = self.to_normalized(p).astype(np.float32)
+        u = (self.to_normalized(p) @ self.rotation.T).astype(np.float32)  # into the network's frame
         with torch.no_grad():
             for s in range(0, len(u), self.batch_size):
                 q = torch.from_numpy(u[s:s + self.batch_size])[None].to(self.device)
                 out[s:s + len(q[0])] = self.model.decode(self._feats, q)[0].double().cpu().numpy()
-        return out * self.scale
+        return (out @ self.rotation) * self.scale  # back to this grid's frame
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """Predicted closest points of ``points`` [world units], (S, 3) float64 -> (S, 3) float64."""
         p = np.asarray(points, dtype=np.float64)
         # the offset is added in float64 so far-from-origin frames keep their precision
         return p + self.offsets(p)
+
+
+def _signed_permutation(rotation) -> np.ndarray:
+    """``rotation`` as a (3, 3) float64 signed permutation matrix (identity for None); else ValueError."""
+    if rotation is None:
+        return np.eye(3)
+    r = np.asarray(rotation, dtype=np.float64)
+    if r.shape != (3, 3) or not np.all(np.isin(r, (-1.0, 0.0, 1.0))) or not np.allclose(np.abs(r).sum(0), 1) \
+            or not np.allclose(np.abs(r).sum(1), 1):
+        raise ValueError(f"rotation must be a 3x3 signed permutation matrix, got {r.tolist()}")
+    return r
+
+
+def _rotate_cube(cube: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """The cube grid as seen in the rotated frame: ``out[u'] = cube[u]`` where ``u' = rotation @ u``.
+
+    Normalized coordinates are centred on the cube, so a sign flips the index order of that axis
+    and a permutation transposes axes.
+    """
+    perm = [int(np.flatnonzero(rotation[a])[0]) for a in range(3)]  # new axis a <- old axis perm[a]
+    out = np.transpose(cube, perm)
+    for a in range(3):
+        if rotation[a, perm[a]] < 0:
+            out = np.flip(out, axis=a)
+    return np.ascontiguousarray(out)

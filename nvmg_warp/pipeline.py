@@ -120,7 +120,7 @@ def smooth_voxel_surface(grid: VoxelGrid, *, sigma: float = 1.0) -> tuple[np.nda
 def mesh_voxels(grid: VoxelGrid, closest_point: Callable[[np.ndarray], np.ndarray] | None = None, *,
                 config: DeformConfig | None = None, device: str | None = None, seed: int = 0,
                 callback: Callable | None = None, quality: bool = True, sigma: float = 1.0,
-                closest: str = "smooth", closest_weights=None) -> MeshResult:
+                closest: str = "smooth", closest_weights=None, closest_rotation=None) -> MeshResult:
     """Mesh an occupancy grid (paper pipeline, with a pluggable closest-point predictor).
 
     Args:
@@ -132,6 +132,8 @@ def mesh_voxels(grid: VoxelGrid, closest_point: Callable[[np.ndarray], np.ndarra
             :class:`~nvmg_warp.neural_closest.NeuralClosestPoint`, on the torch twin of ``device``).
         closest_weights: Checkpoint of the neural predictor (``None``: the shipped
             ``nvmg_warp/assets/closest_fp16.pt``; a missing file raises ``CheckpointError``).
+        closest_rotation: ``"neural"`` only: signed permutation (3, 3) from the grid's frame to the
+            network's training frame (y up); ``None`` when the grid is already in it.
     """
     from .closest import SurfaceClosestPoint
 
@@ -150,7 +152,8 @@ def mesh_voxels(grid: VoxelGrid, closest_point: Callable[[np.ndarray], np.ndarra
 
         t = time.perf_counter()
         # conditioned on the grid as given (the diffusion model's kind), not the cleaned template grid
-        closest_point = NeuralClosestPoint.from_grid(grid, closest_weights, device=torch_device_for(device))
+        closest_point = NeuralClosestPoint.from_grid(grid, closest_weights, device=torch_device_for(device),
+                                                     rotation=closest_rotation)
         timings["closest_encode"] = time.perf_counter() - t
     if closest_point is None:
         target = smooth_voxel_surface(template.grid, sigma=sigma)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ExportError, InvalidMeshError, InvertedTetError, NvmgError
+from .errors import ConfigError, ExportError, InvalidMeshError, InvertedTetError, NvmgError
 from .export.mjcf import FlexMaterial, SceneOptions, body_mjcf, scene_mjcf
 from .mesh import TET_FACES, TetMesh, boundary_faces, signed_volumes
 
@@ -521,7 +521,8 @@ def _load_source(source):
                            "trimesh.Trimesh, (vertices, faces), voxel grid or category name")
 
 
-def _mesh_it(kind: str, data, resolution: int, *, device, seed, config, deform: bool):
+def _mesh_it(kind: str, data, resolution: int, *, device, seed, config, deform: bool, closest: str = "smooth",
+             closest_rotation=None):
     """Tet mesh of the source at ``resolution``; returns (points, tets, method, report-or-None, timings)."""
     if deform:
         try:
@@ -533,7 +534,8 @@ def _mesh_it(kind: str, data, resolution: int, *, device, seed, config, deform: 
                 res = pipeline.mesh_surface(data[0], data[1], resolution=resolution, config=config,
                                             device=device, seed=seed, quality=False)
             else:
-                res = pipeline.mesh_voxels(data, config=config, device=device, seed=seed, quality=False)
+                res = pipeline.mesh_voxels(data, config=config, device=device, seed=seed, quality=False,
+                                           closest=closest, closest_rotation=closest_rotation)
             return res.mesh.points, res.mesh.tets, "nvmg", getattr(res, "report", None), dict(res.timings)
     from .tetra import voxels_to_tets
 
@@ -554,7 +556,8 @@ def generate_sim_body(source, *, resolution: int | None = None, target_tets: int
                       poisson: float = 0.3, damping: float = 1e-3,
                       min_volume_ratio: float = DEFAULT_MIN_VOLUME_RATIO, name: str | None = None,
                       config=None, deform: bool = True, check: bool = True,
-                      material: FlexMaterial | None = None, size: float | None = None) -> SimBody:
+                      material: FlexMaterial | None = None, size: float | None = None,
+                      closest: str = "smooth", closest_rotation=None) -> SimBody:
     """Mesh ``source`` into a simulation-ready :class:`SimBody`.
 
     Args:
@@ -585,6 +588,11 @@ def generate_sim_body(source, *, resolution: int | None = None, target_tets: int
         material: Full material (contact parameters too); the scalar arguments above override it.
         size: If given, the body is rescaled (after ``scale``) so that its longest bounding-box side
             is ``size`` metres; the bounding-box minimum corner stays put.
+        closest: Voxel sources: closest points of the deformation, ``"smooth"`` (a smoothed voxel
+            surface) or ``"neural"`` (the shipped predictor; needs the grid at the model's 32^3, so
+            ``resolution`` must keep it: :func:`~nvmg_warp.pipeline.mesh_voxels`).
+        closest_rotation: ``"neural"`` only: signed permutation from the grid's frame to the y-up
+            frame the network was trained in (:class:`~nvmg_warp.neural_closest.NeuralClosestPoint`).
 
     Returns:
         The :class:`SimBody` (points in metres, in the source's frame times ``scale``).
@@ -607,9 +615,13 @@ def generate_sim_body(source, *, resolution: int | None = None, target_tets: int
     if kind == "grid":
         r0 = int(max(data.occupancy.shape))
         if int(resolution) != r0:
+            if closest == "neural":
+                raise ConfigError(f"closest='neural' needs the grid as given ({r0}^3), not resampled to "
+                                  f"{int(resolution)}^3 for the tet target; use closest='smooth' or resolution={r0}")
             data = _resample_grid(data, int(resolution) / r0)
     points, tets, method, report, timings = _mesh_it(kind, data, int(resolution), device=device, seed=seed,
-                                                     config=config, deform=deform)
+                                                     config=config, deform=deform, closest=closest,
+                                                     closest_rotation=closest_rotation)
     points = np.asarray(points, dtype=np.float64) * float(scale)
     lo, factor = points.min(0), 1.0
     if size is not None:

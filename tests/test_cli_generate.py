@@ -63,3 +63,41 @@ def test_plausibility_rejects_a_noise_cube():
     box = np.zeros((32, 32, 32), bool)
     box[8:24, 4:10, 8:24] = True
     assert is_plausible(box)
+
+
+def test_for_sim_neural_closest_points_follow_the_z_up_rotation(tmp_path, monkeypatch):
+    """`generate --for-sim` meshes the z-up grid with the network (trained y-up) through the right rotation.
+
+    A held-out chair's own y-up grid goes through ``_for_sim`` (which turns it z-up for MuJoCo). With the
+    right rotation the body fits the true chair (turned the same way) clearly better than when the
+    network is shown the grid as it lies (identity rotation: a chair on its back, which it never saw).
+    """
+    import argparse
+
+    import meshio
+
+    from nvmg_warp import cli_generate
+    from nvmg_warp.data.procedural import generate_shape
+    from nvmg_warp.data.voxels import parity_voxelize
+    from nvmg_warp.mesh import boundary_faces
+    from nvmg_warp.quality import chamfer_distance
+    from nvmg_warp.voxelize import normalize_unit_cube
+
+    s = generate_shape("chair", 1_000_001)
+    v01, _, _ = normalize_unit_cube(np.asarray(s.vertices, dtype=np.float64))
+    occ, _, _ = parity_voxelize(v01, np.asarray(s.faces), 32, padding=1, band=0.5)
+    true = np.column_stack([v01[:, 0], -v01[:, 2], v01[:, 1]])  # (x, y, z) -> (x, -z, y), as _for_sim
+
+    def unit(x):  # compare shapes, not placements: both to their own bounding box
+        return (x - x.min(0)) / (x.max(0) - x.min(0)).max()
+
+    fits = {}
+    for name, rot in (("right", cli_generate.Z_UP_TO_Y_UP), ("identity", np.eye(3))):
+        monkeypatch.setattr(cli_generate, "Z_UP_TO_Y_UP", rot)
+        args = argparse.Namespace(device="cpu", seed=0, size=None, target_tets=None, closest="neural")
+        info = cli_generate._for_sim(occ, f"chair_{name}", tmp_path / name, args)
+        m = meshio.read(info["files"]["msh"])
+        tets = m.cells_dict["tetra"]
+        assert info["tet_count"] == len(tets)
+        fits[name] = chamfer_distance((unit(m.points), boundary_faces(tets)), (unit(true), np.asarray(s.faces)))
+    assert fits["right"] < 0.85 * fits["identity"], fits

@@ -242,6 +242,32 @@ def test_adapter_world_frame_constant_offset_model():
                                    atol=1e-9 * (1 + abs(origin).max()))
 
 
+def test_adapter_rotation_matches_predicting_in_the_training_frame():
+    """A z-up grid made from a y-up one, with ``rotation``, predicts the rotated closest points of the y-up grid."""
+    from nvmg_warp.neural_closest import NeuralClosestPoint
+
+    m = _tiny()
+    with torch.no_grad():  # a non-trivial, position-dependent model
+        for prm in m.parameters():
+            prm.add_(0.3 * torch.randn_like(prm))
+    rng = np.random.default_rng(3)
+    occ = np.zeros((32, 32, 32), dtype=bool)
+    occ[5:20, 8:28, 12:16] = True
+    occ[5:9, 8:12, 16:26] = True  # asymmetric in every axis
+    zup = np.ascontiguousarray(np.flip(np.swapaxes(occ, 1, 2), axis=1))  # (x, y, z) -> (x, -z, y), as `generate`
+    rot = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]])  # z-up directions -> y-up (training) directions
+    origin, pitch = np.array([0.3, -0.2, 1.0]), 0.05
+    centre = origin + 16 * pitch
+    a = NeuralClosestPoint(m, occ, origin, pitch, device="cpu")
+    b = NeuralClosestPoint(m, zup, origin, pitch, device="cpu", rotation=rot)
+    p = centre + rng.uniform(-0.7, 0.7, (50, 3))
+    q = centre + (p - centre) @ rot  # the same material points in the z-up frame: rot @ q' = p'
+    np.testing.assert_allclose(b(q), centre + (a(p) - centre) @ rot, atol=1e-5)
+    assert not np.allclose(a.offsets(p), 0.0)
+    with pytest.raises(ValueError, match="signed permutation"):
+        NeuralClosestPoint(m, occ, origin, pitch, device="cpu", rotation=np.eye(3) * 2)
+
+
 def test_adapter_normalized_frame_oracle(monkeypatch):
     """World -> normalized: voxel centres map to (2i+1)/R - 1; an oracle "go to u = 0" returns the box centre,
     also for a smaller grid padded (centred) to the model's 32^3."""
