@@ -82,31 +82,40 @@ class TorchEnergy:
         rows, row_of, nb, inv = lap
         return self.torch.zeros((rows, 3), dtype=x.dtype, device=x.device).index_add_(0, row_of, x[nb]) * inv
 
-    def __call__(self, x, targets, noise, k):
+    #: term groups, as the Warp side launches them (edge + volume Laplacian, barrier + distortion fused)
+    GROUPS = ("projection", "edge + volume Laplacian", "surface Laplacian", "normal", "barrier + distortion")
+
+    def group(self, name, x, targets, noise, k):
+        """Energy of one term group (torch scalar)."""
         torch = self.torch
         c = self.cfg
-        r = x[self.s] - targets + k * noise
-        e_proj = c.weight_projection * (torch.sqrt((r * r).sum(1) + c.projection_eps**2) - c.projection_eps).sum()
-        d = x[self.edges[:, 0]] - x[self.edges[:, 1]]
-        e_edge = c.weight_edge * (d * d).sum()
-        rv = self._mean(self.lap_v, x) - x
-        rs = self._mean(self.lap_s, x) - x[self.s]
-        e_lap = c.weight_laplacian * (c.laplacian_alpha * (rv * rv).sum() + c.laplacian_beta * (rs * rs).sum())
-        f = self.faces
-        m = torch.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]], dim=1)
-        n = m / m.norm(dim=1, keepdim=True).clamp_min(1e-30)
-        e_nrm = c.weight_normal * (1 - (n[self.pairs[:, 0]] * n[self.pairs[:, 1]]).sum(1)).sum()
+        if name == "projection":
+            r = x[self.s] - targets + k * noise
+            return c.weight_projection * (torch.sqrt((r * r).sum(1) + c.projection_eps**2) - c.projection_eps).sum()
+        if name == "edge + volume Laplacian":
+            d = x[self.edges[:, 0]] - x[self.edges[:, 1]]
+            rv = self._mean(self.lap_v, x) - x
+            return c.weight_edge * (d * d).sum() + c.weight_laplacian * c.laplacian_alpha * (rv * rv).sum()
+        if name == "surface Laplacian":
+            rs = self._mean(self.lap_s, x) - x[self.s]
+            return c.weight_laplacian * c.laplacian_beta * (rs * rs).sum()
+        if name == "normal":
+            f = self.faces
+            m = torch.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]], dim=1)
+            n = m / m.norm(dim=1, keepdim=True).clamp_min(1e-30)
+            return c.weight_normal * (1 - (n[self.pairs[:, 0]] * n[self.pairs[:, 1]]).sum(1)).sum()
         a = x[self.tets[:, 0]]
         det = ((x[self.tets[:, 1]] - a) * torch.cross(x[self.tets[:, 2]] - a, x[self.tets[:, 3]] - a, dim=1)).sum(1)
-        act = det < self.v0
-        dd = det[act]
-        e_bar = c.weight_orientation * (-(dd - self.v0) ** 2 * torch.log(dd / self.v0)).sum()
-        e_dist = 0.0
+        dd = det[det < self.v0]
+        e = c.weight_orientation * (-(dd - self.v0) ** 2 * torch.log(dd / self.v0)).sum()
         if c.weight_distortion > 0:
             F = self._edge_matrix(x) @ self.dm_inv
             j = torch.linalg.det(F)
-            e_dist = c.weight_distortion * ((F * F).sum((1, 2)) / (3.0 * j.pow(2.0 / 3.0)) - 1.0).sum()
-        return e_proj + e_edge + e_lap + e_nrm + e_bar + e_dist
+            e = e + c.weight_distortion * ((F * F).sum((1, 2)) / (3.0 * j.pow(2.0 / 3.0)) - 1.0).sum()
+        return e
+
+    def __call__(self, x, targets, noise, k):
+        return sum(self.group(g, x, targets, noise, k) for g in self.GROUPS)
 
     def step_bound(self, x, p, keep, alpha_max=1.0):
         """Vectorised version of the Warp flip-free bound (same concave lower bound + bisection)."""
@@ -173,6 +182,30 @@ def torch_deform(prob: DeformProblem, te: TorchEnergy, cp, cfg: DeformConfig, st
     if dev.type == "cuda":
         torch.cuda.synchronize()
     return time.perf_counter() - t0
+
+
+def warp_group_launcher(prob: DeformProblem, name: str):
+    """One term group of :meth:`DeformProblem.evaluate` (gradient on), as a callable, for per-term timing."""
+    from nvmg_warp.kernels import distortion, projection, smoothness
+
+    c, x, g, e = prob.config, prob.x, prob.grad, prob.e
+    if name == "projection":
+        return lambda: projection.launch_projection_energy_grad(x, prob.surface_vertices, prob.targets, prob.noise,
+                                                                prob.noise_k, c.projection_eps,
+                                                                prob.weight_projection, e["projection"], g)
+    if name == "edge + volume Laplacian":
+        return lambda: smoothness.launch_laplacian_edge_energy_grad(
+            x, prob.off_v, prob.nb_v, c.weight_laplacian * c.laplacian_alpha, c.weight_edge,
+            e["laplacian_volume"], e["edge_rows"], g)
+    if name == "surface Laplacian":
+        return lambda: smoothness.launch_laplacian_energy_grad(x, prob.rows_s, prob.off_s, prob.nb_s,
+                                                               c.weight_laplacian * c.laplacian_beta,
+                                                               e["laplacian_surface"], g)
+    if name == "normal":
+        return lambda: smoothness.launch_normal_energy_grad(x, prob.faces, prob.pairs, c.weight_normal, e["normal"], g)
+    return lambda: distortion.launch_tet_barrier_distortion_energy_grad(
+        x, prob.tets, prob.rest_inverse, prob.v0, c.weight_orientation, c.weight_distortion,
+        e["orientation"], e["distortion"], g)
 
 
 class LaunchTraffic:
@@ -292,10 +325,34 @@ def main(argv=None):
                     torch.cuda.synchronize()
 
             row["t_eval"] = timed(torch_eval)
+            row["terms"] = {}
+            for name in TorchEnergy.GROUPS:
+                launch = warp_group_launcher(prob, name)
+
+                def w_term():
+                    launch()
+                    wp.synchronize()
+
+                def t_term():
+                    x.grad = None
+                    te.group(name, x, h, nz, 0.1).backward()
+                    if te.dev.type == "cuda":
+                        torch.cuda.synchronize()
+
+                row["terms"][name] = (timed(w_term), timed(t_term))
             row["t_full"] = torch_deform(prob, te, cp, cfg, n_steps) * args.steps / n_steps
         rows.append(row)
         print(_fmt_row(row), flush=True) if len(rows) == 1 else None
     print()
+    if any("terms" in r for r in rows):
+        print()
+        print("per term group, energy + gradient (Warp launch | torch forward+backward):")
+        print(f"{'res':>4} " + " ".join(f"{g:>30}" for g in TorchEnergy.GROUPS))
+        for r in rows:
+            if "terms" in r:
+                cells = [f"{w * 1e3:8.2f} | {t * 1e3:8.2f} ms ({t / w:5.1f}x)" for w, t in
+                         (r["terms"][g] for g in TorchEnergy.GROUPS)]
+                print(f"{r['res']:>4} " + " ".join(f"{c:>30}" for c in cells))
     card, bw = peak_bandwidth(args.device)
     print(f"device={args.device} ({card}) steps={args.steps} torch_threads={args.threads} "
           f"(* = extrapolated from fewer steps)")
