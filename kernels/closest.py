@@ -12,6 +12,14 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.func
+def closest_or_query(mesh: wp.uint64, q: wp.vec3, res: wp.MeshQueryPoint):
+    """The point a query result names, and 1; or the query point itself and 0 when nothing was found."""
+    if res.result:
+        return wp.mesh_eval_position(mesh, res.face, res.u, res.v), 1
+    return q, 0
+
+
 @wp.kernel
 def eval_closest_point(
     # inputs:
@@ -26,12 +34,9 @@ def eval_closest_point(
     i = wp.tid()
     q = queries[i]
     res = wp.mesh_query_point_no_sign(mesh, q, max_dist)
-    if res.result:
-        closest_out[i] = wp.mesh_eval_position(mesh, res.face, res.u, res.v)
-        found_out[i] = 1
-    else:
-        closest_out[i] = q
-        found_out[i] = 0
+    c, found = closest_or_query(mesh, q, res)
+    closest_out[i] = c
+    found_out[i] = found
 
 
 @wp.kernel
@@ -55,12 +60,9 @@ def eval_closest_point_hinted(
     res = wp.mesh_query_point_no_sign(mesh, q, wp.length(q - hints[i]) * 1.0001 + margin)
     if not res.result:
         res = wp.mesh_query_point_no_sign(mesh, q, 1.0e30)
-    if res.result:
-        closest_out[i] = wp.mesh_eval_position(mesh, res.face, res.u, res.v)
-        found_out[i] = 1
-    else:
-        closest_out[i] = q
-        found_out[i] = 0
+    c, found = closest_or_query(mesh, q, res)
+    closest_out[i] = c
+    found_out[i] = found
 
 
 @wp.kernel

@@ -141,7 +141,6 @@ def main():
     shutil.copy(work / "chair" / "loss.csv", out / "chair_loss.csv")
     summary["chair_only"] = {"steps": r.step, "seconds": chair_s}
     # 3. main run, exporting every ~60 s
-    last_export = [time.time()]
 
     def export_cb(rec):
         log("main", rec)
@@ -150,12 +149,7 @@ def main():
     c = cfg(main_s)
     c.ckpt_every = ckpt_every
 
-    def cb(rec):
-        export_cb(rec)
-        p = work / "main" / "last.pt"
-        if p.exists() and p.stat().st_mtime > last_export[0]:
-            export_fp16(p, out / "diffusion_fp16.pt")
-            last_export[0] = time.time()
+    cb = fp16_exporter(work / "main" / "last.pt", out / "diffusion_fp16.pt", export_cb)
 
     r = train_diffusion(train.occupancy, train.labels, classes, model_config=UNET, train_config=c,
                         out_dir=work / "main", val_occupancy=val.occupancy[vsub], val_labels=val.labels[vsub],
@@ -182,6 +176,20 @@ def main():
     log("done", json.dumps(summary))
 
 
+def fp16_exporter(ckpt: Path, dst: Path, log_cb):
+    """Training callback: log, and export ``ckpt`` as fp16 to ``dst`` whenever it was rewritten (a killed
+    run still returns its latest weights)."""
+    last = [time.time()]
+
+    def cb(rec):
+        log_cb(rec)
+        if ckpt.exists() and ckpt.stat().st_mtime > last[0]:
+            export_fp16(ckpt, dst)
+            last[0] = time.time()
+
+    return cb
+
+
 def continue_main(a, cfg, tp, channels_last, train, val, vsub, classes, work, out, summary, n_ddim, n_ddpm):
     """Longer main run from an earlier export (the comparison phases were run once already)."""
     budget = a.deadline - (time.perf_counter() - T0) - a.sample_reserve_s
@@ -189,14 +197,7 @@ def continue_main(a, cfg, tp, channels_last, train, val, vsub, classes, work, ou
     c.ckpt_every = max(200, int(tp[channels_last] * 60 / a.batch))
     c.warmup_steps = 100
     c.min_lr_ratio = 0.05
-    last_export = [time.time()]
-
-    def cb(rec):
-        log("main", rec)
-        p = work / "main" / "last.pt"
-        if p.exists() and p.stat().st_mtime > last_export[0]:
-            export_fp16(p, out / "diffusion_fp16.pt")
-            last_export[0] = time.time()
+    cb = fp16_exporter(work / "main" / "last.pt", out / "diffusion_fp16.pt", lambda rec: log("main", rec))
 
     r = train_diffusion(train.occupancy, train.labels, classes, model_config=UNET, train_config=c,
                         out_dir=work / "main", val_occupancy=val.occupancy[vsub], val_labels=val.labels[vsub],

@@ -6,6 +6,16 @@ import pytest
 DATA = Path(__file__).parent / "data"
 
 
+@pytest.fixture
+def single_thread_torch():
+    """One torch thread: on a loaded shared machine OpenMP spin-waiting makes tiny ops 100x slower."""
+    torch = pytest.importorskip("torch")
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _quiet_warp():
     try:

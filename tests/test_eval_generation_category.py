@@ -14,14 +14,7 @@ pytest.importorskip("skimage")
 shapes = pytest.importorskip("nvmg_warp.metrics.shapes")
 
 
-@pytest.fixture(autouse=True)
-def _single_thread_torch():
-    """One torch thread: on a loaded shared machine OpenMP spin-waiting makes tiny ops 100x slower."""
-    torch = pytest.importorskip("torch")
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread_torch")
 
 
 def _in_range(d: dict, *, emd: bool) -> None:

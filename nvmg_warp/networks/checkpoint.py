@@ -91,6 +91,31 @@ def _check_config(config, *, where: str) -> None:
         raise CheckpointError(f"{where}: config lacks {missing}")
 
 
+def read_checkpoint_header(path: Path, *, fmt: str, version: int, required, map_location="cpu",
+                           kind: str = "checkpoint") -> dict:
+    """``torch.load`` a checkpoint of format ``fmt`` (weights only) and check its header keys and version.
+
+    Raises:
+        CheckpointError: Missing, unreadable/truncated, another format, a newer version, missing keys.
+    """
+    if not path.is_file():
+        raise CheckpointError(f"{kind} not found: {path}")
+    try:
+        ckpt = torch.load(io.BytesIO(path.read_bytes()), map_location=map_location, weights_only=True)
+    except Exception as exc:  # zip/pickle errors vary by torch version
+        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or truncated?): {exc}") from exc
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"{path}: expected a dict, got {type(ckpt).__name__}")
+    if ckpt.get("format") != fmt:
+        raise CheckpointError(f"{path}: format {ckpt.get('format')!r} is not {fmt!r}")
+    missing = [k for k in required if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks keys {missing}")
+    if not isinstance(ckpt["version"], int) or ckpt["version"] > version:
+        raise CheckpointError(f"{path}: checkpoint version {ckpt['version']!r}; this nvmg-warp reads up to {version}")
+    return ckpt
+
+
 def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device = "cpu") -> dict:
     """Read and validate a checkpoint's header (not yet the weights against a model).
 
@@ -105,24 +130,8 @@ def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device
         CheckpointError: Missing, unreadable/truncated, wrong format or version, missing keys.
     """
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint not found: {path}")
-    try:
-        data = path.read_bytes()
-        ckpt = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
-    except Exception as exc:  # zip/pickle errors vary by torch version
-        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or truncated?): {exc}") from exc
-    if not isinstance(ckpt, dict):
-        raise CheckpointError(f"{path}: expected a dict, got {type(ckpt).__name__}")
-    if ckpt.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: format {ckpt.get('format')!r} is not {FORMAT!r}")
-    missing = [k for k in REQUIRED_KEYS if k not in ckpt]
-    if missing:
-        raise CheckpointError(f"{path}: checkpoint lacks keys {missing}")
-    if not isinstance(ckpt["version"], int) or ckpt["version"] > VERSION:
-        raise CheckpointError(
-            f"{path}: checkpoint version {ckpt['version']!r}; this nvmg-warp reads up to {VERSION}"
-        )
+    ckpt = read_checkpoint_header(path, fmt=FORMAT, version=VERSION, required=REQUIRED_KEYS,
+                                  map_location=map_location)
     _check_config(ckpt["config"], where=str(path))
     return ckpt
 

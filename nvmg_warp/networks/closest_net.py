@@ -30,7 +30,6 @@ atomic writer).
 
 from __future__ import annotations
 
-import io
 import math
 import os
 from pathlib import Path
@@ -40,7 +39,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from nvmg_warp.errors import CheckpointError
-from nvmg_warp.networks.checkpoint import _load_state
+from nvmg_warp.networks.checkpoint import _load_state, read_checkpoint_header
 
 FORMAT = "nvmg-warp/closest"
 VERSION = 1
@@ -281,21 +280,8 @@ def load_closest_checkpoint(path: str | os.PathLike) -> dict:
         CheckpointError: Missing, unreadable/truncated, another format or a newer version, missing keys.
     """
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"closest-point checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(io.BytesIO(path.read_bytes()), map_location="cpu", weights_only=True)
-    except Exception as exc:  # zip/pickle errors vary by torch version
-        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or truncated?): {exc}") from exc
-    if not isinstance(ckpt, dict):
-        raise CheckpointError(f"{path}: expected a dict, got {type(ckpt).__name__}")
-    if ckpt.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: format {ckpt.get('format')!r} is not {FORMAT!r}")
-    missing = [k for k in ("version", "config", "model") if k not in ckpt]
-    if missing:
-        raise CheckpointError(f"{path}: checkpoint lacks keys {missing}")
-    if not isinstance(ckpt["version"], int) or ckpt["version"] > VERSION:
-        raise CheckpointError(f"{path}: checkpoint version {ckpt['version']!r}; this nvmg-warp reads up to {VERSION}")
+    ckpt = read_checkpoint_header(path, fmt=FORMAT, version=VERSION, required=("version", "config", "model"),
+                                  kind="closest-point checkpoint")
     if not isinstance(ckpt["config"], dict):
         raise CheckpointError(f"{path}: config must be a dict, got {type(ckpt['config']).__name__}")
     return ckpt
