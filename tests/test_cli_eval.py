@@ -10,7 +10,6 @@ import pytest
 from nvmg_warp.cli import main
 from nvmg_warp.metrics.generation import RESULT_KEYS
 
-
 pytestmark = pytest.mark.usefixtures("single_thread_torch")
 
 
