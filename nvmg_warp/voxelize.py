@@ -156,7 +156,10 @@ def voxelize_mesh(vertices, faces, resolution: int = 32, *, padding: int = 1, ba
 
 
 def load_voxels(path: str | os.PathLike) -> VoxelGrid:
-    """Read a solid occupancy grid from ``.npy`` (bool or 0/1 numbers, placed in the unit cube) or ``.binvox``.
+    """Read a solid occupancy grid from ``.npy``, ``.binvox`` or MagicaVoxel ``.vox``.
+
+    ``.npy``: bool or 0/1 numbers, placed in the unit cube. ``.vox``: one model, rotated from the file's
+    z up to the y up of the generated grids, placed in the unit cube.
 
     Raises:
         InvalidVoxelError: unreadable file, wrong shape or values, or an empty grid.
@@ -173,8 +176,16 @@ def load_voxels(path: str | os.PathLike) -> VoxelGrid:
                 raise InvalidVoxelError(f"expected a 3-D grid, got shape {arr.shape}")
         elif suffix == ".binvox":
             grid = _read_binvox(path.read_bytes())
+        elif suffix == ".vox":
+            from .vox import parse_vox
+
+            models = parse_vox(path.read_bytes())  # y up, like the generated .npy grids
+            if len(models) != 1:
+                raise InvalidVoxelError(f"holds {len(models)} models; expected one "
+                                        "(split it with nvmg_warp.vox.read_vox)")
+            grid = VoxelGrid.unit(models[0].occupancy)
         else:
-            raise InvalidVoxelError(f"unsupported voxel format {suffix!r} (expected .npy or .binvox)")
+            raise InvalidVoxelError(f"unsupported voxel format {suffix!r} (expected .npy, .binvox or .vox)")
     except InvalidVoxelError as exc:
         raise InvalidVoxelError(f"{path}: {exc}") from None
     except (ValueError, OSError, EOFError) as exc:
@@ -185,14 +196,18 @@ def load_voxels(path: str | os.PathLike) -> VoxelGrid:
 
 
 def save_voxels(path: str | os.PathLike, grid: VoxelGrid) -> Path:
-    """Write ``grid`` as ``.npy`` (occupancy only) or ``.binvox`` (with placement), atomically."""
+    """Write ``grid`` as ``.npy`` or ``.vox`` (occupancy only) or ``.binvox`` (with placement), atomically."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".npy":
         return write_atomic(path, lambda p: np.save(p, grid.occupancy.astype(bool), allow_pickle=False))
     if suffix == ".binvox":
         return write_atomic(path, lambda p: p.write_bytes(_write_binvox(grid)))
-    raise InvalidVoxelError(f"unsupported voxel format {suffix!r} (expected .npy or .binvox)")
+    if suffix == ".vox":  # MagicaVoxel, z up in the file, occupancy only (like .npy)
+        from .vox import write_vox
+
+        return write_vox(path, grid.occupancy)
+    raise InvalidVoxelError(f"unsupported voxel format {suffix!r} (expected .npy, .binvox or .vox)")
 
 
 def _read_binvox(data: bytes) -> VoxelGrid:
