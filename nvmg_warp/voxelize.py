@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ._io import write_atomic
+from ._warp import init_warp
 from .errors import InvalidVoxelError
 from .surface import orient_consistently, validate_surface
 
@@ -98,58 +99,181 @@ def grid_placement(vertices: np.ndarray, resolution: int, padding: int = 1) -> t
     pitch = extent / (resolution - 2 * padding)
     center = (lo + hi) / 2
     origin = center - pitch * resolution / 2
+    return _shift_thin_axes(origin, hi - lo, pitch), pitch
+
+
+def grid_placement_pitch(vertices: np.ndarray, pitch: float,
+                         padding: int = 1) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """Origin and shape of a grid of voxel edge ``pitch`` around the bounding box, centred per axis.
+
+    Each axis gets ``ceil(extent / pitch) + 2 * padding`` voxels (at least ``1 + 2 * padding``), so the
+    cell count varies continuously with ``pitch`` rather than in steps of a cubic resolution.
+
+    Args:
+        vertices: Points to enclose [m], (V, 3) float64.
+        pitch: Voxel edge length [m], finite and > 0.
+        padding: Empty voxels kept on each side of each axis.
+
+    Returns:
+        ``(origin (3,) float64 [m], (rx, ry, rz))``.
+    """
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    ext = hi - lo
+    # the 1e-9 forgives round-off in extent / pitch when the caller chose pitch = extent / n
+    inner = np.maximum(1, np.ceil(ext / pitch - 1e-9)).astype(np.int64)
+    shape = inner + 2 * padding
+    origin = (lo + hi) / 2 - pitch * shape / 2
+    return _shift_thin_axes(origin, ext, pitch), tuple(int(n) for n in shape)
+
+
+def _shift_thin_axes(origin: np.ndarray, ext: np.ndarray, pitch: float) -> np.ndarray:
     # A flat part thinner than a voxel, centred in the grid, would sit exactly half-way between two
     # layers of voxel centres and fall on neither side of the band test: shift such axes a quarter voxel.
-    origin = origin + np.where(hi - lo < pitch, 0.25 * pitch, 0.0)
-    return origin, pitch
+    return origin + np.where(ext < pitch, 0.25 * pitch, 0.0)
 
 
-def voxelize_mesh(vertices, faces, resolution: int = 32, *, padding: int = 1, band: float = 0.5,
-                  device: str | None = None) -> VoxelGrid:
+#: Most cells :func:`voxelize_mesh` allocates (Warp indexes arrays with int32).
+MAX_GRID_CELLS = 2**31 - 1
+
+# Host bytes per grid cell and per tet of voxelize + template + deform, measured by
+# benchmarks/template_memory.py (peak RSS growth, full box, CPU, 16/32/64; see template_memory_bytes).
+_BYTES_PER_CELL = 64
+_BYTES_PER_TET = 1300
+_BYTES_FIXED = 64 * 2**20
+_SAFETY = 1.5
+
+
+def template_memory_bytes(resolution_or_shape) -> int:
+    """Upper estimate of the host memory [bytes] that voxelize + template + deform of a grid needs.
+
+    Assumes the worst case, a grid whose every cell is filled (6 Kuhn tets each), so it can be checked
+    before anything is allocated (``--resolution 100000`` gives about 1.2e19 bytes).  The model is
+    ``1.5 * (64 MiB + 64 B/cell + 1300 B/tet)``, calibrated by ``benchmarks/template_memory.py``: peak RSS
+    growth of ``pipeline.mesh_surface`` (voxelize, template, deform, quality; CPU) on a box filling the
+    grid was 1283-1300 / 1249-1300 / 1222-1245 / 1231 bytes per tet at 16^3 / 32^3 / 64^3 / 96^3 (20 MiB,
+    193-201 MiB, 1.63-1.66 GiB, 5.7 GiB; two runs on a loaded 2-core machine), independent of the step
+    count; this estimate is 7.0 / 2.3 / 1.8 / 1.7 times those peaks, i.e. at least the safety factor
+    1.5 above every measurement.
+
+    Args:
+        resolution_or_shape: Cubic resolution ``r`` (int) or a grid shape ``(rx, ry, rz)``.
+
+    Returns:
+        Estimated bytes, int (Python int: no overflow for absurd sizes).
+
+    Raises:
+        InvalidVoxelError: Not a positive int or a triple of positive ints.
+    """
+    shape = _as_shape(resolution_or_shape)
+    cells = shape[0] * shape[1] * shape[2]
+    tets = 6 * cells
+    return int(_SAFETY * (_BYTES_FIXED + _BYTES_PER_CELL * cells + _BYTES_PER_TET * tets))
+
+
+def _as_shape(resolution_or_shape) -> tuple[int, int, int]:
+    vals = (resolution_or_shape,) * 3 if np.ndim(resolution_or_shape) == 0 else tuple(resolution_or_shape)
+    if len(vals) != 3 or not all(_is_int(x) and int(x) >= 1 for x in vals):
+        raise InvalidVoxelError(f"resolution must be a positive int or (rx, ry, rz) of positive ints, "
+                                f"got {resolution_or_shape!r}")
+    return tuple(int(x) for x in vals)
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def voxelize_mesh(vertices, faces, resolution: int | None = None, *, pitch: float | None = None,
+                  padding: int = 1, band: float = 0.5, device: str | None = None) -> VoxelGrid:
     """Solid voxelization of a triangle mesh, robust to holes, self-intersections and overlaps.
 
     A voxel is filled when its centre is inside by the generalized winding number (>= 0.5), or when
     the surface passes within ``band * pitch`` of its centre: the band keeps open sheets and parts
     thinner than a voxel, which a pure inside test would drop.
 
+    All geometry is handled in a local frame: the bounding-box centre is subtracted in float64 before
+    anything is rounded to float32 for Warp, and added back to the grid's origin, so a shape 1e9 m from
+    the origin voxelizes exactly like the same shape at the origin.
+
     Args:
         vertices: Surface vertices [m], (V, 3) float.
         faces: Triangles, (F, 3) int.
-        resolution: Voxels along each axis r; the longest bbox side spans ``r - 2*padding`` voxels.
-        padding: Empty voxels kept around the shape on the longest axis.
+        resolution: Voxels along each axis r (default 32 when ``pitch`` is not given); the longest bbox
+            side spans ``r - 2*padding`` voxels and the grid is ``(r, r, r)``.
+        pitch: Voxel edge length [m] instead of ``resolution``: each axis gets
+            ``ceil(extent / pitch) + 2*padding`` voxels, the shape centred in it.
+        padding: Empty voxels kept around the shape (on the longest axis with ``resolution``; on every
+            axis with ``pitch``).
         band: Distance threshold in voxels for the thin-part band (0 disables it).
         device: Warp device for the BVH queries (default: Warp's default device).
 
     Returns:
-        The grid, ``(r, r, r)`` bool, placed in the input's frame.
+        The grid, bool, placed in the input's frame.
+
+    Raises:
+        InvalidMeshError: Malformed surface.
+        InvalidVoxelError: Bad resolution/pitch/padding, both ``resolution`` and ``pitch`` given, a grid
+            of more than :data:`MAX_GRID_CELLS` cells, or an empty result.
     """
-    import warp as wp
+    v, f = validate_surface(vertices, faces)
+    if not _is_int(padding) or padding < 0:
+        raise InvalidVoxelError(f"padding must be an int >= 0, got {padding!r}")
+    if not (isinstance(band, (int, float, np.floating)) and np.isfinite(band) and band >= 0):
+        raise InvalidVoxelError(f"band must be a finite number >= 0, got {band!r}")
+    used = np.unique(f)
+    lo, hi = v[used].min(axis=0), v[used].max(axis=0)
+    center = 0.5 * (lo + hi)
+    v_local = v - center  # float64: the only place where the input's absolute coordinates matter
+    if pitch is not None:
+        if resolution is not None:
+            raise InvalidVoxelError(f"give resolution or pitch, not both (resolution {resolution!r}, "
+                                    f"pitch {pitch!r})")
+        if isinstance(pitch, bool) or not isinstance(pitch, (int, float, np.integer, np.floating)) \
+                or not (np.isfinite(pitch) and pitch > 0):
+            raise InvalidVoxelError(f"pitch must be a finite number > 0 [m], got {pitch!r}")
+        pitch = float(pitch)
+        cells = np.prod(np.maximum(1, np.ceil((hi - lo) / pitch)) + 2 * padding, dtype=np.float64)
+        if cells > MAX_GRID_CELLS:
+            raise InvalidVoxelError(f"pitch {pitch!r} m gives {cells:.3g} voxels for a bounding box of "
+                                    f"{(hi - lo).max():.6g} m; at most {MAX_GRID_CELLS} are allowed")
+        origin_local, shape = grid_placement_pitch(v_local[used], pitch, padding)
+    else:
+        r = 32 if resolution is None else resolution
+        if not _is_int(r) or r < 2:
+            raise InvalidVoxelError(f"resolution must be an int >= 2, got {resolution!r}")
+        r = int(r)
+        if r**3 > MAX_GRID_CELLS:
+            raise InvalidVoxelError(f"resolution {r} gives {r**3:.3g} voxels; at most {MAX_GRID_CELLS} "
+                                    f"(resolution {int(MAX_GRID_CELLS ** (1 / 3))}) are allowed")
+        origin_local, pitch = grid_placement(v_local[used], r, padding)
+        shape = (r, r, r)
+    wp = init_warp()
 
     from .kernels.winding import launch_point_occupancy
 
-    v, f = validate_surface(vertices, faces)
-    r = int(resolution)
-    if r < 2:
-        raise InvalidVoxelError(f"resolution must be >= 2, got {resolution}")
-    used = v[np.unique(f)]
-    origin, pitch = grid_placement(used, r, padding)
-    f = orient_consistently(v, f)
-    wp.init()
+    f = orient_consistently(v_local, f)
     with wp.ScopedDevice(device):
-        mesh = wp.Mesh(points=wp.array(v, dtype=wp.vec3), indices=wp.array(f.astype(np.int32).ravel(),
+        mesh = wp.Mesh(points=wp.array(v_local, dtype=wp.vec3), indices=wp.array(f.astype(np.int32).ravel(),
                        dtype=wp.int32), support_winding_number=True)
-        grid = VoxelGrid(np.zeros((r, r, r), dtype=bool), origin, pitch)
-        pts = wp.array(grid.centers().astype(np.float32), dtype=wp.vec3)
+        pts = wp.array(_local_centers(origin_local, pitch, shape).reshape(-1, 3), dtype=wp.vec3)
         inside = wp.zeros(pts.shape[0], dtype=wp.int32)
         dist = wp.zeros(pts.shape[0], dtype=float)
-        launch_point_occupancy(mesh, pts, float(pitch * r * 4.0), inside, dist, accuracy=1.0)
+        launch_point_occupancy(mesh, pts, float(pitch * max(shape) * 4.0), inside, dist, accuracy=1.0)
         # strict, with a margin: a flat face on the padding boundary is exactly 0.5 voxel from the
         # outer layer's centres and must not fill it through round-off
         occ = inside.numpy().astype(bool) | (dist.numpy() < band * pitch * (1.0 - 1e-3))
-    grid.occupancy = occ.reshape(r, r, r)
+    grid = VoxelGrid(occ.reshape(shape), origin_local + center, pitch)
     if not grid.occupancy.any():
         raise InvalidVoxelError("voxelization produced an empty grid")
     return grid
+
+
+def _local_centers(origin: np.ndarray, pitch: float, shape: tuple[int, int, int]) -> np.ndarray:
+    """Voxel centres in the local frame [m], shape (rx, ry, rz, 3), float32 (12 bytes a cell, no int64 index grid)."""
+    out = np.zeros((*shape, 3), dtype=np.float32)
+    out[..., 0] = (origin[0] + (np.arange(shape[0]) + 0.5) * pitch)[:, None, None]
+    out[..., 1] = (origin[1] + (np.arange(shape[1]) + 0.5) * pitch)[None, :, None]
+    out[..., 2] = (origin[2] + (np.arange(shape[2]) + 0.5) * pitch)[None, None, :]
+    return out
 
 
 # ----------------------------------------------------------------------------------------- files

@@ -99,3 +99,81 @@ def test_bad_voxel_files(tmp_path):
     (tmp_path / "junk.npy").write_bytes(b"not a numpy file")
     with pytest.raises(InvalidVoxelError):
         load_voxels(tmp_path / "junk.npy")
+
+
+@pytest.mark.parametrize("offset", [[1e9, -5e8, 3e8], [-3e9, 0.0, 7.5e8]])
+def test_far_from_origin_voxelizes_like_at_origin(offset):
+    """A local float64 frame: 1e9 m away (float32 spacing there: 64 m), the same occupancy, shifted origin."""
+    s = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    near = voxelize_mesh(s.vertices, s.faces, 24, device="cpu")
+    far = voxelize_mesh(np.asarray(s.vertices) + np.array(offset), s.faces, 24, device="cpu")
+    np.testing.assert_array_equal(far.occupancy, near.occupancy)
+    np.testing.assert_allclose(far.origin - np.array(offset), near.origin, atol=1e-6)
+    assert far.pitch == pytest.approx(near.pitch, rel=1e-12)
+    # the same with a pitch-sized grid (the tet-budget search's mode)
+    near_p = voxelize_mesh(s.vertices, s.faces, pitch=0.13, device="cpu")
+    far_p = voxelize_mesh(np.asarray(s.vertices) + np.array(offset), s.faces, pitch=0.13, device="cpu")
+    np.testing.assert_array_equal(far_p.occupancy, near_p.occupancy)
+
+
+@pytest.mark.parametrize("pitch", [0.1, 0.137, 0.31])
+def test_pitch_gives_ceil_extent_plus_padding_cells(pitch):
+    box = trimesh.creation.box(extents=[2.0, 1.0, 0.5])
+    box.apply_translation([3.0, -1.0, 0.25])
+    for padding in (0, 1, 2):
+        g = voxelize_mesh(box.vertices, box.faces, pitch=pitch, padding=padding, device="cpu")
+        want = tuple(int(np.ceil(e / pitch - 1e-9)) + 2 * padding for e in (2.0, 1.0, 0.5))
+        assert g.resolution == want
+        assert g.pitch == pitch
+        # centred per axis: the grid's centre is the box's centre
+        np.testing.assert_allclose(g.origin + g.pitch * np.array(g.resolution) / 2, [3.0, -1.0, 0.25], atol=1e-12)
+        # every filled voxel centre is within half a voxel of the box, and the padding layers are empty
+        c = g.centers()[g.occupancy.ravel()]
+        assert (np.abs(c - [3.0, -1.0, 0.25]) <= np.array([1.0, 0.5, 0.25]) + 0.5 * pitch).all()
+        if padding:
+            for ax in range(3):
+                assert not np.take(g.occupancy, 0, axis=ax).any()
+                assert not np.take(g.occupancy, -1, axis=ax).any()
+
+
+def test_pitch_is_continuous_in_cell_count():
+    """Cell count is monotone in the pitch and steps by far less than a cubic resolution step."""
+    s = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+    pitches = np.linspace(0.2, 0.1, 11)
+    filled = [voxelize_mesh(s.vertices, s.faces, pitch=float(p), device="cpu").filled_count for p in pitches]
+    assert all(b >= a for a, b in zip(filled, filled[1:]))
+    steps = np.diff(filled) / np.array(filled[:-1])
+    # resolution 16 -> 17 alone changes the count by ~20 %; pitch steps of ~7 % stay well below it
+    assert steps.max() < 0.35 and len(set(filled)) >= 8
+
+
+def test_resolution_and_pitch_arguments_are_validated():
+    s = trimesh.creation.icosphere(subdivisions=1)
+    assert voxelize_mesh(s.vertices, s.faces, device="cpu").resolution == (32, 32, 32)  # default unchanged
+    for kwargs, pattern in [
+        (dict(resolution=8, pitch=0.1), "not both"),
+        (dict(pitch=0.0), "pitch must be"),
+        (dict(pitch=-1.0), "pitch must be"),
+        (dict(pitch=float("nan")), "pitch must be"),
+        (dict(pitch=1e-9), "at most"),
+        (dict(resolution=0), "resolution must be"),
+        (dict(resolution=8.5), "resolution must be"),
+        (dict(resolution=100000), "at most"),
+        (dict(resolution=8, padding=-1), "padding"),
+    ]:
+        with pytest.raises(InvalidVoxelError, match=pattern):
+            voxelize_mesh(s.vertices, s.faces, device="cpu", **kwargs)
+
+
+def test_template_memory_estimate_scales_and_refuses_absurd_sizes():
+    from nvmg_warp.voxelize import template_memory_bytes
+
+    small, big = template_memory_bytes(16), template_memory_bytes(64)
+    assert small < big and template_memory_bytes((16, 16, 16)) == small
+    assert template_memory_bytes((64, 32, 16)) < template_memory_bytes(64)
+    # cubic growth once the fixed part is small against the grid
+    assert template_memory_bytes(2000) / template_memory_bytes(1000) == pytest.approx(8, rel=1e-3)
+    assert template_memory_bytes(100000) > 1e18  # --resolution 100000 must be refused, not allocated
+    for bad in (0, -3, 2.5, "32", (4, 4), True):
+        with pytest.raises(InvalidVoxelError):
+            template_memory_bytes(bad)
