@@ -22,13 +22,19 @@ import os
 import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from nvmg_warp.errors import ExportError
 
-__all__ = ["FlexMaterial", "SceneOptions", "flexcomp_element", "body_mjcf", "scene_mjcf",
-           "check_msh_for_mujoco", "write_mjcf", "register_builtin", "DIRECT_MAX_TETS"]
+__all__ = ["FlexMaterial", "SceneOptions", "FlexContact", "contact_for_body", "flexcomp_element", "body_mjcf",
+           "scene_mjcf", "check_msh_for_mujoco", "write_mjcf", "register_builtin", "DIRECT_MAX_TETS",
+           "DOF_CHOICES"]
+
+#: Flex degrees of freedom MuJoCo offers for a tet body (flexcomp ``dof``): ``full`` (3 per vertex),
+#: ``trilinear`` (24: the 8 corners of the bounding box), ``quadratic`` (81: a 3x3x3 box lattice).
+DOF_CHOICES = ("full", "trilinear", "quadratic")
 
 #: Above this many tets, :func:`write_mjcf` with ``mode="auto"`` references a .msh file instead of
 #: writing the points and elements inline.
@@ -73,10 +79,14 @@ class FlexMaterial:
     mass: float | None = None
     friction: float = 0.8
     condim: int = 3
-    solref: tuple[float, float] = (0.01, 1.0)
+    solref: tuple[float, float] | None = None
     radius: float | None = None
     selfcollide: str = "none"
     rgba: tuple[float, float, float, float] = (0.85, 0.45, 0.2, 1.0)
+    solimp: tuple[float, float, float, float, float] | None = None
+    margin: float | None = None
+    solmix: float = 1000.0
+    dof: str = "full"
 
     def validate(self) -> FlexMaterial:
         """Raise ``ValueError`` naming the first out-of-range parameter; return ``self``."""
@@ -92,6 +102,23 @@ class FlexMaterial:
             raise ValueError(f"mass must be > 0 kg, got {self.mass}")
         if self.radius is not None and not self.radius > 0:
             raise ValueError(f"radius must be > 0 m, got {self.radius}")
+        if self.solref is not None:
+            a, b = (float(x) for x in self.solref)
+            if not ((a > 0 and b > 0) or (a < 0 and b <= 0)):
+                raise ValueError(f"solref must be (timeconst > 0, dampratio > 0) or (-stiffness, -damping), "
+                                 f"got {tuple(self.solref)}")
+        if self.solimp is not None:
+            si = tuple(float(x) for x in self.solimp)
+            if len(si) != 5 or not (0 < si[0] < 1 and 0 < si[1] < 1 and si[2] >= 0 and 0 < si[3] < 1
+                                    and si[4] >= 1):
+                raise ValueError(f"solimp must be (dmin, dmax in (0,1), width >= 0 m, midpoint in (0,1), "
+                                 f"power >= 1), got {tuple(self.solimp)}")
+        if self.margin is not None and not self.margin >= 0:
+            raise ValueError(f"margin must be >= 0 m, got {self.margin}")
+        if not self.solmix > 0:
+            raise ValueError(f"solmix must be > 0, got {self.solmix}")
+        if self.dof not in DOF_CHOICES:
+            raise ValueError(f"dof must be one of {', '.join(DOF_CHOICES)}, got {self.dof!r}")
         return self
 
     def to_dict(self) -> dict:
@@ -108,7 +135,8 @@ class SceneOptions:
     """Stand-alone scene settings.
 
     Attributes:
-        timestep: Simulation step [s].
+        timestep: Simulation step [s]; ``None``: the step :func:`contact_for_body` chooses for the
+            body (2 ms for most bodies; smaller for small light bodies, whose contacts need it).
         integrator: Must be ``"discrete"`` for flex elasticity in MuJoCo 4.0.
         solver: ``"CG"`` (2-30x faster than Newton on flex bodies).
         gravity: Gravity vector [m/s^2].
@@ -122,7 +150,7 @@ class SceneOptions:
             when not needed).
     """
 
-    timestep: float = 0.002
+    timestep: float | None = None
     integrator: str = "discrete"
     solver: str = "CG"
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
@@ -146,6 +174,102 @@ def auto_radius(points: np.ndarray) -> float:
     return float(min(0.005, max(0.02 * diag, 1e-5)))
 
 
+#: Largest constraint impedance MuJoCo accepts (``mjMAXIMP``).
+MAX_IMPEDANCE = 0.9999
+#: Gripper of issue 11 the contact is designed for: it presses with max(PRESS_WEIGHTS body weights, PRESS_MIN_N).
+PRESS_WEIGHTS = 3.0
+PRESS_MIN_N = 5.0
+#: Fewest vertices assumed to carry the press (a plate touching a pointed top).
+CONTACT_VERTICES_MIN = 4
+#: Time steps the rule chooses from [s] (the largest that meets the penetration budget).
+TIMESTEPS = (0.002, 0.001, 0.0005, 0.00025, 0.0001)
+
+
+class FlexContact(NamedTuple):
+    """Contact parameters and time step of a flex body (:func:`contact_for_body`)."""
+
+    solref: tuple[float, float]
+    solimp: tuple[float, float, float, float, float]
+    margin: float
+    radius: float
+    timestep: float
+    solmix: float
+    penetration: float
+
+
+def contact_for_body(points: np.ndarray, tets: np.ndarray, material: FlexMaterial | None = None, *,
+                     timestep: float | None = None, gravity: float = 9.81) -> FlexContact:
+    """Flex contact (solref, solimp, margin, radius) and time step for a body of this size and mass.
+
+    Why (MuJoCo's soft-constraint model, ``engine_core_constraint.c``): a contact's constrained
+    acceleration is ``a = (1 - imp) a0 + imp a_ref`` with ``a_ref = -B v - K imp r``. Both the
+    standard ``solref = (timeconst, dampratio)`` and the "direct" ``(-K, -B)`` form give *accelerations*,
+    so the contact force is scaled by the effective mass of the contact, here one flex vertex of mass
+    ``M / V``. A plate pushing with force ``F`` onto ``n`` vertices asks each for ``a0 = F V / (n M)``
+    and settles at a penetration ``r = (1 - imp) / imp^2 * a0 / K``: with the old ``solref="0.01 1"`` and
+    MuJoCo's default ``solimp`` (imp 0.9-0.95) that is 15 mm for an 8 cm bunny at 3000 tets and 6 N
+    -- the plate passes through. ``K`` cannot be raised past ``1 / (2 dt)^2`` (MuJoCo clamps
+    ``timeconst >= 2 dt``, and a stiffer explicit contact spring is unstable), so the levers are:
+
+    1. the impedance: ``imp = 0.9999`` (MuJoCo's maximum) makes ``(1 - imp) / imp^2`` 1e-4 instead of
+       0.05-0.12; the contact becomes nearly hard, the CG solver resolves it exactly;
+    2. ``timeconst = 2 dt`` (the stiffest stable), critically damped;
+    3. the time step: the largest of :data:`TIMESTEPS` whose predicted penetration ``r`` stays under
+       the budget ``radius + 1 % of the height`` for the design load ``F = max(3 body weights, 5 N)``
+       on :data:`CONTACT_VERTICES_MIN` vertices (small, light bodies under the 5 N floor need the
+       smaller steps);
+    4. ``solmix`` 1000: when a user's geom (a gripper finger, the floor) touches the flex, MuJoCo mixes
+       the two solref/solimp with weights ``solmix``; this makes the flex's win while friction stays the
+       maximum of both (``priority`` would also replace the finger's friction);
+    5. the radius (2 % of the bounding-box diagonal, at most 5 mm) is the contact offset: a vertex is
+       only past a plate once the penetration exceeds it; ``margin`` 0 (a margin > 0 would make the
+       body hover above the floor).
+
+    Explicit ``material.solref`` / ``solimp`` / ``margin`` / ``radius`` are kept as given.
+
+    Args:
+        points: Rest vertex positions [m], (V,3) float64.
+        tets: (T,4) int.
+        material: Material (mass or density, explicit contact overrides).
+        timestep: Use this step [s] instead of choosing one (the prediction is made for it).
+        gravity: |g| [m/s^2] for the design load.
+
+    Returns:
+        :class:`FlexContact` with ``penetration`` = predicted steady penetration [m] under the design load.
+    """
+    mat = material or FlexMaterial()
+    p = np.asarray(points, dtype=np.float64)
+    n_vert = max(int(len(np.unique(np.asarray(tets).ravel()))), 1)
+    mass = mat.mass if mat.mass is not None else mat.density * abs(tet_mesh_volume(p, tets))
+    ext = p.max(0) - p.min(0)
+    height = float(max(ext[2], 1e-9))
+    radius = float(mat.radius) if mat.radius is not None else auto_radius(p)
+    solimp = tuple(float(x) for x in mat.solimp) if mat.solimp is not None else \
+        (MAX_IMPEDANCE, MAX_IMPEDANCE, 0.001, 0.5, 2.0)
+    imp = solimp[1]
+    force = max(PRESS_WEIGHTS * mass * gravity, PRESS_MIN_N)
+    a0 = force * n_vert / (min(CONTACT_VERTICES_MIN, n_vert) * max(mass, 1e-12))
+    budget = radius + 0.01 * height
+
+    def predicted(dt: float) -> float:
+        if mat.solref is not None and mat.solref[0] < 0:
+            k = -float(mat.solref[0]) / imp ** 2
+        else:
+            tc = max(float(mat.solref[0]) if mat.solref is not None else 0.0, 2 * dt)
+            zeta = float(mat.solref[1]) if mat.solref is not None else 1.0
+            k = 1.0 / (imp * imp * tc * tc * zeta * zeta)
+        return (1 - imp) / (imp * imp) * a0 / k
+
+    if timestep is None:
+        dt = next((t for t in TIMESTEPS if predicted(t) <= budget), TIMESTEPS[-1])
+    else:
+        dt = float(timestep)
+    solref = tuple(float(x) for x in mat.solref) if mat.solref is not None else (2 * dt, 1.0)
+    margin = float(mat.margin) if mat.margin is not None else 0.0
+    return FlexContact(solref=solref, solimp=solimp, margin=margin, radius=radius, timestep=dt,
+                       solmix=float(mat.solmix), penetration=float(predicted(dt)))
+
+
 def tet_mesh_volume(points: np.ndarray, tets: np.ndarray) -> float:
     """Total signed volume [m^3]."""
     from nvmg_warp.mesh import signed_volumes
@@ -154,7 +278,8 @@ def tet_mesh_volume(points: np.ndarray, tets: np.ndarray) -> float:
 
 
 def flexcomp_element(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | None = None,
-                     material: FlexMaterial | None = None, pos=(0.0, 0.0, 0.0)) -> ET.Element:
+                     material: FlexMaterial | None = None, pos=(0.0, 0.0, 0.0), quat=None,
+                     timestep: float | None = None, contact: FlexContact | None = None) -> ET.Element:
     """The ``<flexcomp dim="3">`` element of a soft body.
 
     Args:
@@ -165,6 +290,10 @@ def flexcomp_element(name: str, points: np.ndarray, tets: np.ndarray, *, file: s
             ``None`` writes ``type="direct"`` with inline ``point`` / ``element``.
         material: Material and contact parameters.
         pos: Position of the flexcomp frame [m].
+        quat: Orientation of the flexcomp frame, unit quaternion ``(w, x, y, z)``; ``None``: identity.
+        timestep: Time step [s] the contact is made for (solref timeconst = 2 steps); ``None``: the
+            one :func:`contact_for_body` chooses.
+        contact: Precomputed :func:`contact_for_body` result (overrides ``timestep``).
 
     Returns:
         An ``xml.etree.ElementTree.Element``.
@@ -175,9 +304,16 @@ def flexcomp_element(name: str, points: np.ndarray, tets: np.ndarray, *, file: s
     mass = mat.mass if mat.mass is not None else mat.density * tet_mesh_volume(points, tets)
     if not mass > 0:
         raise ExportError(f"flexcomp {name}: non-positive mass {mass} (volume <= 0?)")
-    radius = mat.radius if mat.radius is not None else auto_radius(points)
-    attrs = {"name": name, "dim": "3", "pos": _vec(pos), "mass": _fmt(mass), "radius": _fmt(radius),
+    c = contact if contact is not None else contact_for_body(points, tets, mat, timestep=timestep)
+    attrs = {"name": name, "dim": "3", "pos": _vec(pos), "mass": _fmt(mass), "radius": _fmt(c.radius),
              "rgba": _vec(mat.rgba)}
+    if quat is not None:
+        q = np.asarray(quat, dtype=np.float64).ravel()
+        if q.shape != (4,) or not np.isfinite(q).all() or not np.linalg.norm(q) > 0:
+            raise ExportError(f"flexcomp {name}: quat must be 4 finite numbers (w x y z), not all 0; got {quat}")
+        attrs["quat"] = _vec(q / np.linalg.norm(q))
+    if mat.dof != "full":
+        attrs["dof"] = mat.dof
     if file is None:
         attrs["type"] = "direct"
         attrs["point"] = " ".join(format(float(x), ".17g") for x in points.ravel())
@@ -189,7 +325,8 @@ def flexcomp_element(name: str, points: np.ndarray, tets: np.ndarray, *, file: s
     ET.SubElement(el, "elasticity", {"young": _fmt(mat.young), "poisson": _fmt(mat.poisson),
                                      "damping": _fmt(mat.damping)})
     ET.SubElement(el, "contact", {"condim": str(int(mat.condim)), "friction": _fmt(mat.friction),
-                                  "solref": _vec(mat.solref), "selfcollide": mat.selfcollide})
+                                  "solref": _vec(c.solref), "solimp": _vec(c.solimp), "margin": _fmt(c.margin),
+                                  "solmix": _fmt(c.solmix), "selfcollide": mat.selfcollide})
     return el
 
 
@@ -199,7 +336,8 @@ def _tostring(root: ET.Element) -> str:
 
 
 def body_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | None = None,
-              material: FlexMaterial | None = None, pos=(0.0, 0.0, 0.0)) -> str:
+              material: FlexMaterial | None = None, pos=(0.0, 0.0, 0.0), quat=None,
+              timestep: float | None = None) -> str:
     """MJCF with the flexcomp alone (``<mujoco><worldbody><flexcomp/></worldbody></mujoco>``).
 
     No ``<option>``: include it in a model that sets ``integrator="discrete"``. Arguments as in
@@ -207,13 +345,25 @@ def body_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | No
     """
     root = ET.Element("mujoco", {"model": f"{name}_body"})
     wb = ET.SubElement(root, "worldbody")
-    wb.append(flexcomp_element(name, points, tets, file=file, material=material, pos=pos))
+    wb.append(flexcomp_element(name, points, tets, file=file, material=material, pos=pos, quat=quat,
+                               timestep=timestep))
     return _tostring(root)
 
 
+def _rotate(points: np.ndarray, quat) -> np.ndarray:
+    """Points rotated by the unit quaternion ``quat = (w, x, y, z)``, (V,3) float64."""
+    w, x, y, z = np.asarray(quat, dtype=np.float64) / np.linalg.norm(quat)
+    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.asarray(points, dtype=np.float64) @ r.T
+
+
 def rest_position(points: np.ndarray, *, radius: float, drop_height: float) -> np.ndarray:
-    """Flexcomp ``pos`` [m] that centres the body over the origin with its lowest point (minus the
-    collision radius) ``drop_height`` above the floor z=0, shape (3,), float64.
+    """Flexcomp ``pos`` [m], shape (3,), float64, that rests the body on the floor.
+
+    The body is centred over the origin with its lowest point (minus the collision radius)
+    ``drop_height`` above the floor z=0.
     """
     p = np.asarray(points, dtype=np.float64)
     lo, hi = p.min(0), p.max(0)
@@ -223,15 +373,19 @@ def rest_position(points: np.ndarray, *, radius: float, drop_height: float) -> n
 
 def scene_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | None = None,
                material: FlexMaterial | None = None, options: SceneOptions | None = None,
-               extra_bodies: list[ET.Element] | None = None, pos=None) -> str:
+               extra_bodies: list[ET.Element] | None = None, pos=None, quat=None) -> str:
     """A complete scene: discrete integrator + CG, floor plane, light, camera, the body dropped.
 
     Args:
         name: Model and flexcomp name.
-        points, tets, file, material: See :func:`flexcomp_element`.
+        points: Rest vertex positions [m], (V,3) float64 (see :func:`flexcomp_element`).
+        tets: (T,4) int.
+        file: .msh reference or ``None`` (inline), see :func:`flexcomp_element`.
+        material: Material and contact parameters.
         options: Scene settings (timestep, drop height, ...).
         extra_bodies: More worldbody children (rigid bodies, other flexcomps).
         pos: Flexcomp position [m]; default :func:`rest_position` with ``options.drop_height``.
+        quat: Flexcomp orientation ``(w, x, y, z)``; the default ``pos`` rests the rotated body.
 
     Returns:
         MJCF text that ``mujoco.MjModel.from_xml_string`` (or ``from_xml_path`` beside ``file``) loads.
@@ -241,13 +395,15 @@ def scene_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | N
     if opt.integrator != "discrete":
         raise ExportError(f"integrator {opt.integrator!r}: MuJoCo 4.0 flex elasticity needs 'discrete'")
     points = np.asarray(points, dtype=np.float64)
-    radius = mat.radius if mat.radius is not None else auto_radius(points)
+    contact = contact_for_body(points, tets, mat, timestep=opt.timestep)
+    radius = contact.radius
     if pos is None:
-        pos = rest_position(points, radius=radius, drop_height=opt.drop_height)
+        pos = rest_position(points if quat is None else _rotate(points, quat), radius=radius,
+                            drop_height=opt.drop_height)
     size = float(np.linalg.norm(points.max(0) - points.min(0)))
     floor = opt.floor_size if opt.floor_size is not None else max(1.0, 5 * size)
     root = ET.Element("mujoco", {"model": name})
-    ET.SubElement(root, "option", {"timestep": _fmt(opt.timestep), "integrator": opt.integrator,
+    ET.SubElement(root, "option", {"timestep": _fmt(contact.timestep), "integrator": opt.integrator,
                                    "solver": opt.solver, "iterations": str(int(opt.iterations)),
                                    "gravity": _vec(opt.gravity)})
     ET.SubElement(root, "visual").append(ET.Element("global", {"offwidth": "1280", "offheight": "960"}))
@@ -264,7 +420,8 @@ def scene_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | N
     d = max(size, 0.05)
     ET.SubElement(wb, "camera", {"name": "side", "pos": _vec([0, -2.2 * d, 1.0 * d]),
                                  "xyaxes": "1 0 0 0 0.42 0.91"})
-    wb.append(flexcomp_element(name, points, tets, file=file, material=mat, pos=pos))
+    wb.append(flexcomp_element(name, points, tets, file=file, material=mat, pos=pos, quat=quat,
+                               contact=contact))
     for b in extra_bodies or []:
         wb.append(b)
     return _tostring(root)
@@ -274,8 +431,8 @@ def check_msh_for_mujoco(path: str | os.PathLike) -> None:
     """Refuse a .msh that MuJoCo 4.0's gmsh reader would reject or misread.
 
     Accepted: MSH 4.1 ascii or binary with one node block and one element block of tets and node tags
-    1..N; MSH 2.2 ascii holding tets only. Refused: 2.2 with triangles ("Invalid node tag" in MuJoCo), MSH 2.2 binary (meshio's fails to load), other versions, several
-    4.1 blocks.
+    1..N; MSH 2.2 ascii holding tets only. Refused: 2.2 with triangles ("Invalid node tag" in
+    MuJoCo), MSH 2.2 binary (meshio's fails to load), other versions, several 4.1 blocks.
 
     Raises:
         ExportError: With the reason.
@@ -338,7 +495,8 @@ def write_mjcf(mesh, path: str | os.PathLike, *, name: str | None = None, mode: 
             ``path`` or be absolute and pass :func:`check_msh_for_mujoco`) or ``"auto"``
             (gmsh when ``msh_file`` is given, else direct).
         scene: Stand-alone scene (True) or flexcomp alone (False).
-        material, options: See :class:`FlexMaterial`, :class:`SceneOptions`.
+        material: See :class:`FlexMaterial`.
+        options: See :class:`SceneOptions`.
         msh_file: The .msh reference for gmsh mode, as written into the XML.
 
     Returns:

@@ -1,0 +1,180 @@
+"""Physics checks of a flexcomp soft body in MuJoCo: a plate pressing it, compression, a cantilever.
+
+Used by ``benchmarks/press.py``, ``benchmarks/stiffness.py`` and ``tests/test_physics.py``.
+
+Every check builds a complete scene with :func:`nvmg_warp.export.mjcf.scene_mjcf`, so the flexcomp is
+exactly the one the body files carry (contact, material, time step from
+:func:`nvmg_warp.export.mjcf.contact_for_body`).
+"""
+
+from __future__ import annotations
+
+import time
+import xml.etree.ElementTree as ET
+
+import numpy as np
+
+from nvmg_warp.errors import NvmgError
+from nvmg_warp.mesh import signed_volumes
+
+from .mjcf import FlexMaterial, SceneOptions, _fmt, _vec, contact_for_body, scene_mjcf
+
+__all__ = ["press_force", "press_mjcf", "run_press", "GRAVITY"]
+
+GRAVITY = 9.81
+
+
+def _mujoco():
+    try:
+        import mujoco
+    except ModuleNotFoundError as exc:
+        raise NvmgError("the physics checks need the mujoco package: pip install 'nvmg-warp[mujoco]'") from exc
+    return mujoco
+
+
+def _elements(model, flex_id: int = 0) -> np.ndarray:
+    adr = int(model.flex_elemdataadr[flex_id])
+    n = int(model.flex_elemnum[flex_id])
+    return model.flex_elem[adr: adr + 4 * n].reshape(n, 4).astype(np.int64) + int(model.flex_vertadr[flex_id])
+
+
+def _mass(points, tets, mat: FlexMaterial) -> float:
+    return float(mat.mass if mat.mass is not None else mat.density * signed_volumes(points, tets).sum())
+
+
+def press_force(mass: float) -> float:
+    """Force limit [N] of the light gripper of issue 11: ``max(3 body weights, 5 N)``."""
+    return float(max(3.0 * mass * GRAVITY, 5.0))
+
+
+def press_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, material: FlexMaterial | None = None,
+               options: SceneOptions | None = None, force: float | None = None, gap: float = 0.05,
+               approach_time: float = 0.15, plate_mass: float | None = None) -> tuple[str, dict]:
+    """A scene with the body resting on the floor and a rigid plate above it on a vertical slide.
+
+    The plate (a box 1.5x the body's footprint, 20 % of its height thick, gravity-compensated) is driven
+    by a position actuator whose target starts ``gap * height`` above the body and moves down through the
+    floor in ``approach_time`` s, so the actuator force saturates at ``force`` (default
+    :func:`press_force`) and the plate keeps pressing with that force.
+
+    Args:
+        name: Flexcomp name.
+        points: Rest vertex positions [m], (V,3) float64.
+        tets: (T,4) int.
+        material: Material (``None``: defaults).
+        options: Scene options (``None``: defaults, with the time step of
+            :func:`~nvmg_warp.export.mjcf.contact_for_body`).
+        force: Actuator force limit [N].
+        gap: Initial gap between body top and plate as a fraction of the body height.
+        approach_time: Time [s] for the actuator target to travel from the start to the floor.
+        plate_mass: Plate mass [kg]; default the body's mass.
+
+    Returns:
+        ``(xml, info)``: MJCF text and a dict with ``height_m``, ``force_n``, ``mass_kg``,
+        ``plate_half_thickness_m``.
+    """
+    mat = (material or FlexMaterial()).validate()
+    p = np.asarray(points, dtype=np.float64)
+    mass = _mass(p, tets, mat)
+    f = press_force(mass) if force is None else float(force)
+    lo, hi = p.min(0), p.max(0)
+    ext = hi - lo
+    h = float(ext[2])
+    opt = options or SceneOptions(timestep=contact_for_body(p, tets, mat).timestep)
+    from dataclasses import replace
+
+    opt = replace(opt, drop_height=0.0)
+    c = contact_for_body(p, tets, mat)
+    radius = c.radius if mat.radius is None else mat.radius
+    # body rests with its lowest point `radius` above the floor: top at h + 2 radius (contact surface)
+    top = h + radius
+    half_t = 0.1 * h
+    half_xy = 0.75 * float(max(ext[0], ext[1]))
+    z0 = top + radius + gap * h + half_t
+    mp = mass if plate_mass is None else float(plate_mass)
+    # stiff enough that a 5 % of height lag saturates the force; critically damped on the plate mass
+    travel = z0 - half_t  # to the floor
+    kp = f / (0.05 * h)
+    damp = 2.0 * np.sqrt(kp * mp)
+    plate = ET.Element("body", {"name": "plate", "pos": _vec([0, 0, z0]), "gravcomp": "1"})
+    ET.SubElement(plate, "joint", {"name": "lift", "type": "slide", "axis": "0 0 1", "damping": _fmt(damp)})
+    ET.SubElement(plate, "geom", {"name": "plate", "type": "box", "size": _vec([half_xy, half_xy, half_t]),
+                                  "mass": _fmt(mp), "rgba": "0.6 0.6 0.65 0.5"})
+    xml = scene_mjcf(name, p, tets, material=mat, options=opt, extra_bodies=[plate])
+    root = ET.fromstring(xml)
+    act = ET.SubElement(root, "actuator")
+    ET.SubElement(act, "position", {"name": "press", "joint": "lift", "kp": _fmt(kp),
+                                    "forcelimited": "true", "forcerange": _vec([-f, f]),
+                                    "ctrllimited": "false"})
+    ET.indent(root, space="  ")
+    info = {"height_m": h, "force_n": f, "mass_kg": mass, "plate_half_thickness_m": half_t,
+            "plate_z0_m": z0, "travel_m": travel, "approach_time_s": approach_time, "timestep_s": opt.timestep,
+            "radius_m": radius}
+    return ET.tostring(root, encoding="unicode") + "\n", info
+
+
+def run_press(points: np.ndarray, tets: np.ndarray, *, material: FlexMaterial | None = None,
+              options: SceneOptions | None = None, duration: float = 0.5, name: str = "body",
+              sample_every: int = 5, **press_kwargs) -> dict:
+    """Press the body with the plate of :func:`press_mjcf` for ``duration`` s and report.
+
+    Returns:
+        dict with ``passes`` (bool: finite, no vertex above the plate's lower face by more than 2 % of
+        the height, sinking into the floor less than 2 % of the height, no tet inverted),
+        ``above_plate_frac`` (max over time of (highest vertex - plate face) / height; < 0 means
+        below the plate), ``floor_sink_frac`` (max over time of -lowest vertex z / height),
+        ``squeeze`` (1 - final vertical extent / rest extent), ``min_volume_ratio``,
+        ``inverted_tets_max``, ``finite``, ``steps``, ``ms_per_step``, ``plate_force_n`` (final
+        actuator force), ``warnings`` plus the :func:`press_mjcf` info.
+    """
+    mujoco = _mujoco()
+    xml, info = press_mjcf(name, points, tets, material=material, options=options, **press_kwargs)
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    elems = _elements(model)
+    x0 = data.flexvert_xpos.copy()
+    vol0 = signed_volumes(x0, elems)
+    h = info["height_m"]
+    ext0 = float(np.ptp(x0[:, 2]))
+    pid = model.body("plate").id
+    half_t = info["plate_half_thickness_m"]
+    steps = int(round(duration / model.opt.timestep))
+    v = info["travel_m"] / info["approach_time_s"]
+    above, sink, min_ratio, inv_max, finite = -np.inf, -np.inf, 1.0, 0, True
+    t0 = time.perf_counter()
+    n = 0
+    niter = 0
+    for i in range(steps):
+        data.ctrl[0] = -v * data.time  # slide target relative to the start position
+        mujoco.mj_step(model, data)
+        niter += int(data.solver_niter[0])
+        n = i + 1
+        if n % sample_every == 0 or n == steps:
+            x = data.flexvert_xpos
+            if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
+                finite = False
+                break
+            face = float(data.xpos[pid, 2]) - half_t
+            above = max(above, (float(x[:, 2].max()) - face) / h)
+            sink = max(sink, -float(x[:, 2].min()) / h)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = signed_volumes(x, elems) / vol0
+            min_ratio = min(min_ratio, float(ratio.min()))
+            inv_max = max(inv_max, int((ratio <= 0).sum()))
+    dt = time.perf_counter() - t0
+    names = [k for k in dir(mujoco.mjtWarning) if k.startswith("mjWARN_")]
+    warnings = {k[7:].lower(): int(data.warning[int(getattr(mujoco.mjtWarning, k))].number) for k in names}
+    x = data.flexvert_xpos
+    out = dict(info)
+    out.update({
+        "finite": bool(finite), "steps": n, "ms_per_step": 1e3 * dt / max(n, 1),
+        "solver_iterations_mean": niter / max(n, 1), "contacts_final": int(data.ncon),
+        "above_plate_frac": float(above), "floor_sink_frac": float(sink),
+        "squeeze": float(1.0 - np.ptp(x[:, 2]) / ext0) if finite else float("nan"),
+        "min_volume_ratio": float(min_ratio), "inverted_tets_max": int(inv_max),
+        "plate_force_n": float(-data.actuator_force[0]) if finite else float("nan"),
+        "warnings": {k: c for k, c in warnings.items() if c},
+    })
+    out["passes"] = bool(finite and above <= 0.02 and sink < 0.02 and inv_max == 0)
+    return out
