@@ -1,25 +1,50 @@
-"""The one place that composes the stages: surface/voxels -> template -> deformation -> quality.
+"""The one place that composes the stages: source -> template -> deformation -> quality -> soft body.
 
-``mesh_surface`` meshes a given surface with exact closest points (BVH); ``mesh_voxels`` meshes an
-occupancy grid (e.g. from the diffusion model) with closest points to a smoothed surface of the
-voxels, or to any ``closest_point`` callable (the neural predictor's interface).
+* :func:`mesh_surface` meshes a given surface with exact closest points (BVH);
+* :func:`mesh_voxels` meshes an occupancy grid (e.g. from the diffusion model) with closest points
+  from the neural predictor or a smoothed surface of the voxels;
+* :func:`fit_tet_budget` finds the continuous cell size that gives a tet budget (within +-10 %);
+* :func:`generate_sim_body` goes from any source (file, mesh, grid, category) to a
+  :class:`~nvmg_warp.sim.SimBody` in metres, placed, with its material, checked in MuJoCo;
+* :func:`load_source` reads what a user hands over.
+
+Every setting travels in one :class:`~nvmg_warp.options.MeshOptions`; files are written by
+:mod:`nvmg_warp.export.bundle`, jobs over files by :mod:`nvmg_warp.jobs`.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from ._warp import init_warp
 from .config import DeformConfig
-from .errors import ConfigError, InvalidVoxelError
+from .errors import ConfigError, InvalidMeshError, InvalidVoxelError, NvmgError
 from .mesh import TetMesh
+from .options import UP_ROTATIONS, MeshOptions
 from .quality import QualityReport, quality_report
-from .surface import validate_surface
+from .surface import SURFACE_SUFFIXES, validate_surface
 from .tetra import Template, voxels_to_tets
+from .topology import DEFAULT_MIN_VOLUME_RATIO, prepare_sim_mesh, resample_grid, tet_count_of_grid
 from .voxelize import VoxelGrid, voxelize_mesh
+
+__all__ = ["MeshResult", "Source", "mesh_source", "mesh_surface", "mesh_voxels", "smooth_voxel_surface",
+           "fit_tet_budget", "load_source", "generate_sim_body", "sim_quality", "VOXEL_SUFFIXES", "BUDGET_TOLERANCE",
+           "MAX_BODY_EXTENT_M", "MAX_BODY_MASS_KG"]
+
+#: Voxel-grid file suffixes (everything else a source file may be is a surface).
+VOXEL_SUFFIXES = (".npy", ".binvox", ".vox")
+#: Relative tolerance of :func:`fit_tet_budget`.
+BUDGET_TOLERANCE = 0.10
+#: Without an explicit scale a body larger or heavier than this is taken for a unit error.
+MAX_BODY_EXTENT_M = 10.0
+MAX_BODY_MASS_KG = 1000.0
 
 
 @dataclass
@@ -42,14 +67,24 @@ class MeshResult:
 
 
 def _deform_template(template: Template, closest_point, target, *, config, device, seed, callback,
-                     quality: bool, timings: dict, t0: float) -> MeshResult:
+                     quality: bool, timings: dict, t0: float, offset=None) -> MeshResult:
     from .optim import deform
 
     t = time.perf_counter()
     res = deform(template, closest_point, config=config or DeformConfig(), device=device, seed=seed,
                  callback=callback)
     timings["deform"] = time.perf_counter() - t
-    mesh = TetMesh(res.points, template.mesh.tets, template.surface_faces)
+    points = res.points
+    if offset is not None:
+        # back from the local frame the stages ran in (float64 throughout)
+        points = points + offset
+        grid = template.grid
+        template = dataclasses.replace(
+            template, mesh=TetMesh(template.mesh.points + offset, template.mesh.tets, template.mesh.surface_faces),
+            grid=VoxelGrid(grid.occupancy, np.asarray(grid.origin, dtype=np.float64) + offset, grid.pitch))
+        if target is not None:
+            target = (target[0] + offset, target[1])
+    mesh = TetMesh(points, template.mesh.tets, template.surface_faces)
     mesh.validate()
     report = None
     if quality:
@@ -63,18 +98,22 @@ def _deform_template(template: Template, closest_point, target, *, config, devic
     return MeshResult(mesh=mesh, template=template, report=report, timings=timings, target=target)
 
 
-def mesh_surface(vertices, faces, *, resolution: int = 32, config: DeformConfig | None = None,
-                 device: str | None = None, seed: int = 0, padding: int = 1,
-                 callback: Callable | None = None, quality: bool = True) -> MeshResult:
+def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float | None = None,
+                 phase: float = 0.0, config: DeformConfig | None = None, device: str | None = None,
+                 seed: int = 0, padding: int = 1, callback: Callable | None = None, quality: bool = True) -> MeshResult:
     """Mesh a given triangle surface into a flip-free tet mesh (no network involved).
 
-    Voxelize at ``resolution`` (generalized winding number), split into Kuhn tets, deform with exact
-    closest points from a BVH over the input, measure.
+    Voxelize (generalized winding number), split into Kuhn tets, deform with exact closest points
+    from a BVH over the input, measure. Every stage runs in a local frame centred on the surface's
+    bounding box (subtracted in float64), so a shape far from the origin meshes like the same shape
+    at the origin.
 
     Args:
         vertices: Surface vertices [m], (V, 3) float.
         faces: Triangles, (F, 3) int. Open, self-intersecting and multi-part meshes are accepted.
         resolution: Voxels along the longest bounding-box side (plus ``2*padding``).
+        pitch: Cell size [m] instead of ``resolution`` (a continuous knob: :func:`fit_tet_budget`).
+        phase: With ``pitch``: sub-cell shift of the grid (:func:`~nvmg_warp.voxelize.voxelize_mesh`).
         config: Deformation weights and schedule.
         device: Warp device ("cpu", "cuda:0"; default Warp's default).
         seed: Seed of the robust-projection noise.
@@ -84,18 +123,28 @@ def mesh_surface(vertices, faces, *, resolution: int = 32, config: DeformConfig 
     """
     from .closest import SurfaceClosestPoint
 
+    init_warp()
     t0 = time.perf_counter()
     v, f = validate_surface(vertices, faces)
+    used = v[np.unique(f)]
+    offset = 0.5 * (used.min(0) + used.max(0))
+    v = v - offset
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    grid = voxelize_mesh(v, f, resolution, padding=padding, device=device)
+    grid = _voxelize(v, f, resolution=resolution, pitch=pitch, padding=padding, device=device, phase=phase)
     timings["voxelize"] = time.perf_counter() - t
     t = time.perf_counter()
     template = voxels_to_tets(grid)
     timings["template"] = time.perf_counter() - t
     closest = SurfaceClosestPoint(v, f, device=device)
     return _deform_template(template, closest, (v, f), config=config, device=device, seed=seed,
-                            callback=callback, quality=quality, timings=timings, t0=t0)
+                            callback=callback, quality=quality, timings=timings, t0=t0, offset=offset)
+
+
+def _voxelize(v, f, *, resolution, pitch, padding, device, phase: float = 0.0) -> VoxelGrid:
+    if pitch is not None:
+        return voxelize_mesh(v, f, None, pitch=float(pitch), phase=phase, padding=padding, device=device)
+    return voxelize_mesh(v, f, 32 if resolution is None else int(resolution), padding=padding, device=device)
 
 
 def smooth_voxel_surface(grid: VoxelGrid, *, sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -126,6 +175,11 @@ def mesh_voxels(grid: VoxelGrid, closest_point: Callable[[np.ndarray], np.ndarra
     Args:
         grid: The voxels (e.g. sampled by the diffusion model), placed in space.
         closest_point: ``(S,3) -> (S,3)`` target of each surface vertex; overrides ``closest``.
+        config: Deformation weights and schedule.
+        device: Warp device.
+        seed: Seed of the robust-projection noise.
+        callback: Per-step progress callback.
+        quality: Compute the quality report.
         sigma: Blur of the stand-in surface [voxels].
         closest: Predictor used when ``closest_point`` is ``None``: ``"smooth"`` (exact closest
             points on :func:`smooth_voxel_surface`) or ``"neural"`` (the voxel-conditional network,
@@ -139,6 +193,7 @@ def mesh_voxels(grid: VoxelGrid, closest_point: Callable[[np.ndarray], np.ndarra
 
     if not isinstance(grid, VoxelGrid):
         raise InvalidVoxelError(f"expected a VoxelGrid, got {type(grid).__name__}")
+    init_warp()
     if closest not in ("smooth", "neural"):
         raise ConfigError(f"closest must be 'smooth' or 'neural', got {closest!r}")
     t0 = time.perf_counter()
@@ -160,3 +215,434 @@ def mesh_voxels(grid: VoxelGrid, closest_point: Callable[[np.ndarray], np.ndarra
         closest_point = SurfaceClosestPoint(*target, device=device)
     return _deform_template(template, closest_point, target, config=config, device=device, seed=seed,
                             callback=callback, quality=quality, timings=timings, t0=t0)
+
+
+# ------------------------------------------------------------------------------------------ sources
+
+
+@dataclass
+class Source:
+    """What the user handed over, read: a surface or a voxel grid.
+
+    Attributes:
+        kind: ``"surface"`` or ``"grid"``.
+        name: Base name for files (the file stem, ``"mesh"``, ``"voxels"`` or the category).
+        surface: ``(vertices (V,3) float64 [input unit], faces (F,3) int64)`` for a surface.
+        grid: The occupancy grid for a grid.
+        closest_rotation: For a grid in a frame other than the neural predictor's (y up): the signed
+            permutation (3,3) from the grid's frame to it (:class:`~nvmg_warp.neural_closest.NeuralClosestPoint`).
+        path: The file it came from, if any.
+    """
+
+    kind: str
+    name: str
+    surface: tuple[np.ndarray, np.ndarray] | None = None
+    grid: VoxelGrid | None = None
+    closest_rotation: tuple | None = None
+    path: Path | None = None
+
+
+#: Directions of a z-up grid -> the y-up frame of the shape data (inverse of (x, y, z) -> (x, -z, y)).
+Z_UP_TO_Y_UP = ((1, 0, 0), (0, 0, 1), (0, -1, 0))
+
+
+def y_up_to_z_up(occupancy: np.ndarray) -> np.ndarray:
+    """A y-up occupancy grid (the shape data's frame) turned z-up (MuJoCo's): (x, y, z) -> (x, -z, y)."""
+    return np.ascontiguousarray(np.flip(np.swapaxes(np.asarray(occupancy, dtype=bool), 1, 2), axis=1))
+
+
+def _as_grid(obj) -> VoxelGrid:
+    if isinstance(obj, VoxelGrid):
+        return obj
+    occ = np.asarray(obj)
+    if occ.ndim != 3:
+        raise InvalidVoxelError(f"voxel grid: expected a 3-D array, got shape {occ.shape}")
+    if occ.dtype != bool:
+        if not np.isfinite(occ).all() or not np.isin(occ, (0, 1)).all():
+            raise InvalidVoxelError("voxel grid: expected booleans or 0/1 values")
+    return VoxelGrid.unit(occ.astype(bool))
+
+
+def load_source(source, *, seed: int = 0, device: str | None = None) -> Source:
+    """Read a source: a surface or voxel file, a mesh, a grid, or a category name to generate.
+
+    Args:
+        source: A surface file (OBJ/STL/PLY/OFF/GLB), a voxel file (.npy/.binvox/.vox), a
+            ``trimesh.Trimesh``, a ``(vertices, faces)`` pair, a voxel grid (3-D bool array in the
+            unit cube, or a :class:`~nvmg_warp.voxelize.VoxelGrid`) or a category name of the shipped
+            diffusion model (one shape is generated with ``seed`` and turned z-up).
+        seed: Seed of the generation (category names only).
+        device: Device of the generation (category names only).
+
+    Raises:
+        InvalidMeshError, InvalidVoxelError: Unreadable, empty or malformed input.
+    """
+    if isinstance(source, (str, os.PathLike)):
+        p = Path(source)
+        if p.is_file():
+            suffix = p.suffix.lower()
+            if suffix in VOXEL_SUFFIXES:
+                from .voxelize import load_voxels
+
+                return Source("grid", p.stem, grid=load_voxels(p), path=p)
+            if suffix in SURFACE_SUFFIXES:
+                from .surface import load_surface
+
+                return Source("surface", p.stem, surface=load_surface(p), path=p)
+            raise InvalidMeshError(f"{p}: unsupported input format {p.suffix!r} (surfaces: "
+                                   f"{', '.join(SURFACE_SUFFIXES)}; voxels: {', '.join(VOXEL_SUFFIXES)})")
+        if p.is_dir():
+            raise InvalidMeshError(f"{p}: is a folder; give one file (the CLI meshes folders item by item)")
+        if isinstance(source, str) and os.sep not in source and "." not in source:
+            from .generate import available_categories, generate_voxels
+
+            known = available_categories()
+            if source not in known:
+                raise InvalidMeshError(f"{source!r} is neither a file nor a category of the diffusion model "
+                                       f"({', '.join(known)})")
+            occ = np.asarray(generate_voxels(source, 1, seed=seed, device=_torch_device(device))[0])
+            return Source("grid", source, grid=VoxelGrid.unit(y_up_to_z_up(occ)), closest_rotation=Z_UP_TO_Y_UP)
+        raise InvalidMeshError(f"{source}: no such file")
+    if isinstance(source, VoxelGrid) or (isinstance(source, np.ndarray) and source.ndim == 3):
+        return Source("grid", "voxels", grid=_as_grid(source))
+    if hasattr(source, "vertices") and hasattr(source, "faces"):  # trimesh.Trimesh
+        return Source("surface", "mesh", surface=validate_surface(source.vertices, source.faces))
+    if isinstance(source, (tuple, list)) and len(source) == 2:
+        return Source("surface", "mesh", surface=validate_surface(source[0], source[1]))
+    raise InvalidMeshError(f"unsupported source of type {type(source).__name__}: expected a mesh path, "
+                           "trimesh.Trimesh, (vertices, faces), voxel grid or category name")
+
+
+def _torch_device(device: str | None) -> str:
+    return "cpu" if device is None else ("cuda" if str(device).startswith("cuda") else str(device))
+
+
+# ------------------------------------------------------------------------------------------ tet budget
+
+
+def _secant_log(tried: dict[float, int], target: int, x0: float, count, *, tolerance: float, max_iter: int,
+                exponent: float, lo: float, hi: float) -> float:
+    """Search ``x`` with ``count(x)`` within ``tolerance`` of ``target``; ``count ~ x^-exponent``.
+
+    A secant step on ``log count`` vs ``log x`` inside the bracket of the tried values, bisection
+    (geometric) when the secant leaves it. Returns the best ``x`` tried.
+    """
+    x = float(np.clip(x0, lo, hi))
+    for _ in range(max_iter):
+        if x not in tried:
+            tried[x] = count(x)
+        c = tried[x]
+        if abs(c - target) <= tolerance * target:
+            return x
+        above = [k for k, v in tried.items() if v > target]   # too many tets: cells too small
+        below = [k for k, v in tried.items() if v < target]
+        b_lo = max(above) if above else lo                     # largest x still above target
+        b_hi = min(below) if below else hi
+        pts = sorted(tried, key=lambda k: abs(np.log(max(tried[k], 1) / target)))[:2]
+        k = exponent
+        if len(pts) == 2 and pts[0] != pts[1] and tried[pts[0]] != tried[pts[1]] and min(tried[p] for p in pts) > 0:
+            k = -np.log(tried[pts[1]] / tried[pts[0]]) / np.log(pts[1] / pts[0])
+            k = float(np.clip(k, 0.5 * exponent, 2.0 * exponent))
+        base = pts[0]
+        x_new = base * (max(tried[base], 1) / target) ** (1.0 / k)
+        if not (b_lo < x_new < b_hi) or x_new in tried:
+            x_new = float(np.sqrt(b_lo * b_hi))
+        if x_new in tried or abs(np.log(x_new / x)) < 1e-6:
+            break
+        x = float(x_new)
+    return min(tried, key=lambda k: abs(tried[k] - target))
+
+
+def fit_tet_budget(source: Source, target_tets: int, *, tolerance: float = BUDGET_TOLERANCE,
+                   device: str | None = None, max_iter: int = 14) -> dict:
+    """The template cell size whose Kuhn split gives ``target_tets`` tets within ``tolerance``.
+
+    The tet count is 6 x filled voxels (after manifold cleaning) and falls like ``pitch^-3``; the
+    cell size is continuous (not an integer resolution), so every budget can be met closely.
+
+    Args:
+        source: A surface (searches the voxel pitch) or a grid (searches a resampling factor).
+        target_tets: Desired tet count (> 0).
+        tolerance: Accepted relative error.
+        device: Warp device of the voxelization.
+        max_iter: Most templates tried.
+
+    Returns:
+        dict with ``pitch`` [input unit] and ``phase`` (:func:`~nvmg_warp.voxelize.voxelize_mesh`),
+        ``tet_count``, ``tried`` (pitch -> count), ``grid`` (the grid found) and, for grids,
+        ``factor`` (old pitch / new pitch).
+
+    Raises:
+        NvmgError: No cell size comes within the tolerance (named with what was tried).
+    """
+    if not target_tets > 0:
+        raise ConfigError(f"target_tets must be > 0, got {target_tets}")
+    if source.kind != "surface":
+        # a grid is resampled by voxelizing its own (staircase, watertight) boundary at the pitch found
+        # for it: the same continuous search as a surface, with no integer-factor jumps
+        tpl = voxels_to_tets(source.grid)
+        staircase = Source("surface", source.name, surface=(tpl.mesh.points, tpl.surface_faces.astype(np.int64)))
+        fit = fit_tet_budget(staircase, target_tets, tolerance=tolerance, device=device, max_iter=max_iter)
+        fit["factor"] = float(source.grid.pitch) / fit["pitch"]
+        return fit
+    tried: dict[float, int] = {}
+    grids: dict[tuple[float, float], VoxelGrid] = {}
+    v, f = source.surface
+    used = v[np.unique(f)]
+    offset = 0.5 * (used.min(0) + used.max(0))
+    v = v - offset  # the local frame of mesh_surface
+    ext = float((used.max(0) - used.min(0)).max())
+
+    def count(p: float, phase: float = 0.0) -> int:
+        grids[(p, phase)] = g = _voxelize(v, f, resolution=None, pitch=p, padding=1, device=device, phase=phase)
+        return tet_count_of_grid(g)
+
+    tri = v[f]
+    vol = abs(float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()) / 6.0)
+    vol = vol if vol > 1e-3 * ext**3 else 0.2 * ext**3  # open or flat surfaces: a guess to start from
+    x0 = (6.0 * vol / target_tets) ** (1.0 / 3.0)
+    best = _secant_log(tried, target_tets, x0, count, tolerance=tolerance, max_iter=max_iter, exponent=3.0,
+                       lo=ext / RESOLUTION_MAX, hi=ext / 2.0)
+    phase = 0.0
+    if abs(tried[best] - target_tets) > tolerance * target_tets:
+        # a small or symmetric shape fills whole shells of voxels at one pitch step: shift the grid
+        # against the shape at the pitches nearest the target until a count lands
+        shifted: dict[tuple[float, float], int] = {}
+        for p in sorted(tried, key=lambda k: abs(tried[k] - target_tets))[:3]:
+            for ph in PHASES:
+                shifted[(p, ph)] = count(p, ph)
+                if abs(shifted[(p, ph)] - target_tets) <= tolerance * target_tets:
+                    break
+            else:
+                continue
+            break
+        p, ph = min(shifted, key=lambda k: abs(shifted[k] - target_tets))
+        if abs(shifted[(p, ph)] - target_tets) < abs(tried[best] - target_tets):
+            best, phase = p, ph
+            tried[best] = shifted[(p, ph)]
+    c = tried[best]
+    if abs(c - target_tets) > tolerance * target_tets:
+        shown = ", ".join(f"{k:.4g}: {v}" for k, v in sorted(tried.items()))
+        raise NvmgError(f"no cell size gives {target_tets} tets within {tolerance:.0%} (tried pitch -> tets: {shown})")
+    g = grids[(best, phase)]
+    grid = VoxelGrid(g.occupancy, np.asarray(g.origin, dtype=np.float64) + offset, g.pitch)
+    return {"pitch": float(best), "phase": phase, "tet_count": int(c), "tried": dict(tried), "grid": grid}
+
+
+#: Sub-cell grid shifts tried by :func:`fit_tet_budget` when no pitch alone lands a budget.
+PHASES = (0.5, 0.25, 0.75, 0.125, 0.375, 0.625, 0.875)
+
+
+RESOLUTION_MAX = 512
+
+
+# ------------------------------------------------------------------------------------------ sim bodies
+
+
+def sim_quality(mesh: TetMesh, *, reference=None, seed: int = 0) -> dict:
+    """Quality figures of a sim mesh: the :func:`~nvmg_warp.quality.quality_report` dict plus volumes [m^3]."""
+    rep = quality_report(mesh, reference=reference, seed=seed).to_dict()
+    vol = mesh.volumes()
+    rep.update({"volume_m3": float(vol.sum()), "min_tet_volume_m3": float(vol.min()),
+                "bbox_min_m": mesh.points.min(0).tolist(), "bbox_max_m": mesh.points.max(0).tolist()})
+    return rep
+
+
+def mesh_source(src: Source, opts: MeshOptions, *, target: int | None, deform: bool, quality: bool,
+                 callback=None, closest_point=None) -> tuple[MeshResult | None, Template, dict]:
+    """Mesh a read source under ``opts`` (budget search included); returns (result | None, template, info)."""
+    info: dict = {}
+    res = None
+    if src.kind == "surface":
+        v, f = src.surface
+        pitch, phase, resolution = None, 0.0, opts.resolution
+        if target is not None:
+            fit = fit_tet_budget(src, target, device=opts.device)
+            pitch, phase = fit["pitch"], fit["phase"]
+            info.update(pitch=pitch, phase=phase, budget_tries=len(fit["tried"]))
+        if deform:
+            res = mesh_surface(v, f, resolution=resolution, pitch=pitch, phase=phase, config=opts.deform,
+                               device=opts.device,
+                               seed=opts.seed, callback=callback, quality=quality)
+            template = res.template
+        else:
+            template = voxels_to_tets(_voxelize(v, f, resolution=resolution, pitch=pitch, padding=1,
+                                                device=opts.device, phase=phase))
+    else:
+        grid = src.grid
+        r0 = int(max(grid.occupancy.shape))
+        native = tet_count_of_grid(grid) if target is not None else None
+        if target is not None and abs(native - target) > BUDGET_TOLERANCE * target:
+            if opts.closest == "neural" and closest_point is None:
+                raise ConfigError(f"closest='neural' needs the grid as given ({r0}^3, {native} tets); a budget "
+                                  f"of {target} tets needs it resampled: use closest='smooth' or no tet budget")
+            fit = fit_tet_budget(src, target, device=opts.device)
+            grid = fit["grid"]
+            info.update(resample_factor=fit["factor"], budget_tries=len(fit["tried"]))
+        elif opts.resolution is not None and int(opts.resolution) != r0:
+            if opts.closest == "neural" and closest_point is None:
+                raise ConfigError(f"closest='neural' needs the grid as given ({r0}^3), not resampled to "
+                                  f"{int(opts.resolution)}^3; use closest='smooth' or resolution={r0}")
+            grid = resample_grid(grid, int(opts.resolution) / r0)
+        if deform:
+            res = mesh_voxels(grid, closest_point, config=opts.deform, device=opts.device, seed=opts.seed,
+                              callback=callback, quality=quality, closest=opts.closest,
+                              closest_weights=opts.closest_weights, closest_rotation=src.closest_rotation)
+            template = res.template
+        else:
+            template = voxels_to_tets(grid)
+    info["resolution"] = int(max(template.grid.occupancy.shape))
+    return res, template, info
+
+
+def frame_transform(points: np.ndarray, opts: MeshOptions, *, sim: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The map from the input's coordinates to the body's: ``x -> A @ x + b`` (A (3,3), b (3,)).
+
+    ``A = size_factor * scale * R_placement @ R_up``; ``b`` puts the placement origin (bottom centre,
+    volume centroid or the input's origin; default bottom for ``sim``, else the input's) at the
+    body frame's origin.
+    """
+    r = opts.placement.rotation() @ UP_ROTATIONS[opts.up]
+    a = opts.scale_value * r
+    p = points @ a.T
+    if opts.size is not None:
+        a = a * (float(opts.size) / float((p.max(0) - p.min(0)).max()))
+        p = points @ a.T
+    origin = opts.placement.origin or ("bottom" if sim else "input")
+    if origin == "bottom":
+        lo, hi = p.min(0), p.max(0)
+        o = np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), lo[2]])
+    elif origin == "centroid":
+        o = p.mean(0)  # replaced by the volume centroid by the caller when tets are known
+    else:
+        o = np.zeros(3)
+    return a, -o
+
+
+def _volume_centroid(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    from .mesh import signed_volumes
+
+    vol = signed_volumes(points, tets)
+    c = points[tets].mean(axis=1)
+    return (c * vol[:, None]).sum(0) / vol.sum()
+
+
+def generate_sim_body(source, options: MeshOptions | None = None, *, name: str | None = None,
+                      check: bool = True, deform: bool = True,
+                      min_volume_ratio: float = DEFAULT_MIN_VOLUME_RATIO, callback=None,
+                      closest_point=None, **overrides):
+    """Mesh ``source`` into a simulation-ready :class:`~nvmg_warp.sim.SimBody`.
+
+    Args:
+        source: Anything :func:`load_source` reads (a surface/voxel file path, a mesh, a grid, a
+            category name), or a :class:`Source` already read.
+        options: Every setting (:class:`~nvmg_warp.options.MeshOptions`); default ``MeshOptions()``.
+            Without ``resolution`` or ``target_tets`` it aims at
+            :data:`~nvmg_warp.sim.DEFAULT_TARGET_TETS` tets (within +-10 %).
+        name: Body name (files, flexcomp); default from the source.
+        check: Compile the body in MuJoCo and step it 50 times; raise
+            :class:`~nvmg_warp.errors.ExportError` if MuJoCo rejects it or it goes unstable.
+        deform: Run the NVMG deformation; ``False`` keeps the voxel template (staircase surface).
+        min_volume_ratio: Volume floor as a fraction of the mean tet volume; tets below it raise
+            :class:`~nvmg_warp.errors.InvertedTetError`.
+        callback: Per-step callback of the deformation.
+        closest_point: Voxel sources: a ``(S,3) -> (S,3)`` closest-point callable to use instead.
+        **overrides: Shorthands that replace fields of ``options``: ``resolution``, ``target_tets``,
+            ``device``, ``seed``, ``scale``, ``size``, ``closest``, ``closest_weights``, ``up``,
+            ``config`` (the DeformConfig), ``material`` (a FlexMaterial), and the material fields
+            ``young`` [Pa], ``poisson``, ``damping`` [s], ``density`` [kg/m^3], ``mass`` [kg], ``dof``.
+
+    Returns:
+        The body: points in metres, in the body frame set by ``options.placement`` (default: origin
+        at the bottom centre), ``pos`` = the placement's position; ``meta["frame"]`` maps the
+        input's coordinates onto ``points``.
+
+    Raises:
+        ConfigError: A bad option (before any work), or a body over 10 m / 1 t without a scale.
+        InvalidMeshError, InvalidVoxelError: Unreadable or unsupported source.
+        InvertedTetError: Inverted or sliver tets survive meshing.
+        ExportError: MuJoCo rejects the body (``check=True``).
+    """
+    from .sim import DEFAULT_TARGET_TETS, SimBody
+
+    opts = _apply_overrides(options or MeshOptions(), overrides).validate()
+    t_start = time.perf_counter()
+    src = source if isinstance(source, Source) else load_source(source, seed=opts.seed, device=opts.device)
+    target = opts.target_tets
+    if target is None and opts.resolution is None:
+        target = DEFAULT_TARGET_TETS
+    res, template, info = mesh_source(src, opts, target=target, deform=deform, quality=False,
+                                       callback=callback, closest_point=closest_point)
+    points_in = res.mesh.points if res is not None else template.mesh.points
+    tets = template.mesh.tets
+    a, b = frame_transform(points_in, opts)
+    if opts.placement.origin == "centroid":
+        b = -_volume_centroid(points_in @ a.T, tets)
+    points = points_in @ a.T + b
+    _check_units(points, tets, opts)
+    mesh, prep = prepare_sim_mesh(points, tets, min_volume_ratio=min_volume_ratio)
+    reference = None
+    if src.kind == "surface":
+        reference = (src.surface[0] @ a.T + b, src.surface[1])
+    elif res is not None and res.target is not None:
+        reference = (res.target[0] @ a.T + b, res.target[1])
+    quality = sim_quality(mesh, reference=reference, seed=opts.seed)
+    quality["preparation"] = prep
+    frame = np.eye(4)
+    frame[:3, :3], frame[:3, 3] = a, b
+    timings = dict(res.timings) if res is not None else {}
+    body = SimBody(mesh.points, mesh.tets, mesh.surface_faces, quality=quality, material=opts.material,
+                   name=name or src.name, pos=tuple(float(x) for x in opts.placement.pos),
+                   meta={"source_kind": src.kind, "source": str(src.path) if src.path else src.name,
+                         "method": "nvmg" if deform else "voxel", "target_tets": target, **info,
+                         "scale": opts.scale_value, "up": opts.up, "seed": int(opts.seed),
+                         "frame": frame.tolist(), "timings": timings})
+    if check:
+        from .export.mujoco_check import compile_check
+
+        rep = compile_check(body)
+        body.meta["compile_check"] = {k: rep[k] for k in ("time_per_step_ms", "stiffness_finite", "finite")}
+    body.meta["timings"]["generate_sim_body_s"] = time.perf_counter() - t_start
+    return body
+
+
+_OPTION_OVERRIDES = ("resolution", "target_tets", "device", "seed", "scale", "size", "closest", "closest_weights",
+                     "up")
+_MATERIAL_OVERRIDES = ("young", "poisson", "damping", "density", "mass", "dof")
+
+
+def _apply_overrides(opts: MeshOptions, overrides: dict) -> MeshOptions:
+    changes = {}
+    for k in list(overrides):
+        if k in _OPTION_OVERRIDES:
+            changes[k] = overrides.pop(k)
+    if "config" in overrides:
+        cfg = overrides.pop("config")
+        if cfg is not None:
+            changes["deform"] = cfg
+    material = overrides.pop("material", None) or opts.material
+    mat = {k: overrides.pop(k) for k in _MATERIAL_OVERRIDES if k in overrides}
+    if overrides:
+        raise TypeError(f"generate_sim_body() got unexpected keyword arguments: {', '.join(sorted(overrides))}")
+    mat = {k: v for k, v in mat.items() if v is not None}
+    if mat:
+        try:
+            material = dataclasses.replace(material, **mat)
+        except TypeError as exc:
+            raise ConfigError(f"material: {exc}") from None
+    changes["material"] = material
+    return opts.replace(**changes)
+
+
+def _check_units(points: np.ndarray, tets: np.ndarray, opts: MeshOptions) -> None:
+    if opts.scale is not None or opts.size is not None:
+        return
+    from .mesh import signed_volumes
+
+    extent = float((points.max(0) - points.min(0)).max())
+    mat = opts.material
+    mass = mat.mass if mat.mass is not None else mat.density * float(signed_volumes(points, tets).sum())
+    if extent > MAX_BODY_EXTENT_M or mass > MAX_BODY_MASS_KG:
+        raise ConfigError(f"the body would be {extent:.3g} m across and weigh {mass:.3g} kg: the input looks like it "
+                          f"is not in metres (millimetres? pass --scale 0.001; centimetres: --scale 0.01), or give "
+                          f"--size; pass --scale 1 to keep these units")

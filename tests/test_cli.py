@@ -9,11 +9,9 @@ from nvmg_warp.cli import main
 
 
 def test_help_lists_subcommands(capsys):
-    with pytest.raises(SystemExit) as e:
-        main(["--help"])
-    assert e.value.code == 0
+    assert main(["--help"]) == 0
     out = capsys.readouterr().out
-    for cmd in ("mesh", "quality"):
+    for cmd in ("mesh", "quality", "generate", "scene", "voxels"):
         assert cmd in out
 
 
@@ -73,8 +71,8 @@ def test_mesh_voxel_input_with_the_shipped_neural_predictor(tmp_path):
 
 @pytest.mark.parametrize("content, match", [
     (b"", "no triangles|cannot read|empty"),
-    (b"v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "NaN"),
-    (b"\x00\xff\x13garbage", "cannot read|no triangles"),
+    (b"v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "NaN|not finite"),
+    (b"\x00\xff\x13garbage", "cannot read|no triangles|not a text"),
 ])
 def test_bad_input_exit_2_and_no_output(tmp_path, capsys, content, match):
     bad = tmp_path / "bad.obj"

@@ -72,11 +72,11 @@ def test_for_sim_neural_closest_points_follow_the_z_up_rotation(tmp_path, monkey
     right rotation the body fits the true chair (turned the same way) clearly better than when the
     network is shown the grid as it lies (identity rotation: a chair on its back, which it never saw).
     """
-    import argparse
-
     import meshio
 
-    from nvmg_warp import cli_generate
+    from nvmg_warp import pipeline
+    from nvmg_warp.cli import generate as cli_generate
+    from nvmg_warp.options import MeshOptions
     from nvmg_warp.data.procedural import generate_shape
     from nvmg_warp.data.voxels import parity_voxelize
     from nvmg_warp.mesh import boundary_faces
@@ -92,10 +92,10 @@ def test_for_sim_neural_closest_points_follow_the_z_up_rotation(tmp_path, monkey
         return (x - x.min(0)) / (x.max(0) - x.min(0)).max()
 
     fits = {}
-    for name, rot in (("right", cli_generate.Z_UP_TO_Y_UP), ("identity", np.eye(3))):
-        monkeypatch.setattr(cli_generate, "Z_UP_TO_Y_UP", rot)
-        args = argparse.Namespace(device="cpu", seed=0, size=None, target_tets=None, closest="neural")
-        info = cli_generate._for_sim(occ, f"chair_{name}", tmp_path / name, args)
+    for name, rot in (("right", pipeline.Z_UP_TO_Y_UP), ("identity", np.eye(3))):
+        monkeypatch.setattr(pipeline, "Z_UP_TO_Y_UP", rot)
+        opts = MeshOptions(device="cpu", closest="neural", resolution=32).validate()
+        info = cli_generate._for_sim(occ, f"chair_{name}", tmp_path / name, opts)
         m = meshio.read(info["files"]["msh"])
         tets = m.cells_dict["tetra"]
         assert info["tet_count"] == len(tets)

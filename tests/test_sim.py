@@ -9,15 +9,11 @@ import pytest
 
 from nvmg_warp.errors import InvalidMeshError, InvertedTetError
 from nvmg_warp.mesh import signed_volumes
-from nvmg_warp.sim import (
-    SimBody,
-    check_in_mujoco,
-    generate_sim_body,
-    prepare_sim_mesh,
-    resolution_for_target_tets,
-    weld_vertices,
-    write_sim_outputs,
-)
+from nvmg_warp.export.bundle import write_sim_outputs
+from nvmg_warp.export.mujoco_check import check_in_mujoco
+from nvmg_warp.pipeline import fit_tet_budget, generate_sim_body, load_source
+from nvmg_warp.sim import SimBody
+from nvmg_warp.topology import prepare_sim_mesh, weld_vertices
 from nvmg_warp.tetra import voxels_to_tets
 from nvmg_warp.voxelize import VoxelGrid
 
@@ -76,8 +72,8 @@ def test_deformed_sphere_written_files_1000_steps(tmp_path, sphere_body):
     for key in ("msh", "xml", "body_xml", "vtu", "surface", "quality", "png"):
         assert paths[key].is_file() and paths[key].stat().st_size > 0, key
     q = json.loads(paths["quality"].read_text())
-    _assert_sim_ok(q["mujoco_check"], sphere_body)
-    assert q["flipped_tets"] == 0 and q["tet_count"] == sphere_body.tet_count
+    _assert_sim_ok(q["sim"]["mujoco_check"], sphere_body)
+    assert q["inverted_tets"] == 0 and q["tet_count"] == sphere_body.tet_count
 
 
 def test_body_xml_includable(tmp_path, box_body):
@@ -148,16 +144,18 @@ def test_disconnected_parts():
         prepare_sim_mesh(tpl.mesh.points, tpl.mesh.tets, keep_largest=False)
 
 
-def test_resolution_for_target_tets_within_20_percent():
-    """The picked resolution gives a tet count within +-20% of the target (surface and voxel sources)."""
+def test_fit_tet_budget_within_10_percent():
+    """A continuous cell size meets every budget within +-10 % (surfaces and voxel grids), even where
+    integer resolutions jump past it."""
     import trimesh
 
     s = trimesh.creation.box(extents=(1.0, 0.6, 0.4))
-    for target in (300, 2000):
-        r, count = resolution_for_target_tets((s.vertices, s.faces), target, device="cpu")
-        assert abs(count - target) <= 0.2 * target, (target, r, count)
-    r, count = resolution_for_target_tets(np.ones((10, 10, 10), bool), 1500)
-    assert abs(count - 1500) <= 0.3 * 1500 // 1.5
+    for target in (300, 1000, 3000):
+        fit = fit_tet_budget(load_source((s.vertices, s.faces)), target, device="cpu")
+        assert abs(fit["tet_count"] - target) <= 0.1 * target, (target, fit["tried"])
+    for target in (700, 1500):
+        fit = fit_tet_budget(load_source(np.ones((10, 10, 10), bool)), target)
+        assert abs(fit["tet_count"] - target) <= 0.1 * target, (target, fit["tried"])
 
 
 def test_sources_and_scale(tmp_path):

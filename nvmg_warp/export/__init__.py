@@ -32,7 +32,34 @@ from pathlib import Path
 from nvmg_warp._io import atomic_path
 from nvmg_warp.errors import ExportError
 
-__all__ = ["Exporter", "register_exporter", "exporters", "format_for_path", "export"]
+__all__ = ["Exporter", "register_exporter", "exporters", "format_for_path", "export", "canonical_format",
+           "output_filename", "FORMAT_ALIASES", "OUTPUT_SUFFIXES"]
+
+#: Other names accepted for the built-in formats (``--format msh`` is gmsh 4.1).
+FORMAT_ALIASES = {"msh": "gmsh", "gmsh41": "gmsh", "inp": "abaqus", "mesh": "medit", "xml": "mjcf"}
+
+#: The one table of output file names: ``NAME + suffix`` for each format the project writes. Surface
+#: formats carry ``_surface`` (they hold the boundary only); gmsh 2.2 is ``.v22.msh`` so it never
+#: takes the name of the MuJoCo-loadable 4.1 file; the inline-mesh MJCF is ``.direct.xml`` so it never
+#: takes the name of the scene that references the .msh.
+OUTPUT_SUFFIXES = {"gmsh": ".msh", "gmsh22": ".v22.msh", "vtu": ".vtu", "abaqus": ".inp", "medit": ".mesh",
+                   "obj": "_surface.obj", "stl": "_surface.stl", "ply": "_surface.ply", "mjcf": ".direct.xml"}
+
+
+def canonical_format(name: str) -> str:
+    """The registry name of a format or one of its :data:`FORMAT_ALIASES`; :class:`ExportError` if unknown."""
+    _load_builtins()
+    fmt = FORMAT_ALIASES.get(name, name)
+    if fmt not in _REGISTRY:
+        known = sorted(set(_REGISTRY) | set(FORMAT_ALIASES))
+        raise ExportError(f"unknown format {name!r}; known: {', '.join(known)}")
+    return fmt
+
+
+def output_filename(name: str, fmt: str) -> str:
+    """File name of the ``fmt`` output of ``name`` (:data:`OUTPUT_SUFFIXES`; else the first registered suffix)."""
+    fmt = canonical_format(fmt)
+    return name + OUTPUT_SUFFIXES.get(fmt, _REGISTRY[fmt].suffixes[0])
 
 
 @dataclass(frozen=True)

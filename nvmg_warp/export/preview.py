@@ -60,14 +60,14 @@ def render_preview(mesh, path: str | os.PathLike, *, title: str | None = None, d
 
     from nvmg_warp._io import atomic_path
     from nvmg_warp.mesh import TET_FACES, signed_volumes
-    from nvmg_warp.sim import tet_aspect_ratios
+    from nvmg_warp.quality import tet_aspect_ratio
 
     from .meshio_io import as_tetmesh
 
     tm = as_tetmesh(mesh)
     p, t, f = tm.points, tm.tets, tm.surface_faces
     vol = signed_volumes(p, t)
-    ar = tet_aspect_ratios(p, t)
+    ar = tet_aspect_ratio(p, t)
     tri = p[f]
     shade = _shade(tri)
     colors = np.stack([shade * 0.75, shade * 0.78, shade * 0.85, np.ones_like(shade)], axis=1)

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli import add_common_args
-from .errors import NvmgError
+from ..errors import NvmgError
+from . import add_common_args
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -48,11 +48,11 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _load_data(spec: str, args):
-    from .networks.dataset import VoxelDataset, load_dataset
+    from ..networks.dataset import VoxelDataset, load_dataset
 
     if spec == "procedural":
-        from .data.procedural import resolve_categories
-        from .data.voxels import generate_voxel_dataset
+        from ..data.procedural import resolve_categories
+        from ..data.voxels import generate_voxel_dataset
 
         cats = resolve_categories(args.categories)
         occ = [generate_voxel_dataset(c, args.per_class, seed=args.seed) for c in cats]
@@ -79,8 +79,8 @@ def _load_data(spec: str, args):
 
 def run(args: argparse.Namespace) -> int:
     """Train; returns the exit code."""
-    from .networks.checkpoint import export_fp16
-    from .networks.train import TrainConfig, train_diffusion
+    from ..networks.checkpoint import export_fp16
+    from ..networks.train import TrainConfig, train_diffusion
 
     data, val = _load_data(args.data, args)
     classes = list(data.classes)

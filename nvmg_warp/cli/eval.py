@@ -24,8 +24,8 @@ import json
 import sys
 from pathlib import Path
 
-from .cli import add_common_args
-from .errors import NvmgError
+from ..errors import NvmgError
+from . import add_common_args
 
 
 class EvalInputError(NvmgError, ValueError):
@@ -158,7 +158,7 @@ def category_clouds(args, progress=None) -> tuple:
     Returns:
         ``(samples (S, P, 3), references (R, P, 3), meta dict)``.
     """
-    from .metrics import shapes
+    from ..metrics import shapes
 
     cat = args.category
     shapes.check_category(cat)
@@ -197,8 +197,8 @@ def category_clouds(args, progress=None) -> tuple:
 
 def run_generation(args: argparse.Namespace) -> int:
     """``eval generation``: load (or generate) both sets, compute, print."""
-    from .metrics.generation import evaluate_generation
-    from .metrics.io import REFERENCE_SEED_OFFSET, load_point_sets
+    from ..metrics.generation import evaluate_generation
+    from ..metrics.io import REFERENCE_SEED_OFFSET, load_point_sets
 
     if args.points <= 0:
         raise EvalInputError(f"--points must be positive, got {args.points}")
@@ -217,7 +217,7 @@ def run_generation(args: argparse.Namespace) -> int:
     extra = {}
     try:
         if args.category is not None:
-            from .metrics.parallel import evaluate_clouds
+            from ..metrics.parallel import evaluate_clouds
 
             samples, reference, extra = category_clouds(args, progress)
             res = evaluate_clouds(samples, reference, emd=emd, emd_points=args.emd_points, seed=args.seed,
@@ -303,7 +303,7 @@ def _read_tet_file(path: Path):
     import meshio
     import numpy as np
 
-    from .mesh import TetMesh
+    from ..mesh import TetMesh
 
     try:
         m = meshio.read(path)
@@ -338,7 +338,7 @@ def collect_quality(folder: str | Path) -> list[dict]:
     meshes = [p for p in sorted(folder.iterdir())
               if p.is_file() and p.suffix.lower() in TET_SUFFIXES and p.stem not in reported]
     if meshes:
-        from .quality import quality_report
+        from ..quality import quality_report
 
         for p in meshes:
             rows.append(quality_row(p.name, quality_report(_read_tet_file(p)).to_dict()))

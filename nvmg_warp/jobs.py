@@ -1,0 +1,169 @@
+"""Meshing jobs over files: one input -> one output set, and many inputs on local processes or Dask.
+
+A job is ``(input file, output folder, MeshOptions)``. Its record in the quality report (``job``)
+holds a SHA-256 over the input file's bytes, the resolved options and the package version, so a
+rerun skips an item only when its set is complete and was made from the same input with the same
+options (``force`` redoes it anyway).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import InvalidMeshError, NvmgError
+from .options import MeshOptions, options_to_toml
+
+__all__ = ["list_inputs", "job_record", "is_done", "mesh_job", "run_batch"]
+
+
+def list_inputs(path: str | os.PathLike) -> list[Path]:
+    """The input files of ``path``: the file itself, or the surface/voxel files of a folder (sorted)."""
+    from .pipeline import VOXEL_SUFFIXES
+    from .surface import SURFACE_SUFFIXES
+
+    path = Path(path)
+    if path.is_dir():
+        items = sorted(p for p in path.iterdir()
+                       if p.suffix.lower() in SURFACE_SUFFIXES + VOXEL_SUFFIXES and p.is_file())
+        if not items:
+            raise InvalidMeshError(f"{path}: folder holds no surface or voxel files "
+                                   f"({', '.join(SURFACE_SUFFIXES + VOXEL_SUFFIXES)})")
+        return items
+    if not path.exists():
+        raise InvalidMeshError(f"{path}: no such file or folder")
+    return [path]
+
+
+def job_record(path: Path, opts: MeshOptions) -> dict:
+    """``{"hash", "input", "version"}`` of meshing ``path`` with ``opts``."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    except OSError as exc:
+        raise InvalidMeshError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    job_opts = opts.replace(workers=None, scheduler=None, force=False)
+    h.update(options_to_toml(job_opts).encode())
+    h.update(__version__.encode())
+    return {"hash": h.hexdigest(), "input": str(path), "version": __version__}
+
+
+def is_done(path: Path, outdir: Path, opts: MeshOptions) -> bool:
+    """Whether ``outdir`` holds the complete set of ``path`` made with these inputs and options."""
+    from .export.bundle import read_report
+
+    report = read_report(outdir / f"{path.stem}.quality.json")
+    if report is None or not isinstance(report.get("job"), dict):
+        return False
+    if report["job"].get("hash") != job_record(path, opts)["hash"]:
+        return False
+    files = report.get("files") or {}
+    return bool(files) and all((outdir / n).is_file() for n in files.values())
+
+
+def mesh_job(path: str | os.PathLike, outdir: str | os.PathLike, opts: MeshOptions, *, callback=None) -> dict:
+    """Mesh one input file into its output set; returns the summary of what was written.
+
+    With ``opts.for_sim`` the set is the simulation set (:func:`~nvmg_warp.export.bundle.write_sim_outputs`),
+    else the tet mesh in ``opts.formats`` (default vtu) and the quality report.
+    """
+    from .export.bundle import write_mesh_outputs, write_sim_outputs
+    from .mesh import TetMesh
+    from .pipeline import frame_transform, generate_sim_body, load_source, mesh_source
+
+    path, outdir = Path(path), Path(outdir)
+    t0 = time.perf_counter()
+    job = job_record(path, opts)
+    name = path.stem
+    src = load_source(path, seed=opts.seed, device=opts.device)
+    if opts.for_sim:
+        body = generate_sim_body(src, opts, name=name, callback=callback)
+        files = write_sim_outputs(body, outdir, name, formats=opts.formats, check_steps=opts.check_steps, job=job)
+        q = body.quality
+        return {"input": str(path), "name": name, "tet_count": body.tet_count,
+                "target_tets": body.meta.get("target_tets"),
+                "files": {k: str(v) for k, v in files.items()}, "wall_time_s": time.perf_counter() - t0,
+                "inverted_tets": q.get("inverted_tets"), "chamfer": q.get("chamfer"),
+                "tet_aspect_ratio_max": q["tet_aspect_ratio"]["max"], "dihedral_min_deg": q["dihedral_deg"]["min"],
+                "tri_aspect_ratio_mean": q["tri_aspect_ratio"]["mean"], "mass_kg": body.mass}
+    res, _, info = mesh_source(src, opts, target=opts.target_tets, deform=True, quality=True, callback=callback)
+    a, b = frame_transform(res.mesh.points, opts, sim=False)
+    mesh = res.mesh
+    if not (np.array_equal(a, np.eye(3)) and not b.any()):
+        mesh = TetMesh(res.mesh.points @ a.T + b, res.mesh.tets, res.mesh.surface_faces)
+        mesh.validate()
+    report = res.report.to_dict()
+    frame = np.eye(4)
+    frame[:3, :3], frame[:3, 3] = a, b
+    report.update(frame=frame.tolist(), input=str(path), wall_time_s=time.perf_counter() - t0, **info)
+    files = write_mesh_outputs(mesh, report, outdir, name, formats=opts.formats or ("vtu",), job=job)
+    return {"input": str(path), "name": name, "tet_count": mesh.tet_count, "target_tets": opts.target_tets,
+            "files": {k: str(v) for k, v in files.items()}, "wall_time_s": report["wall_time_s"],
+            "inverted_tets": report["inverted_tets"], "chamfer": report["chamfer"],
+            "tet_aspect_ratio_max": report["tet_aspect_ratio"]["max"],
+            "dihedral_min_deg": report["dihedral_deg"]["min"],
+            "tri_aspect_ratio_mean": report["tri_aspect_ratio"]["mean"]}
+
+
+def _batch_item(path: str, outdir: str, opts: MeshOptions) -> tuple[str, object]:
+    """One batch item, run in a worker: ``("ok", summary)`` or ``("error", message)``.
+
+    Errors travel as text: exception objects with extra fields do not always unpickle.
+    """
+    try:
+        return "ok", mesh_job(path, outdir, opts)
+    except NvmgError as exc:
+        return "error", str(exc)
+    except Exception as exc:  # noqa: BLE001 - a crash in one item must not lose the others
+        return "error", f"{type(exc).__name__}: {exc}"
+
+
+def run_batch(inputs: list[Path], outdir: str | os.PathLike, opts: MeshOptions, *, progress=None) -> tuple[list, list]:
+    """Mesh many inputs on local processes or a Dask cluster; failed items are retried once.
+
+    The options travel to the workers whole. Items whose complete set exists with the same job hash
+    are skipped (``"skipped": True``) unless ``opts.force``.
+
+    Returns:
+        ``(summaries, failures)``.
+    """
+    from .data.distributed import Runner
+
+    outdir = Path(outdir)
+    todo, summaries, failures = [], [], []
+    for p in inputs:
+        if not opts.force and is_done(p, outdir, opts):
+            summaries.append({"input": str(p), "name": p.stem, "skipped": True})
+            if progress:
+                progress()
+        else:
+            todo.append(p)
+    workers = opts.workers if opts.workers is not None else max(1, min(len(todo), os.cpu_count() or 1))
+    with Runner(workers=workers, scheduler=opts.scheduler) as runner:
+        for attempt in (1, 2):
+            futures = {runner.submit(_batch_item, str(p), str(outdir), opts): p for p in todo}
+            retry = []
+            for fut in runner.as_completed(futures):
+                status, value = fut.result()
+                if status == "ok":
+                    summaries.append(value)
+                    if progress:
+                        progress()
+                elif attempt == 1:
+                    retry.append(futures[fut])
+                else:
+                    failures.append({"input": str(futures[fut]), "error": value, "attempts": 2})
+                    if progress:
+                        progress()
+            todo = retry
+            if not todo:
+                break
+    summaries.sort(key=lambda s: s["input"])
+    return summaries, failures
