@@ -183,7 +183,8 @@ def _is_int(x) -> bool:
 
 
 def voxelize_mesh(vertices, faces, resolution: int | None = None, *, pitch: float | None = None,
-                  padding: int = 1, band: float = 0.5, device: str | None = None) -> VoxelGrid:
+                  phase: float = 0.0, padding: int = 1, band: float = 0.5,
+                  device: str | None = None) -> VoxelGrid:
     """Solid voxelization of a triangle mesh, robust to holes, self-intersections and overlaps.
 
     A voxel is filled when its centre is inside by the generalized winding number (>= 0.5), or when
@@ -201,6 +202,10 @@ def voxelize_mesh(vertices, faces, resolution: int | None = None, *, pitch: floa
             side spans ``r - 2*padding`` voxels and the grid is ``(r, r, r)``.
         pitch: Voxel edge length [m] instead of ``resolution``: each axis gets
             ``ceil(extent / pitch) + 2*padding`` voxels, the shape centred in it.
+        phase: With ``pitch``: shift of the grid against the shape, a fraction of a voxel in [0, 1)
+            applied along (1, 1/phi, 1/phi^2) (phi the golden ratio) and one more voxel per axis; it
+            breaks the symmetry that makes a centred shape fill or empty whole shells of voxels at once,
+            so the tet count of a small budget can be tuned finely (used by the tet-budget search).
         padding: Empty voxels kept around the shape (on the longest axis with ``resolution``; on every
             axis with ``pitch``).
         band: Distance threshold in voxels for the thin-part band (0 disables it).
@@ -236,6 +241,12 @@ def voxelize_mesh(vertices, faces, resolution: int | None = None, *, pitch: floa
             raise InvalidVoxelError(f"pitch {pitch!r} m gives {cells:.3g} voxels for a bounding box of "
                                     f"{(hi - lo).max():.6g} m; at most {MAX_GRID_CELLS} are allowed")
         origin_local, shape = grid_placement_pitch(v_local[used], pitch, padding)
+        if phase:
+            if not (np.isfinite(phase) and 0.0 <= phase < 1.0):
+                raise InvalidVoxelError(f"phase must be in [0, 1), got {phase!r}")
+            golden = (1.0 + 5**0.5) / 2.0
+            origin_local = origin_local - pitch * float(phase) * np.array([1.0, 1.0 / golden, 1.0 / golden**2])
+            shape = tuple(int(n) + 1 for n in shape)
     else:
         r = 32 if resolution is None else resolution
         if not _is_int(r) or r < 2:
