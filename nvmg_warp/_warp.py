@@ -30,8 +30,46 @@ def init_warp(*, quiet: bool = True):
     if quiet and wp.config.log_level < wp.LOG_WARNING:
         # set before wp.init(): the banner is printed from inside it
         wp.config.log_level = wp.LOG_WARNING
-    wp.init()
+    if quiet and not _INITIALISED:
+        _init_without_driver_notice(wp)
+    else:
+        wp.init()
     return wp
+
+
+_INITIALISED = False
+#: What Warp's native library prints on a machine without a CUDA driver (from C, on fd 2, whatever the
+#: log level): not a problem on a CPU machine, and it would break the CLI's one-line error contract.
+_DRIVER_NOTICE = b"Warp CUDA warning: Could not find or load the NVIDIA CUDA driver"
+
+
+def _init_without_driver_notice(wp) -> None:
+    """``wp.init()`` with fd 2 captured; everything but the no-driver notice is passed on to stderr."""
+    import os
+    import sys
+    import tempfile
+
+    global _INITIALISED
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no real fd 2 (embedded interpreters): leave stderr alone
+        wp.init()
+        _INITIALISED = True
+        return
+    with tempfile.TemporaryFile() as tmp:
+        try:
+            os.dup2(tmp.fileno(), 2)
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        tmp.seek(0)
+        text = tmp.read()
+    _INITIALISED = True
+    rest = b"".join(line for line in text.splitlines(keepends=True) if not line.startswith(_DRIVER_NOTICE))
+    if rest:
+        sys.stderr.write(rest.decode(errors="replace"))
 
 
 def check_device_name(name: str, cuda_device_count: int) -> str:
