@@ -258,19 +258,10 @@ def validate_device(device: str | None) -> str:
     return resolve_device(device)
 
 
-def _cells(resolution: int) -> int:
-    return int(resolution) ** 3
-
-
 def _memory_bytes(resolution: int) -> int:
-    try:
-        from .voxelize import template_memory_bytes
-    except ImportError:
-        template_memory_bytes = None
-    if template_memory_bytes is not None:
-        return int(template_memory_bytes(int(resolution)))
-    # ~2 KiB per cell: winding-number field, template (6 tets, ~1.5 vertices per cell), optimiser state
-    return 2048 * _cells(resolution)
+    from .voxelize import template_memory_bytes
+
+    return int(template_memory_bytes(int(resolution)))
 
 
 def _memory_note(resolution: int) -> str:

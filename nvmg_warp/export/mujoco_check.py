@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from nvmg_warp.errors import ExportError, NvmgError
+from nvmg_warp.errors import ExportError
 from nvmg_warp.mesh import signed_volumes
 
 from .mjcf import SceneOptions
@@ -19,10 +19,8 @@ __all__ = ["check_in_mujoco", "compile_check", "flex_elements"]
 
 
 def _mujoco():
-    try:
-        import mujoco
-    except ModuleNotFoundError as exc:
-        raise NvmgError("the MuJoCo check needs the mujoco package: pip install 'nvmg-warp[mujoco]'") from exc
+    import mujoco  # a core dependency
+
     return mujoco
 
 
