@@ -10,6 +10,7 @@ network's normalized coordinates are ``u = 2 (p - origin) / (R pitch) - 1`` (see
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -101,7 +102,7 @@ class NeuralClosestPoint:
         self.scale = 0.5 * r * pitch
         self.center = self.origin + self.scale
         self.batch_size = int(batch_size)
-        with torch.no_grad():
+        with torch.no_grad(), _deterministic_threads(self.device):
             x = occupancy_to_input(torch.from_numpy(full)[None].to(self.device))
             self._feats = self.model.encode(x)
 
@@ -138,6 +139,29 @@ class NeuralClosestPoint:
         p = np.asarray(points, dtype=np.float64)
         # the offset is added in float64 so far-from-origin frames keep their precision
         return p + self.offsets(p)
+
+
+@contextlib.contextmanager
+def _deterministic_threads(device):
+    """One intra-op thread for the encoder on a CPU, restored afterwards.
+
+    The CPU 3-D convolutions (oneDNN, and the fallback too) split their reductions by thread
+    count, so the feature grids -- and every predicted point -- differed in their last bits between
+    1 and 2 threads (measured: the second scale's 32->32 conv first). The encoder runs once per
+    grid (~0.2 s), so it runs on one thread; the decoder (grid sampling, then matrix products that
+    split rows, not sums, over threads) gives the same bytes at any thread count and keeps them all.
+    """
+    import torch
+
+    n = torch.get_num_threads()
+    if torch.device(device).type != "cpu" or n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def _signed_permutation(rotation) -> np.ndarray:

@@ -374,3 +374,42 @@ def test_mesh_voxels_neural_closest_no_inverted_tets(tmp_path, table_item, monke
         mesh_voxels(grid, closest="neural", device="cpu")
     with pytest.raises(ConfigError, match="closest"):
         mesh_voxels(grid, closest="bogus", device="cpu")
+
+
+_THREADS_SCRIPT = """
+import hashlib, sys
+import numpy as np
+import torch
+torch.set_num_threads(int(sys.argv[1]))
+from nvmg_warp.neural_closest import NeuralClosestPoint, default_closest_weights
+occ = np.zeros((32, 32, 32), bool)
+occ[6:26, 4:12, 6:26] = True    # a seat
+occ[8:12, 12:28, 8:12] = True   # a leg-like post
+occ[20:24, 12:28, 18:22] = True
+ncp = NeuralClosestPoint(default_closest_weights(), occ, np.array([0.3, -1.0, 2.0]), 0.05, device="cpu",
+                         batch_size=4096)
+p = np.random.default_rng(0).uniform(-0.2, 2.0, (9000, 3)) + np.array([0.3, -1.0, 2.0])
+print(hashlib.sha256(ncp(p).tobytes()).hexdigest(), torch.get_num_threads())
+"""
+
+
+def test_neural_predictor_same_bytes_with_one_and_two_threads():
+    """The shipped predictor gives bit-identical closest points under torch.set_num_threads(1) and (2).
+
+    (Before the encoder ran single-threaded, its 3-D convolutions summed in a thread-dependent order.)
+    """
+    import subprocess
+    import sys
+
+    from nvmg_warp.neural_closest import DEFAULT_WEIGHTS
+
+    if not DEFAULT_WEIGHTS.is_file():
+        pytest.fail(f"shipped closest-point weights missing: {DEFAULT_WEIGHTS}")
+    out = {}
+    for threads in (1, 2):
+        res = subprocess.run([sys.executable, "-c", _THREADS_SCRIPT, str(threads)], capture_output=True, text=True,
+                             timeout=300, check=True)
+        digest, seen = res.stdout.split()
+        assert int(seen) == threads  # the thread count was restored after the encoder
+        out[threads] = digest
+    assert out[1] == out[2]
