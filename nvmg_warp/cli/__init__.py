@@ -84,7 +84,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the process exit code (0 ok, 1 failure, 2 bad input)."""
-    from .. import _io
+    from .._io import install_signal_cleanup
     from .._warp import init_warp
 
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 1
-    getattr(_io, "install_signal_cleanup", lambda: None)()  # TODO(lead): direct call once helper A lands it
+    install_signal_cleanup()
     init_warp()
     prog = f"nvmg-warp {args.command}"
     try:
