@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from ._warp import init_warp
 from .errors import InvalidMeshError
 from .kernels.closest import eval_closest_point, eval_closest_point_hinted, launch_surface_targets
 
@@ -70,9 +71,10 @@ class SurfaceClosestPoint:
             raise InvalidMeshError("vertices contain NaN/inf")
         if f.min() < 0 or f.max() >= len(v):
             raise InvalidMeshError("faces index out of range")
-        wp.init()
+        init_warp()
         self.device = wp.get_device(device)
         lo, hi = v.min(axis=0), v.max(axis=0)
+        # the local frame: float64 subtraction before the float32 BVH (1e9 m away float32 steps are 64 m)
         self.center = 0.5 * (lo + hi)
         self.extent = float(max(np.max(hi - lo), 1e-30))
         if outer_only:

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from ._io import Terminated
 from .errors import InvalidMeshError
 from .mesh import TetMesh
 
@@ -26,9 +29,17 @@ def load_tet_mesh(path: str | os.PathLike) -> TetMesh:
     path = Path(path)
     if not path.is_file():
         raise InvalidMeshError(f"{path}: no such file")
+    if path.stat().st_size == 0:
+        raise InvalidMeshError(f"{path}: file is empty")
     try:
-        m = meshio.read(str(path))
-    except (Exception, SystemExit) as exc:  # meshio raises many types, and its vtu reader even exits
+        # meshio prints its parse errors ("Error: Couldn't read file ...") to stdout, a library's no-go
+        with contextlib.redirect_stdout(sys.stderr):
+            m = meshio.read(str(path))
+    except Terminated:
+        raise
+    except SystemExit as exc:  # meshio's vtu reader calls sys.exit on a corrupt file
+        raise InvalidMeshError(f"{path}: cannot read mesh (corrupt or truncated {path.suffix} file)") from exc
+    except Exception as exc:  # meshio raises many types
         raise InvalidMeshError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from exc
     blocks = [c.data[:, :4] for c in m.cells if c.type in ("tetra", "tetra10")]
     if not blocks:
