@@ -1,15 +1,74 @@
 """Atomic file writing: write to a temporary file in the target folder, then rename.
 
 A crash or an exception mid-write therefore never leaves a half-written file under the final name.
+The temporary files are named ``.NAME.XXXXXXXX.tmp.SUFFIX``; SIGINT removes them as the
+``KeyboardInterrupt`` unwinds, and after :func:`install_signal_cleanup` SIGTERM does the same.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import signal
+import sys
 import tempfile
+import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
+
+#: Exit status after SIGTERM (128 + 15, what a shell reports for a process killed by SIGTERM).
+SIGTERM_EXIT_CODE = 143
+
+_live_tmp: set[Path] = set()  # temporary files of the atomic writes in progress (all threads)
+# re-entrant: the SIGTERM handler runs in the main thread, possibly while that thread holds the lock
+_live_lock = threading.RLock()
+
+
+class Terminated(SystemExit):
+    """Raised in the main thread by SIGTERM once :func:`install_signal_cleanup` is active.
+
+    A ``SystemExit`` subclass: uncaught, the interpreter exits with its code (143) and no traceback,
+    after ``finally`` blocks (and ``with`` exits) ran as for ``KeyboardInterrupt``.
+    """
+
+
+def install_signal_cleanup(*, message: str = "nvmg-warp: terminated by SIGTERM; temporary files removed") -> None:
+    """Make SIGTERM behave like SIGINT: remove atomic writes' temporary files, then exit 143.
+
+    The handler (1) ignores further SIGTERMs, (2) deletes every temporary file of an
+    :func:`atomic_path` in progress, in any thread, (3) writes ``message`` as one line to stderr and
+    (4) raises :class:`Terminated` (``SystemExit(143)``) in the main thread, so the stack unwinds
+    through ``finally`` blocks and no final file is replaced by a partial one.  Python runs signal
+    handlers between bytecodes of the main thread: a long native call (one Warp launch, one torch op)
+    finishes before the handler runs.
+
+    Call it once from the CLI's ``main`` (the main thread; elsewhere ``signal.signal`` raises
+    ``ValueError``).  Library code never installs it.
+    """
+
+    def _on_sigterm(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        remove_temporary_files()
+        try:
+            sys.stderr.write(message.rstrip("\n") + "\n")
+            sys.stderr.flush()
+        except (OSError, ValueError):  # stderr closed: still exit cleanly
+            pass
+        raise Terminated(SIGTERM_EXIT_CODE)
+
+    signal.signal(signal.SIGTERM, _on_sigterm)
+
+
+def remove_temporary_files() -> list[Path]:
+    """Delete the temporary files of all :func:`atomic_path` writes in progress; returns those removed."""
+    with _live_lock:
+        paths = list(_live_tmp)
+    removed = []
+    for p in paths:
+        with contextlib.suppress(FileNotFoundError):
+            p.unlink()
+            removed.append(p)
+    return removed
 
 
 @contextlib.contextmanager
@@ -25,8 +84,14 @@ def atomic_path(path: str | os.PathLike, *, suffix: str | None = None) -> Iterat
     path.parent.mkdir(parents=True, exist_ok=True)
     suffix = path.suffix if suffix is None else suffix
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp" + suffix, dir=path.parent)
-    os.close(fd)
     tmp_path = Path(tmp)
+    try:
+        os.close(fd)
+        with _live_lock:
+            _live_tmp.add(tmp_path)
+    except BaseException:
+        tmp_path.unlink(missing_ok=True)
+        raise
     try:
         yield tmp_path
         # mkstemp creates 0600; give the file the mode a plain open() would (0666 minus umask)
@@ -35,7 +100,9 @@ def atomic_path(path: str | os.PathLike, *, suffix: str | None = None) -> Iterat
         os.chmod(tmp_path, 0o666 & ~umask)
         os.replace(tmp_path, path)
     finally:
-        if tmp_path.exists():
+        with _live_lock:
+            _live_tmp.discard(tmp_path)
+        with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
 
 
