@@ -10,6 +10,7 @@ from nvmg_warp.networks.checkpoint import (
     load_checkpoint,
     load_denoiser,
     save_checkpoint,
+    save_torch_checkpoint,
 )
 from nvmg_warp.networks.dataset import VoxelDataset, load_dataset, save_dataset
 from nvmg_warp.networks.diffusion import GaussianDiffusion
@@ -72,6 +73,7 @@ def test_wrong_keys_raise(ckpt, tmp_path):
     ]:
         d = torch.load(ckpt, weights_only=True)
         d["ema"] = None
+        d.pop("sha256")  # a file from a writer without the embedded digest: the structural checks speak
         mutate(d)
         p = tmp_path / "bad.pt"
         torch.save(d, p)
@@ -80,15 +82,45 @@ def test_wrong_keys_raise(ckpt, tmp_path):
     assert data["format"] == "nvmg-warp/diffusion"
 
 
+def test_saved_checkpoint_carries_both_digests_and_edits_are_refused(ckpt, tmp_path):
+    """save_checkpoint writes the embedded digest and the sidecar; an edited weight or byte is refused."""
+    import hashlib
+
+    from nvmg_warp.networks.checkpoint import checksum_path, payload_digest
+
+    side = checksum_path(ckpt)
+    assert side.read_text().split() == [hashlib.sha256(ckpt.read_bytes()).hexdigest(), ckpt.name]
+    d = torch.load(ckpt, weights_only=True)
+    assert d["sha256"] == payload_digest(d)
+    # one weight nudged by one float32 ulp, saved by a plain torch.save (no sidecar): the embedded digest
+    key = next(iter(d["ema"]))
+    d["ema"][key].view(-1)[0] = torch.nextafter(d["ema"][key].view(-1)[0], torch.tensor(1e9))
+    torch.save(d, tmp_path / "edited.pt")
+    with pytest.raises(CheckpointError, match="edited.pt: SHA-256 mismatch of the weights"):
+        load_denoiser(tmp_path / "edited.pt")
+    # one byte of the file flipped, sidecar kept: refused before torch.load
+    data = bytearray(ckpt.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    bad = tmp_path / "flipped.pt"
+    bad.write_bytes(bytes(data))
+    checksum_path(bad).write_text(side.read_text().replace(ckpt.name, bad.name))
+    with pytest.raises(CheckpointError, match="flipped.pt: SHA-256 mismatch: the file hashes to"):
+        load_denoiser(bad)
+    # export_fp16 (how shipped weights are made) writes both as well
+    out = export_fp16(ckpt, tmp_path / "small.pt")
+    assert checksum_path(out).is_file() and torch.load(out, weights_only=True)["sha256"]
+    load_denoiser(out)
+
+
 def test_config_not_matching_weights_raises(ckpt, tmp_path):
     """The config says 8 base channels but the weights were made with 4."""
     d = torch.load(ckpt, weights_only=True)
     d["config"]["model"] = dict(CFG, base_channels=8)
-    torch.save(d, tmp_path / "mismatch.pt")
+    save_torch_checkpoint(tmp_path / "mismatch.pt", d)  # re-digested: the config check must speak
     with pytest.raises(CheckpointError, match="do not match"):
         load_denoiser(tmp_path / "mismatch.pt")
     d["config"]["model"] = dict(CFG, arch="nonsense")
-    torch.save(d, tmp_path / "arch.pt")
+    save_torch_checkpoint(tmp_path / "arch.pt", d)
     with pytest.raises(CheckpointError, match="bad config"):
         load_denoiser(tmp_path / "arch.pt")
 
@@ -140,7 +172,7 @@ def test_generate_voxels_shapes_and_seed(ckpt):
     np.testing.assert_array_equal(a[:2], b)  # sample i depends on (seed, i) only
     short = torch.load(ckpt, weights_only=True)
     short["config"]["diffusion"]["timesteps"] = 20  # ancestral sampling over all T steps: keep T small
-    torch.save(short, ckpt.with_name("short.pt"))
+    save_torch_checkpoint(ckpt.with_name("short.pt"), short)
     d = generate_voxels("box", 1, sampler="ddpm", seed=0, weights=ckpt.with_name("short.pt"), clean=False, redraw=False)
     assert d.shape == (1, 32, 32, 32)
     with pytest.raises(ConfigError, match="unknown category"):
