@@ -32,7 +32,7 @@ class Terminated(SystemExit):
     """
 
 
-def install_signal_cleanup(*, message: str = "nvmg-warp: terminated by SIGTERM; temporary files removed") -> None:
+def install_signal_cleanup(*, message: str = "nvmg-warp: terminated by SIGTERM; temporary files removed") -> bool:
     """Make SIGTERM behave like SIGINT: remove atomic writes' temporary files, then exit 143.
 
     The handler (1) ignores further SIGTERMs, (2) deletes every temporary file of an
@@ -42,9 +42,14 @@ def install_signal_cleanup(*, message: str = "nvmg-warp: terminated by SIGTERM; 
     handlers between bytecodes of the main thread: a long native call (one Warp launch, one torch op)
     finishes before the handler runs.
 
-    Call it once from the CLI's ``main`` (the main thread; elsewhere ``signal.signal`` raises
-    ``ValueError``).  Library code never installs it.
+    Call it from the CLI's ``main``; repeated calls are harmless.  Library code never installs it.
+
+    Returns:
+        True when installed; False (nothing changed) outside the main thread, where Python cannot
+        set signal handlers (e.g. ``main([...])`` called from a worker thread).
     """
+    if threading.current_thread() is not threading.main_thread():
+        return False
 
     def _on_sigterm(signum, frame):
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -57,6 +62,7 @@ def install_signal_cleanup(*, message: str = "nvmg-warp: terminated by SIGTERM; 
         raise Terminated(SIGTERM_EXIT_CODE)
 
     signal.signal(signal.SIGTERM, _on_sigterm)
+    return True
 
 
 def remove_temporary_files() -> list[Path]:

@@ -166,6 +166,19 @@ def test_sigterm_removes_temporary_files_and_exits_143(tmp_path):
     assert (out / "result.txt").read_text() == "previous run"
 
 
+def test_signal_cleanup_outside_the_main_thread_changes_nothing():
+    import threading
+
+    from nvmg_warp._io import install_signal_cleanup
+
+    before = signal.getsignal(signal.SIGTERM)
+    got = []
+    t = threading.Thread(target=lambda: got.append(install_signal_cleanup()))
+    t.start()
+    t.join()
+    assert got == [False] and signal.getsignal(signal.SIGTERM) is before
+
+
 def test_remove_temporary_files_only_touches_writes_in_progress(tmp_path):
     from nvmg_warp._io import atomic_path, remove_temporary_files
 
