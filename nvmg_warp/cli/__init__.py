@@ -15,7 +15,7 @@ import importlib
 import os
 import sys
 
-from ..errors import NvmgError
+from nvmg_warp.errors import NvmgError
 
 #: subcommand name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -55,7 +55,7 @@ def int_in(lo: int, hi: int | None = None):
 
 def add_common_args(parser: argparse.ArgumentParser, *, seed_default: int | None = 0) -> None:
     """Flags every subcommand shares: ``--device``, ``--seed``, ``--quiet``."""
-    from ..options import MAX_SEED
+    from nvmg_warp.options import MAX_SEED
 
     parser.add_argument("--device", default=None, help="compute device: cpu, cuda, cuda:0 (default: cpu)")
     parser.add_argument("--seed", type=int_in(0, MAX_SEED), default=seed_default,
@@ -68,7 +68,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
     Importing one subcommand module, not eight, keeps the start-up of a ``mesh`` run short.
     """
-    from .. import __version__
+    from nvmg_warp import __version__
 
     parser = _Parser(prog="nvmg-warp", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"nvmg-warp {__version__}")
@@ -84,8 +84,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the process exit code (0 ok, 1 failure, 2 bad input)."""
-    from .._io import install_signal_cleanup
-    from .._warp import init_warp
+    from nvmg_warp._io import install_signal_cleanup
+    from nvmg_warp._warp import init_warp
 
     argv = sys.argv[1:] if argv is None else list(argv)
     command = next((a for a in argv if not a.startswith("-")), None)

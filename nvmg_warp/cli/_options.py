@@ -10,8 +10,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from ..errors import ConfigError
-from ..options import CLOSEST_KINDS, ORIGINS, UP_AXES, MeshOptions, load_options
+from nvmg_warp.errors import ConfigError
+from nvmg_warp.options import CLOSEST_KINDS, ORIGINS, UP_AXES, MeshOptions, load_options
+
 from . import int_in
 
 #: flag dest -> FlexMaterial field (material and contact flags)

@@ -17,7 +17,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from ..errors import NvmgError
+from nvmg_warp.errors import NvmgError
+
 from . import add_common_args
 
 
@@ -107,8 +108,8 @@ def _bar(args, total: int, desc: str):
 
 
 def _run_shapes(args) -> int:
-    from .._io import write_atomic
-    from ..data.procedural import check_count, generate_shape, resolve_categories
+    from nvmg_warp._io import write_atomic
+    from nvmg_warp.data.procedural import check_count, generate_shape, resolve_categories
 
     cats = resolve_categories(args.category)
     check_count(args.n)
@@ -131,9 +132,9 @@ def _run_shapes(args) -> int:
 def _run_voxels(args) -> int:
     import numpy as np
 
-    from .._io import write_atomic
-    from ..data.procedural import resolve_categories
-    from ..data.voxels import generate_voxel_dataset
+    from nvmg_warp._io import write_atomic
+    from nvmg_warp.data.procedural import resolve_categories
+    from nvmg_warp.data.voxels import generate_voxel_dataset
 
     cats = resolve_categories(args.category)
     grids = generate_voxel_dataset(cats, args.n, args.seed, args.resolution, workers=args.workers)
@@ -160,7 +161,7 @@ def _run_voxels(args) -> int:
 
 
 def _run_build(args) -> int:
-    from ..data.dataset import SampleConfig, build_dataset, folder_items, procedural_items
+    from nvmg_warp.data.dataset import SampleConfig, build_dataset, folder_items, procedural_items
 
     try:
         fractions = tuple(float(x) for x in args.split.split(","))
@@ -226,7 +227,7 @@ def _run_build(args) -> int:
 
 
 def _run_collect(args) -> int:
-    from ..data.real import collect_package_meshes
+    from nvmg_warp.data.real import collect_package_meshes
 
     entries = collect_package_meshes(args.package, args.output, limit=args.limit)
     _say(
@@ -238,7 +239,7 @@ def _run_collect(args) -> int:
 
 
 def _run_check(args) -> int:
-    from ..data.real import load_mesh_folder
+    from nvmg_warp.data.real import load_mesh_folder
 
     res = load_mesh_folder(args.folder)
     for path, reason in res.failed:
@@ -248,8 +249,8 @@ def _run_check(args) -> int:
 
 
 def _run_figure(args) -> int:
-    from ..data.procedural import check_count, generate_shapes, resolve_categories
-    from ..data.render import render_grid
+    from nvmg_warp.data.procedural import check_count, generate_shapes, resolve_categories
+    from nvmg_warp.data.render import render_grid
 
     cats = resolve_categories(args.category)
     check_count(args.n)

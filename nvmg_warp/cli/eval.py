@@ -24,7 +24,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..errors import NvmgError
+from nvmg_warp.errors import NvmgError
+
 from . import add_common_args
 
 
@@ -158,7 +159,7 @@ def category_clouds(args, progress=None) -> tuple:
     Returns:
         ``(samples (S, P, 3), references (R, P, 3), meta dict)``.
     """
-    from ..metrics import shapes
+    from nvmg_warp.metrics import shapes
 
     cat = args.category
     shapes.check_category(cat)
@@ -197,8 +198,8 @@ def category_clouds(args, progress=None) -> tuple:
 
 def run_generation(args: argparse.Namespace) -> int:
     """``eval generation``: load (or generate) both sets, compute, print."""
-    from ..metrics.generation import evaluate_generation
-    from ..metrics.io import REFERENCE_SEED_OFFSET, load_point_sets
+    from nvmg_warp.metrics.generation import evaluate_generation
+    from nvmg_warp.metrics.io import REFERENCE_SEED_OFFSET, load_point_sets
 
     if args.points <= 0:
         raise EvalInputError(f"--points must be positive, got {args.points}")
@@ -217,7 +218,7 @@ def run_generation(args: argparse.Namespace) -> int:
     extra = {}
     try:
         if args.category is not None:
-            from ..metrics.parallel import evaluate_clouds
+            from nvmg_warp.metrics.parallel import evaluate_clouds
 
             samples, reference, extra = category_clouds(args, progress)
             res = evaluate_clouds(samples, reference, emd=emd, emd_points=args.emd_points, seed=args.seed,
@@ -303,7 +304,7 @@ def _read_tet_file(path: Path):
     import meshio
     import numpy as np
 
-    from ..mesh import TetMesh
+    from nvmg_warp.mesh import TetMesh
 
     try:
         m = meshio.read(path)
@@ -338,7 +339,7 @@ def collect_quality(folder: str | Path) -> list[dict]:
     meshes = [p for p in sorted(folder.iterdir())
               if p.is_file() and p.suffix.lower() in TET_SUFFIXES and p.stem not in reported]
     if meshes:
-        from ..quality import quality_report
+        from nvmg_warp.quality import quality_report
 
         for p in meshes:
             rows.append(quality_row(p.name, quality_report(_read_tet_file(p)).to_dict()))

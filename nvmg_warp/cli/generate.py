@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError, NvmgError
-from ..options import MeshOptions, Placement, options_to_toml
+from nvmg_warp.errors import ConfigError, NvmgError
+from nvmg_warp.options import MeshOptions, Placement, options_to_toml
+
 from . import add_common_args, int_in
 from ._options import add_mesh_args, options_from_args
 
@@ -78,8 +79,8 @@ def _options(args) -> MeshOptions:
 
 
 def _for_sim(grid: np.ndarray, name: str, outdir: Path, opts: MeshOptions) -> dict:
-    from ..pipeline import Z_UP_TO_Y_UP, Source, generate_sim_body, y_up_to_z_up
-    from ..voxelize import VoxelGrid
+    from nvmg_warp.pipeline import Z_UP_TO_Y_UP, Source, generate_sim_body, y_up_to_z_up
+    from nvmg_warp.voxelize import VoxelGrid
 
     # the shape data (and so the samples) are y-up; MuJoCo is z-up: (x, y, z) -> (x, -z, y)
     src = Source("grid", name, grid=VoxelGrid.unit(y_up_to_z_up(grid)), closest_rotation=Z_UP_TO_Y_UP)
@@ -94,9 +95,9 @@ def _for_sim(grid: np.ndarray, name: str, outdir: Path, opts: MeshOptions) -> di
 
 def run(args: argparse.Namespace) -> int:
     """Generate, save, preview (and optionally mesh) the shapes; returns the exit code."""
-    from .._io import write_atomic
-    from ..export.bundle import prepare_output_dir
-    from ..generate import available_categories, generate_voxels, save_preview
+    from nvmg_warp._io import write_atomic
+    from nvmg_warp.export.bundle import prepare_output_dir
+    from nvmg_warp.generate import available_categories, generate_voxels, save_preview
 
     opts = _options(args) if args.for_sim else None
     if not args.for_sim:

@@ -40,8 +40,8 @@ def _line(s: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Mesh every input; print a summary."""
-    from ..jobs import list_inputs, mesh_job, run_batch
-    from ..options import options_to_toml
+    from nvmg_warp.jobs import list_inputs, mesh_job, run_batch
+    from nvmg_warp.options import options_to_toml
 
     opts = options_from_args(args)
     if args.print_config:

@@ -6,7 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from ..errors import NvmgError
+from nvmg_warp.errors import NvmgError
+
 from . import add_common_args
 
 
@@ -24,7 +25,7 @@ def _to_mesh_frame(points, path: Path):
     """Map reference points into the frame of the mesh at ``path`` (``--scale/--up/placement`` of its job)."""
     import numpy as np
 
-    from ..export.bundle import read_report
+    from nvmg_warp.export.bundle import read_report
 
     stem = path.name.split(".")[0]
     report = read_report(path.with_name(f"{stem}.quality.json"))
@@ -39,9 +40,9 @@ def _to_mesh_frame(points, path: Path):
 
 def run(args: argparse.Namespace) -> int:
     """Measure the file and print the report."""
-    from ..mesh_io import load_tet_mesh
-    from ..quality import quality_report
-    from ..surface import load_surface
+    from nvmg_warp.mesh_io import load_tet_mesh
+    from nvmg_warp.quality import quality_report
+    from nvmg_warp.surface import load_surface
 
     mesh = load_tet_mesh(args.file)
     # the boundary is recomputed from the tets: a stored surface block may be partial

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import NvmgError
+from nvmg_warp.errors import NvmgError
+
 from . import add_common_args
 
 
@@ -48,11 +49,11 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _load_data(spec: str, args):
-    from ..networks.dataset import VoxelDataset, load_dataset
+    from nvmg_warp.networks.dataset import VoxelDataset, load_dataset
 
     if spec == "procedural":
-        from ..data.procedural import resolve_categories
-        from ..data.voxels import generate_voxel_dataset
+        from nvmg_warp.data.procedural import resolve_categories
+        from nvmg_warp.data.voxels import generate_voxel_dataset
 
         cats = resolve_categories(args.categories)
         occ = [generate_voxel_dataset(c, args.per_class, seed=args.seed) for c in cats]
@@ -79,8 +80,8 @@ def _load_data(spec: str, args):
 
 def run(args: argparse.Namespace) -> int:
     """Train; returns the exit code."""
-    from ..networks.checkpoint import export_fp16
-    from ..networks.train import TrainConfig, train_diffusion
+    from nvmg_warp.networks.checkpoint import export_fp16
+    from nvmg_warp.networks.train import TrainConfig, train_diffusion
 
     data, val = _load_data(args.data, args)
     classes = list(data.classes)
