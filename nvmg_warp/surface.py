@@ -98,6 +98,10 @@ def check_obj_text(data: bytes) -> None:
     faces = []  # (line number, positive 1-based indices) checked against the final vertex count
     for lineno, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
+        if line[:2] in ("v ", "v\t", "f ", "f\t") and "#" in line:
+            # trimesh's parser fails on these with an unhelpful message
+            raise InvalidMeshError(f"line {lineno}: comment after the data ({line!r}); OBJ comments need a "
+                                   f"line of their own")
         if line.startswith("v ") or line.startswith("v\t"):
             parts = line.split()[1:4]
             try:

@@ -213,6 +213,7 @@ BAD_SURFACES = [
     ("word_coords.obj", "v 0 zero 0\nf 1 1 1\n", r"line 1: vertex coordinates '0 zero 0' are not numbers"),
     ("two_vertex_face.obj", _TRI + "f 1 2 3\nf 1 2\n", r"line 6: face has 2 vertices, needs at least 3"),
     ("word_index.obj", _TRI + "f 1 2 x\n", r"line 5: face vertex 'x' is not an integer index"),
+    ("inline_comment.obj", _TRI + "f 1 2 3 # top\n", r"line 5: comment after the data"),
     ("binary_junk.obj", b"\x00\x01garbage\nf 1 2 3\n", r"NUL bytes"),
     ("empty.obj", "", r"file is empty"),
     ("blank.obj", "\n  \n", r"file is empty"),
@@ -254,6 +255,7 @@ def test_missing_and_directory_paths(tmp_path):
     ("f 1/1 2/2 3/3\nvt 0 0\n", [[0, 1, 2]]),           # texture references
     ("f 1//1 2//1 4//1\nvn 0 0 1\n", [[0, 1, 3]]),      # normal references
     ("f 1 2 3 4\n", [[0, 1, 2], [2, 3, 0]]),           # a quad is triangulated
+    ("# f 0 0 0\nf 1 2 3\n", [[0, 1, 2]]),              # a comment line
 ])
 def test_valid_obj_variants_still_load(tmp_path, records, faces):
     path = tmp_path / "ok.obj"
