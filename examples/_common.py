@@ -11,15 +11,27 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # before mujoco is imported anywhere
 
 
-def make_parser(description: str, *, iters: int) -> argparse.ArgumentParser:
-    """The flags every example takes: --device --headless --iters --output-dir --test."""
+def make_parser(description: str, *, iters: int, target_tets: int | None = None) -> argparse.ArgumentParser:
+    """The flags every example takes: --device --headless --iters --output-dir --test (and --target-tets)."""
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--device", default=None, help="Warp device for meshing (cpu, cuda:0)")
     p.add_argument("--headless", action="store_true", help="no viewer window; write images only")
     p.add_argument("--iters", type=int, default=iters, help=f"frames to simulate (default {iters})")
     p.add_argument("--output-dir", default="example_output", help="where images and meshes go")
     p.add_argument("--test", action="store_true", help="run test_final() at the end (exit 1 on failure)")
+    if target_tets is not None:
+        p.add_argument("--target-tets", type=int, default=target_tets,
+                       help=f"tet budget of the soft body (default {target_tets}; CI runs fewer)")
     return p
+
+
+def generate_sim_body(source, **kwargs):
+    """:func:`nvmg_warp.generate_sim_body` (imported here so the examples need one place to change)."""
+    try:
+        from nvmg_warp.pipeline import generate_sim_body as gen
+    except ImportError:  # before the restructure of issue 12 it lived in nvmg_warp.sim
+        from nvmg_warp.sim import generate_sim_body as gen
+    return gen(source, **kwargs)
 
 
 def flex_elements(model, flex_id: int) -> np.ndarray:

@@ -35,10 +35,13 @@ from nvmg_warp.errors import ConfigError, ExportError
 from .mjcf import FlexMaterial, SceneOptions, contact_for_body, flexcomp_element
 
 __all__ = ["Scene", "SceneError", "SoftPlacement", "RigidObject", "ParallelGripper", "GripperControl",
-           "RIGID_KINDS", "ORIGINS", "euler_to_quat", "quat_to_matrix", "load_scene_toml", "scene_from_spec"]
+           "RIGID_KINDS", "ORIGINS", "JOINTS", "euler_to_quat", "quat_to_matrix", "load_scene_toml", "scene_from_spec"]
 
 #: Rigid geom kinds and the length of their MuJoCo ``size``.
 RIGID_KINDS = {"box": 3, "sphere": 1, "capsule": 2, "cylinder": 2, "ellipsoid": 3, "mesh": 0}
+
+#: How a rigid object is attached: a free joint, welded to the world, or a slide (optionally actuated).
+JOINTS = ("free", "fixed", "slide")
 
 #: Where the ``pos`` of a soft body puts it: the bottom centre of its (rotated) bounding box, the
 #: centre of that box, its volume centroid, or its own frame as meshed.
@@ -143,7 +146,7 @@ class SoftPlacement:
 
 @dataclass
 class RigidObject:
-    """A rigid object: one geom in a body that is free (``<freejoint/>``) or fixed to the world.
+    """A rigid object: one geom in a body that is free, fixed to the world, or on an actuated slide.
 
     Attributes:
         name: Body and geom name (unique in the scene).
@@ -151,8 +154,16 @@ class RigidObject:
         size: MuJoCo geom size (see the module docstring); empty for meshes.
         pos: World position [m], (3,).
         quat: Orientation ``(w, x, y, z)``, (4,).
-        free: A free joint (falls, can be pushed) or fixed to the world.
-        mass: Mass [kg] (free bodies); ``None``: from ``density``.
+        joint: One of :data:`JOINTS`: ``free`` (falls, can be pushed), ``fixed`` (welded to the
+            world) or ``slide`` (moves along ``axis``; a press plate, a pusher).
+        axis: Slide axis in the world frame, (3,).
+        kp: Slide only: gain [N/m] of a position actuator named ``NAME`` driving the slide (target
+            = displacement from ``pos`` along ``axis`` [m]); ``None``: no actuator.
+        force_limit: Slide actuator force limit [N] (``None``: unlimited).
+        ctrlrange: Slide actuator target range [m].
+        damping: Slide joint damping [N s/m].
+        gravcomp: Cancel the object's weight (``gravcomp="1"``), as a robot carrying it would.
+        mass: Mass [kg] (moving bodies); ``None``: from ``density``.
         density: [kg/m^3] when ``mass`` is None.
         friction: MuJoCo geom friction (sliding, torsional, rolling).
         condim: Contact dimensionality (1, 3, 4, 6).
@@ -167,7 +178,13 @@ class RigidObject:
     size: np.ndarray
     pos: np.ndarray
     quat: np.ndarray
-    free: bool = True
+    joint: str = "free"
+    axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    kp: float | None = None
+    force_limit: float | None = None
+    ctrlrange: tuple[float, float] = (-1.0, 1.0)
+    damping: float = 0.0
+    gravcomp: bool = False
     mass: float | None = None
     density: float = 1000.0
     friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
@@ -206,7 +223,7 @@ class RigidObject:
             a["mesh"] = f"{self.name}_mesh"
         else:
             a["size"] = _vecs(self.size)
-        if self.free:
+        if self.joint != "fixed":
             if self.mass is not None:
                 a["mass"] = _fmt(self.mass)
             else:
@@ -552,7 +569,9 @@ class Scene:
         return placed
 
     def add_rigid(self, kind: str, *, name: str, size=None, pos=(0.0, 0.0, 0.0), quat=None, euler=None,
-                  free: bool = True, mass: float | None = None, density: float = 1000.0,
+                  joint: str = "free", axis=(0.0, 0.0, 1.0), kp: float | None = None,
+                  force_limit: float | None = None, ctrlrange=(-1.0, 1.0), damping: float = 0.0,
+                  gravcomp: bool = False, mass: float | None = None, density: float = 1000.0,
                   friction=(1.0, 0.005, 0.0001), condim: int = 3, solref=None, solimp=None, priority: int = 0,
                   rgba=(0.6, 0.6, 0.65, 1.0), mesh=None, scale: float = 1.0) -> RigidObject:
         """Place a rigid object.
@@ -565,8 +584,14 @@ class Scene:
             pos: World position of the object frame (the geom centre; a mesh's own origin) [m].
             quat: Orientation ``(w, x, y, z)``.
             euler: Or the orientation as x-y-z intrinsic angles [deg].
-            free: Free joint, or fixed to the world.
-            mass: Mass [kg] (free objects).
+            joint: ``free``, ``fixed`` or ``slide`` (see :class:`RigidObject`).
+            axis: Slide axis (world frame).
+            kp: Slide: position-actuator gain [N/m] (actuator ``NAME``); ``None``: unactuated.
+            force_limit: Slide actuator force limit [N]; ``None``: unlimited.
+            ctrlrange: Slide actuator target range [m] (displacement from ``pos`` along ``axis``).
+            damping: Slide joint damping [N s/m].
+            gravcomp: Cancel the object's weight.
+            mass: Mass [kg] (moving objects).
             density: Density [kg/m^3] when ``mass`` is None.
             friction: Sliding (or (sliding, torsional, rolling)) friction.
             condim: Contact dimensionality (1, 3, 4, 6).
@@ -602,12 +627,29 @@ class Scene:
             raise SceneError(f"rigid object {name}: friction must be 1 or 3 numbers >= 0, got {friction!r}")
         if int(condim) not in (1, 3, 4, 6):
             raise SceneError(f"rigid object {name}: condim must be 1, 3, 4 or 6, got {condim!r}")
+        if joint not in JOINTS:
+            raise SceneError(f"rigid object {name}: joint must be one of {', '.join(JOINTS)}, got {joint!r}")
+        ax = _vec3(axis, f"rigid object {name}: axis")
+        if not np.linalg.norm(ax) > 0:
+            raise SceneError(f"rigid object {name}: axis must not be zero")
+        if kp is not None and (joint != "slide" or not kp > 0):
+            raise SceneError(f"rigid object {name}: kp (an actuator) needs joint='slide' and kp > 0, "
+                             f"got joint={joint!r} kp={kp!r}")
+        if force_limit is not None and not force_limit > 0:
+            raise SceneError(f"rigid object {name}: force_limit must be > 0 N, got {force_limit!r}")
+        lo_hi = tuple(float(x) for x in ctrlrange)
+        if len(lo_hi) != 2 or not lo_hi[0] < lo_hi[1]:
+            raise SceneError(f"rigid object {name}: ctrlrange must be (low, high) with low < high, got {ctrlrange!r}")
+        if not damping >= 0:
+            raise SceneError(f"rigid object {name}: damping must be >= 0, got {damping!r}")
         if mass is not None and not mass > 0:
             raise SceneError(f"rigid object {name}: mass must be > 0 kg, got {mass!r}")
         if mass is None and not density > 0:
             raise SceneError(f"rigid object {name}: density must be > 0 kg/m^3, got {density!r}")
         obj = RigidObject(name, kind, s, _vec3(pos, f"rigid object {name}: pos"),
-                          _orientation(quat, euler, f"rigid object {name}"), free=bool(free), mass=mass,
+                          _orientation(quat, euler, f"rigid object {name}"), joint=joint,
+                          axis=tuple(ax / np.linalg.norm(ax)), kp=kp, force_limit=force_limit, ctrlrange=lo_hi,
+                          damping=float(damping), gravcomp=bool(gravcomp), mass=mass,
                           density=float(density), friction=tuple(fr), condim=int(condim),
                           solref=None if solref is None else tuple(solref),
                           solimp=None if solimp is None else tuple(solimp), priority=int(priority),
@@ -772,14 +814,26 @@ class Scene:
         for s in self.soft:
             wb.append(flexcomp_element(s.name, s.points, s.tets, file=msh_files.get(s.name), material=s.material,
                                        pos=s.pos, timestep=dt))
-        for r in self.rigid:
-            if r.free:
-                b = ET.SubElement(wb, "body", {"name": r.name, "pos": _vecs(r.pos), "quat": _vecs(r.quat)})
-                ET.SubElement(b, "freejoint", {"name": f"{r.name}_free"})
-                ET.SubElement(b, "geom", r.geom_attrs())
-            else:
-                ET.SubElement(wb, "geom", {**r.geom_attrs(), "pos": _vecs(r.pos), "quat": _vecs(r.quat)})
         acts = []
+        for r in self.rigid:
+            if r.joint == "fixed":
+                ET.SubElement(wb, "geom", {**r.geom_attrs(), "pos": _vecs(r.pos), "quat": _vecs(r.quat)})
+                continue
+            grav = {"gravcomp": "1"} if r.gravcomp else {}
+            b = ET.SubElement(wb, "body", {"name": r.name, "pos": _vecs(r.pos), "quat": _vecs(r.quat), **grav})
+            if r.joint == "free":
+                ET.SubElement(b, "freejoint", {"name": r.name})
+            else:
+                # the joint axis is given in the world frame; MuJoCo reads it in the body frame
+                local = quat_to_matrix(r.quat).T @ np.asarray(r.axis)
+                ET.SubElement(b, "joint", {"name": r.name, "type": "slide", "axis": _vecs(local),
+                                           "damping": _fmt(r.damping)})
+                if r.kp is not None:
+                    a = {"name": r.name, "joint": r.name, "kp": _fmt(r.kp), "ctrlrange": _vecs(r.ctrlrange)}
+                    if r.force_limit is not None:
+                        a["forcerange"] = f"{_fmt(-r.force_limit)} {_fmt(r.force_limit)}"
+                    acts.append(ET.Element("position", a))
+            ET.SubElement(b, "geom", r.geom_attrs())
         for g in self.grippers:
             body, a = g.elements()
             wb.append(body)
@@ -894,8 +948,9 @@ _SOFT_KEYS = {"name", "source", "scale", "size", "target_tets", "resolution", "p
               "seed", "deform", "material", "contact"}
 _MATERIAL_KEYS = {"young", "poisson", "density", "mass", "damping"}
 _CONTACT_KEYS = {"friction", "solref", "radius", "condim", "selfcollide"}
-_RIGID_KEYS = {"name", "type", "size", "pos", "quat", "euler", "fixed", "mass", "density", "friction", "condim",
-               "solref", "solimp", "priority", "rgba", "mesh", "scale"}
+_RIGID_KEYS = {"name", "type", "size", "pos", "quat", "euler", "joint", "axis", "kp", "force_limit", "ctrlrange",
+               "damping", "gravcomp", "mass", "density", "friction", "condim", "solref", "solimp", "priority", "rgba",
+               "mesh", "scale"}
 _GRIPPER_KEYS = set(ParallelGripper.__dataclass_fields__)
 
 
@@ -973,7 +1028,10 @@ def scene_from_spec(spec: dict, *, base_dir: str | os.PathLike = ".", device: st
         if isinstance(mesh, str):
             mesh = str(_resolve(base, mesh))
         scene.add_rigid(r["type"], name=r["name"], size=r.get("size"), pos=r.get("pos", (0.0, 0.0, 0.0)),
-                        quat=r.get("quat"), euler=r.get("euler"), free=not bool(r.get("fixed", False)),
+                        quat=r.get("quat"), euler=r.get("euler"), joint=r.get("joint", "free"),
+                        axis=r.get("axis", (0.0, 0.0, 1.0)), kp=r.get("kp"), force_limit=r.get("force_limit"),
+                        ctrlrange=r.get("ctrlrange", (-1.0, 1.0)), damping=float(r.get("damping", 0.0)),
+                        gravcomp=bool(r.get("gravcomp", False)),
                         mass=r.get("mass"), density=float(r.get("density", 1000.0)),
                         friction=r.get("friction", (1.0, 0.005, 0.0001)), condim=int(r.get("condim", 3)),
                         solref=r.get("solref"), solimp=r.get("solimp"), priority=int(r.get("priority", 0)),
@@ -1014,8 +1072,9 @@ def load_scene_toml(path: str | os.PathLike, *, device: str | None = None, log=N
         type = "box"
         size = [0.02, 0.02, 0.02]     # MuJoCo size: half-extents / radius / (radius, half_length)
         pos = [0.1, 0, 0.02]
-        fixed = false                 # mass, density, friction, condim, solref, solimp, priority, rgba,
-                                      # mesh (file), scale
+        joint = "free"                # free | fixed | slide (axis, kp, force_limit, ctrlrange, damping,
+                                      #   gravcomp); mass, density, friction, condim, solref, solimp,
+                                      #   priority, rgba, mesh (file), scale
         [[gripper]]                   # ParallelGripper fields: name, pos, yaw, opening, pad_size,
         pos = [0, 0, 0.03]            #   finger_force, lift_force, ...
 
