@@ -1,68 +1,76 @@
-# A rigid plate pressed down onto a soft body (a deformed sphere) by a position actuator.
+# A rigid plate pressed down onto a soft ball by a force-limited position actuator.
 #
-# The sphere is meshed with the NVMG pipeline, its stand-alone scene is extended with a rigid
-# box on a vertical slide joint; the actuator target moves down until the sphere is squeezed by
-# ~25 % of its height, then back up. Tet volumes are checked every frame (no inversion).
+# The ball (an 8 cm icosphere, soft rubber 1e5 Pa) is meshed with the NVMG pipeline and put in one
+# scene (nvmg_warp.export.scene) with the floor and a plate on a vertical slide driven by a
+# position actuator whose force is limited to max(3 ball weights, 5 N), a light gripper's push;
+# the plate's own weight is carried (gravity compensation). The target moves down over the first
+# 60 % of the run, holds, and goes back up. Contact settings are the flex's own
+# (nvmg_warp.export.mjcf.contact_for_body).
+#
+# test_final checks: the ball is squeezed by more than 5 % of its height, no vertex passes the
+# plate or sinks into the floor by more than 2 % of the height, the state is finite and no tet
+# inverts.
 #
 # Run:
 #   python examples/example_soft_press.py --headless --iters 150 --output-dir out/press
+#   python examples/example_soft_press.py --headless --test --iters 40 --target-tets 300   (CI)
 from __future__ import annotations
 
 import sys
-import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import FlexVolumeWatch, StripRecorder, make_parser  # noqa: E402
+from _common import FlexVolumeWatch, StripRecorder, generate_sim_body, make_parser  # noqa: E402
 
 
 class Example:
-    """Press a soft sphere with a rigid plate; ``step()`` advances one frame."""
+    """Press a soft ball with a rigid plate; ``step()`` advances one frame."""
 
     substeps = 10
-    squeeze = 0.25
+    squeeze = 0.25  # actuator target: this fraction of the height below the top (the force limit stops it)
+    young = 1e5  # [Pa] soft rubber
+    plate_half_thickness = 0.005  # [m]
 
-    def __init__(self, *, device=None, output_dir="example_output", iters=150):
+    def __init__(self, *, device=None, output_dir="example_output", iters=150, target_tets=500):
         import mujoco
         import trimesh
 
-        from nvmg_warp.export.mjcf import SceneOptions
-        from nvmg_warp.sim import generate_sim_body, write_sim_outputs
+        from nvmg_warp.export.scene import Scene
 
         self.output_dir = Path(output_dir)
-        self.iters = max(int(iters), 1)
+        self.iters = max(int(iters), 5)
         sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.04)
-        self.body = generate_sim_body(sphere, target_tets=500, device=device, name="ball")
-        write_sim_outputs(self.body, self.output_dir, "ball", preview=False)
+        self.body = generate_sim_body((sphere.vertices, sphere.faces), target_tets=target_tets, device=device,
+                                      name="ball", young=self.young)
         self.height = float(np.ptp(self.body.points[:, 2]))
-        root = ET.fromstring(self.body.to_mjcf(msh_file="ball.msh", options=SceneOptions(drop_height=0.0)))
-        wb = root.find("worldbody")
-        top = self.height + 0.02
-        plate = ET.SubElement(wb, "body", {"name": "plate", "pos": f"0 0 {top:.4f}"})
-        ET.SubElement(plate, "joint", {"name": "lift", "type": "slide", "axis": "0 0 1", "damping": "150"})
-        ET.SubElement(plate, "geom", {"type": "box", "size": "0.06 0.06 0.005", "mass": "1.0",
-                                      "rgba": "0.6 0.6 0.65 1"})
-        act = ET.SubElement(root, "actuator")
-        ET.SubElement(act, "position", {"joint": "lift", "kp": "20000", "ctrlrange": "-0.2 0.05"})
-        self.xml_path = self.output_dir / "press.xml"
-        self.xml_path.write_text(ET.tostring(root, encoding="unicode"))
-        self.model = mujoco.MjModel.from_xml_path(str(self.xml_path))
+        self.force = max(3 * self.body.mass * 9.81, 5.0)
+        scene = Scene("press")
+        self.soft = scene.add_soft(self.body, name="ball", pos=(0.0, 0.0, 0.0))
+        top = float(self.soft.world_points()[:, 2].max())
+        self.plate_z0 = top + 0.01 + self.plate_half_thickness  # plate underside 1 cm above the ball
+        self.depth = 0.01 + self.squeeze * self.height
+        scene.add_box("plate", (0.06, 0.06, self.plate_half_thickness), pos=(0.0, 0.0, self.plate_z0),
+                      joint="slide", axis=(0, 0, 1), kp=2000.0, force_limit=self.force,
+                      ctrlrange=(-self.depth - 0.01, 0.05), damping=50.0, gravcomp=True, mass=0.2)
+        self.paths = scene.write(self.output_dir)
+        self.model = mujoco.MjModel.from_xml_path(str(self.paths["xml"]))
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
+        self.plate = self.model.body("plate").id
         self.watch = FlexVolumeWatch(self.model, self.data)
-        self.plate_z0 = top
         self.min_height = self.height
+        self.max_above_plate = -np.inf  # highest vertex above the plate's underside [m]
+        self.min_z = np.inf  # lowest vertex [m]
         self.recorder = StripRecorder(self.model, camera="side")
         self.recorder.capture(self.data)
         self.frame = 0
 
     def target(self) -> float:
-        """Actuator target: down over the first 60 % of the run, then back up."""
+        """Actuator target [m] (displacement of the plate): down over the first 60 % of the run, then back up."""
         s = self.frame / self.iters
-        depth = 0.02 + self.squeeze * self.height
-        return -depth * (min(s / 0.6, 1.0) if s < 0.8 else max(0.0, 1 - (s - 0.8) / 0.2))
+        return -self.depth * (min(s / 0.6, 1.0) if s < 0.8 else max(0.0, 1 - (s - 0.8) / 0.2))
 
     def step(self):
         import mujoco
@@ -73,6 +81,9 @@ class Example:
         x = self.data.flexvert_xpos
         self.watch.update(self.data)
         self.min_height = min(self.min_height, float(np.ptp(x[:, 2])))
+        underside = float(self.data.xpos[self.plate][2]) - self.plate_half_thickness
+        self.max_above_plate = max(self.max_above_plate, float(x[:, 2].max()) - underside)
+        self.min_z = min(self.min_z, float(x[:, 2].min()))
         self.frame += 1
         self.recorder.capture(self.data)
 
@@ -82,23 +93,27 @@ class Example:
         return path
 
     def test_final(self):
-        assert np.isfinite(self.data.flexvert_xpos).all() and np.isfinite(self.data.qpos).all()
+        assert np.isfinite(self.data.flexvert_xpos).all() and np.isfinite(self.data.qpos).all(), "non-finite state"
         assert self.watch.min_ratio > 0, f"a tet inverted (min volume ratio {self.watch.min_ratio:.3f})"
-        # soft contact (solref timeconst 0.01 s) lets loaded vertices sink into the floor by about
-        # one collision radius; more than two radii would mean the ball is falling through
-        assert self.data.flexvert_xpos[:, 2].min() > -2.0 * self.model.flex_radius[0]
-        if self.iters >= 100:  # long runs must actually squeeze the ball (by > 5 %)
-            assert self.min_height < 0.95 * self.height, (self.min_height, self.height)
+        tol = 0.02 * self.height
+        assert self.max_above_plate < tol, f"a vertex passed the plate by {self.max_above_plate * 1e3:.2f} mm"
+        assert self.min_z > -tol, f"the ball sank {-self.min_z * 1e3:.2f} mm into the floor"
+        assert self.min_height < 0.95 * self.height, \
+            f"not squeezed: height {self.height:.4f} -> min {self.min_height:.4f} m"
 
 
 if __name__ == "__main__":
-    args = make_parser("Press a soft sphere with a rigid plate", iters=150).parse_args()
-    ex = Example(device=args.device, output_dir=args.output_dir, iters=args.iters)
+    args = make_parser("Press a soft ball with a rigid plate", iters=150, target_tets=500).parse_args()
+    ex = Example(device=args.device, output_dir=args.output_dir, iters=args.iters, target_tets=args.target_tets)
     for _ in range(args.iters):
         ex.step()
     strip = ex.render()
-    print(f"{ex.body.tet_count} tets, {ex.frame * ex.substeps} steps, min tet volume ratio {ex.watch.min_ratio:.3f}, "
-          f"height {ex.height:.4f} -> min {ex.min_height:.4f} m; strip: {strip} ({ex.recorder.backend})")
+    print(f"{ex.body.tet_count} tets, {ex.body.mass * 1e3:.0f} g, press force limit {ex.force:.2f} N, "
+          f"{ex.frame * ex.substeps} steps of {ex.model.opt.timestep * 1e3:g} ms, "
+          f"min tet volume ratio {ex.watch.min_ratio:.3f}, height {ex.height * 1e3:.2f} -> "
+          f"min {ex.min_height * 1e3:.2f} mm (squeeze {100 * (1 - ex.min_height / ex.height):.1f} %), "
+          f"highest vertex above the plate {ex.max_above_plate * 1e3:.2f} mm, lowest vertex {ex.min_z * 1e3:.2f} mm; "
+          f"strip: {strip} ({ex.recorder.backend})")
     if args.test:
         ex.test_final()
         print("test_final: ok")

@@ -944,10 +944,10 @@ class Scene:
 # ----------------------------------------------------------------------------------------- TOML spec
 
 _SCENE_KEYS = {"name", "timestep", "iterations", "gravity", "floor", "floor_friction", "check_overlap"}
-_SOFT_KEYS = {"name", "source", "scale", "size", "target_tets", "resolution", "pos", "quat", "euler", "origin",
+_SOFT_KEYS = {"name", "source", "scale", "size", "up", "target_tets", "resolution", "pos", "quat", "euler", "origin",
               "seed", "deform", "material", "contact"}
-_MATERIAL_KEYS = {"young", "poisson", "density", "mass", "damping"}
-_CONTACT_KEYS = {"friction", "solref", "radius", "condim", "selfcollide"}
+_MATERIAL_KEYS = {"young", "poisson", "density", "mass", "damping", "dof"}
+_CONTACT_KEYS = {"friction", "solref", "solimp", "margin", "radius", "condim", "selfcollide"}
 _RIGID_KEYS = {"name", "type", "size", "pos", "quat", "euler", "joint", "axis", "kp", "force_limit", "ctrlrange",
                "damping", "gravcomp", "mass", "density", "friction", "condim", "solref", "solimp", "priority", "rgba",
                "mesh", "scale"}
@@ -967,7 +967,7 @@ def _resolve(base: Path, p: str) -> Path:
 
 
 def scene_from_spec(spec: dict, *, base_dir: str | os.PathLike = ".", device: str | None = None,
-                    log=None) -> Scene:
+                    log=None, seed: int = 0) -> Scene:
     """Build a :class:`Scene` from a parsed TOML/JSON spec (see :func:`load_scene_toml` for the format).
 
     Args:
@@ -975,8 +975,10 @@ def scene_from_spec(spec: dict, *, base_dir: str | os.PathLike = ".", device: st
         base_dir: Folder that relative ``source``/``mesh`` paths are resolved against.
         device: Warp device for meshing soft bodies.
         log: Optional ``callable(str)`` told about each body as it is meshed.
+        seed: Meshing seed of soft bodies that set none.
     """
-    from nvmg_warp.sim import generate_sim_body
+    from nvmg_warp.errors import NvmgError
+    from nvmg_warp.pipeline import generate_sim_body
 
     if not isinstance(spec, dict):
         raise SceneError("scene spec must be a table")
@@ -1001,22 +1003,24 @@ def scene_from_spec(spec: dict, *, base_dir: str | os.PathLike = ".", device: st
         src = s["source"]
         src_path = _resolve(base, src)
         source = str(src_path) if src_path.exists() or Path(src).suffix else src
-        mat = FlexMaterial()
-        fields_ = {**mat_t, **{k: (tuple(v) if k == "solref" else v) for k, v in con_t.items()}}
+        fields_ = {k: (tuple(v) if isinstance(v, list) else v) for k, v in {**mat_t, **con_t}.items()}
         try:
-            mat = mat.with_(**fields_).validate()
+            mat = FlexMaterial().with_(**fields_).validate()
         except (ValueError, TypeError) as exc:
             raise SceneError(f"{where}: {exc}") from exc
         if "scale" in s and "size" in s:
             raise SceneError(f"{where}: give scale or size, not both")
         name = s.get("name") or Path(str(src)).stem
+        # only what the spec sets is passed on: an unset scale keeps the library's unit check
+        # (a body over 10 m or 1 t without scale/size is refused)
+        kwargs = {k: s[k] for k in ("resolution", "target_tets", "scale", "size", "up") if k in s}
         if log is not None:
             log(f"meshing {name} from {src}")
-        body = generate_sim_body(source, resolution=s.get("resolution"), target_tets=s.get("target_tets"),
-                                 device=device, seed=int(s.get("seed", 0)), scale=float(s.get("scale", 1.0)),
-                                 size=s.get("size"), deform=bool(s.get("deform", True)), name=name,
-                                 young=mat.young, poisson=mat.poisson, damping=mat.damping, density=mat.density,
-                                 mass=mat.mass, material=mat)
+        try:
+            body = generate_sim_body(source, device=device, seed=int(s.get("seed", seed)),
+                                     deform=bool(s.get("deform", True)), name=name, material=mat, **kwargs)
+        except (TypeError, ValueError, NvmgError) as exc:  # name the body whose settings failed
+            raise SceneError(f"{where} ({name}): {exc}") from exc
         scene.add_soft(body, name=name, pos=s.get("pos", (0.0, 0.0, 0.0)), quat=s.get("quat"), euler=s.get("euler"),
                        origin=s.get("origin", "bottom"), material=mat)
     for i, r in enumerate(_tables(spec, "rigid")):
@@ -1051,7 +1055,7 @@ def _tables(spec: dict, key: str) -> list[dict]:
     return v
 
 
-def load_scene_toml(path: str | os.PathLike, *, device: str | None = None, log=None) -> Scene:
+def load_scene_toml(path: str | os.PathLike, *, device: str | None = None, log=None, seed: int = 0) -> Scene:
     """Read a scene spec (TOML) and mesh its soft bodies.
 
     Format (every key optional unless marked; unknown tables and keys are errors)::
@@ -1060,13 +1064,13 @@ def load_scene_toml(path: str | os.PathLike, *, device: str | None = None, log=N
         name = "grasp"                #   check_overlap
         [[soft]]                      # one per soft body
         source = "bunny.obj"          # required: surface/voxel file (relative to this file) or category
-        size = 0.07                   # longest side [m]  (or scale = input units -> m)
+        size = 0.07                   # longest side [m]  (or scale = input units -> m); up = "y"
         target_tets = 1000            # or resolution
         pos = [0, 0, 0]               # where origin goes [m]
         euler = [0, 0, 90]            # degrees, x-y-z intrinsic (or quat = [w, x, y, z])
         origin = "bottom"             # bottom | center | centroid | input
         material = {young = 2e5, poisson = 0.3, density = 1000, damping = 1e-3}   # or mass [kg]
-        contact = {friction = 1.0}    # friction, solref, radius, condim, selfcollide
+        contact = {friction = 1.0}    # friction, solref, solimp, margin, radius, condim, selfcollide
         [[rigid]]                     # type: box sphere capsule cylinder ellipsoid mesh
         name = "block"                # required
         type = "box"
@@ -1082,6 +1086,7 @@ def load_scene_toml(path: str | os.PathLike, *, device: str | None = None, log=N
         path: The TOML file.
         device: Warp device for meshing.
         log: Optional ``callable(str)`` for progress lines.
+        seed: Meshing seed of soft bodies that set none.
     """
     from nvmg_warp.config import loads_toml
 
@@ -1094,4 +1099,4 @@ def load_scene_toml(path: str | os.PathLike, *, device: str | None = None, log=N
         spec = loads_toml(text)
     except ConfigError as exc:
         raise SceneError(f"{path}: not valid TOML ({exc})") from exc
-    return scene_from_spec(spec, base_dir=path.parent, device=device, log=log)
+    return scene_from_spec(spec, base_dir=path.parent, device=device, log=log, seed=seed)
