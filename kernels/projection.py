@@ -80,3 +80,53 @@ def launch_gaussian_noise(seed: int, noise_out: wp.array, *, device=None) -> Non
     """Fill ``noise_out`` (shape (n,), wp.vec3) with N(0, I) samples on its device (no host round trip)."""
     wp.launch(eval_gaussian_noise, dim=noise_out.shape[0], inputs=[int(seed) & 0x7FFFFFFF], outputs=[noise_out],
               device=device or noise_out.device)
+
+
+@wp.kernel
+def eval_relaxed_queries(
+    # inputs:
+    points: wp.array[wp.vec3],
+    surface_vertices: wp.array[wp.int32],
+    offsets: wp.array[wp.int32],
+    neighbors: wp.array[wp.int32],
+    relaxation: float,
+    weights: wp.array[float],
+    # outputs:
+    queries_out: wp.array[wp.vec3],
+):
+    """Query point of surface vertex ``s``: ``v_s + relaxation w_s (mean of its surface neighbours - v_s)``.
+
+    Its closest point on the target is the vertex's target under tangential relaxation: the normal part
+    of the Laplacian step is removed by the projection, the tangential part evens out the vertices
+    along the surface (the closest point of ``v_s`` itself only pulls along the normal).
+    """
+    s = wp.tid()
+    x = points[surface_vertices[s]]
+    start = offsets[s]
+    end = offsets[s + 1]
+    if end <= start:
+        queries_out[s] = x
+        return
+    acc = wp.vec3(0.0, 0.0, 0.0)
+    for k in range(start, end):
+        acc += points[neighbors[k]]
+    queries_out[s] = x + (relaxation * weights[s]) * (acc / float(end - start) - x)
+
+
+def launch_relaxed_queries(points: wp.array, surface_vertices: wp.array, offsets: wp.array, neighbors: wp.array,
+                           relaxation: float, weights: wp.array, queries_out: wp.array, *, device=None) -> None:
+    """Launch :func:`eval_relaxed_queries`.
+
+    Args:
+        points: Vertex positions, shape (vertex_count,), wp.vec3.
+        surface_vertices: Surface vertex ids, shape (S,), wp.int32.
+        offsets: CSR offsets of the surface-graph neighbours of each surface vertex, shape (S + 1,), wp.int32.
+        neighbors: Neighbour vertex ids, shape (nnz,), wp.int32.
+        relaxation: Fraction of the way to the neighbours' mean, in [0, 1].
+        weights: Per surface vertex factor of ``relaxation``, shape (S,), float32 (1: uniform).
+        queries_out: Query points, shape (S,), wp.vec3 (overwritten).
+        device: Warp device; defaults to ``points.device``.
+    """
+    wp.launch(eval_relaxed_queries, dim=surface_vertices.shape[0],
+              inputs=[points, surface_vertices, offsets, neighbors, float(relaxation), weights],
+              outputs=[queries_out], device=device or points.device)

@@ -72,6 +72,10 @@ class DeformConfig:
             the flip-free bound allows.
         snap_rounds: Guarded rounds of that final snap (per-vertex fractions, then the exact global
             bound; 1 round with every vertex free is the plain guarded step of earlier versions).
+        relaxation: Tangential relaxation of the targets, in [0, 1]: each surface vertex targets the
+            closest point of ``v + relaxation * (mean of its surface neighbours - v)`` instead of that of
+            ``v``, so the vertices even out along the surface while the data term pulls them onto it
+            (0: the paper's closest point).
         check_gradient_eps: Finite-difference step of ``deform(check_gradients=True)`` [cells].
         flip_guard: Apply the exact flip-free step bound.  ``False`` only for ablations (paper table 3):
             tets may then invert and :func:`~nvmg_warp.optim.deform` returns them as they are.
@@ -115,6 +119,7 @@ class DeformConfig:
     min_det_ratio: float = 1e-3
     snap_final: bool = False
     snap_rounds: int = 1
+    relaxation: float = 0.0
     check_gradient_eps: float = 1e-2
     flip_guard: bool = True
 
@@ -142,6 +147,8 @@ class DeformConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"deform.{name} must be finite and >= 0, got {v}")
+        if not (math.isfinite(self.relaxation) and 0.0 <= self.relaxation <= 1.0):
+            raise ConfigError(f"deform.relaxation must be in [0, 1], got {self.relaxation}")
         if not (0.0 < self.keep_fraction < 1.0):
             raise ConfigError(f"deform.keep_fraction must be in (0, 1), got {self.keep_fraction}")
 

@@ -187,6 +187,7 @@ class DeformProblem:
         self.off_v, self.nb_v = i32(off_v), i32(nb_v)
         self.rows_s, self.off_s, self.nb_s = i32(s), i32(off_s), i32(nb_s)
         self.surface_vertices = i32(s)
+        self.query_ids = i32(np.arange(len(s)))  # the relaxed queries are indexed by surface row
         # state
         self.x = wp.array(x.astype(np.float32), dtype=wp.vec3, device=dev)
         self.x_trial = wp.zeros_like(self.x)
@@ -195,6 +196,8 @@ class DeformProblem:
         self.m = wp.zeros_like(self.x)
         self.v = wp.zeros_like(self.x)
         self.targets = wp.zeros(len(s), dtype=wp.vec3, device=dev)
+        self.queries = wp.zeros(len(s), dtype=wp.vec3, device=dev)
+        self.relaxation_weights = wp.ones(len(s), dtype=float, device=dev)
         self.noise = wp.zeros(len(s), dtype=wp.vec3, device=dev)
         self.alpha = wp.zeros(1, dtype=float, device=dev)
         self.vertex_alpha = wp.zeros(len(p), dtype=float, device=dev)
@@ -452,14 +455,24 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
     S = len(prob.surface_vertices_np)
     # A BVH target on the optimiser's device answers there: no host round trip per step (what a GPU needs).
     on_device = hasattr(closest_point, "device_targets") and getattr(closest_point, "device", None) == prob.device
+    rw = getattr(closest_point, "relaxation_weights", None)  # per-vertex relaxation (feature-aware targets)
+    if rw is not None and len(rw) == S:
+        prob.relaxation_weights.assign(np.asarray(rw, dtype=np.float32))
     history: list[IterLog] = []
     grad_report = None
     wp.synchronize_device(prob.device)
     t_loop = time.perf_counter()
     for step in range(cfg.steps):
+        if cfg.relaxation > 0 and S:  # targets = closest points of the tangentially relaxed positions
+            projection.launch_relaxed_queries(prob.x, prob.surface_vertices, prob.off_s, prob.nb_s, cfg.relaxation,
+                                              prob.relaxation_weights, prob.queries)
+            q_points, q_ids = prob.queries, prob.query_ids
+        else:
+            q_points, q_ids = prob.x, prob.surface_vertices
         if on_device:
-            closest_point.device_targets(prob.x, prob.surface_vertices, prob.cell_size, prob.center, prob.targets,
-                                         hinted=step > 0)
+            closest_point.device_targets(q_points, q_ids, prob.cell_size, prob.center, prob.targets, hinted=step > 0)
+        elif cfg.relaxation > 0 and S:
+            prob.set_targets(np.asarray(closest_point(prob.to_world(prob.queries.numpy())), dtype=np.float64))
         else:
             prob.set_targets(np.asarray(closest_point(prob.surface_points_world()), dtype=np.float64))
         k_cells = cfg.noise_scale(step) * prob.extent

@@ -19,7 +19,7 @@ from itertools import permutations
 import numpy as np
 
 from .errors import InvalidVoxelError
-from .mesh import TetMesh, boundary_faces
+from .mesh import TET_FACES, TetMesh, boundary_faces, row_keys
 from .voxelize import VoxelGrid
 
 #: Cube corner c = x + 2y + 4z has offset (x, y, z).
@@ -114,6 +114,93 @@ def make_manifold(occupancy: np.ndarray, *, max_rounds: int = 64) -> np.ndarray:
     raise InvalidVoxelError(f"could not make the voxel boundary manifold in {max_rounds} rounds")
 
 
+def peel_surface_tets(tets: np.ndarray, *, allowed: np.ndarray | None = None, max_rounds: int = 64) -> np.ndarray:
+    """Remove the boundary tets whose four vertices all lie on the surface, keeping the boundary a 2-manifold.
+
+    Once the surface is pulled onto a smooth target, four surface vertices of one tet come to lie on a
+    nearly flat patch of it and the tet flattens into a sliver, whatever the energy (these were every
+    tet of aspect ratio > 5 at a strong data term on the dev meshes).  Such a tet sits at a convex
+    edge or corner of the voxel staircase; removing it cuts the corner, which is closer to the true
+    surface anyway.  A tet is removed when it has
+
+    - three boundary faces and its apex (the vertex they share) is in no other tet: the fourth face
+      becomes boundary and the apex goes; or
+    - two boundary faces (sharing edge ``e``) and the opposite edge ``e'`` is not a boundary edge yet:
+      the two other faces become boundary, ``e`` goes.
+
+    Both keep every vertex's umbrella a disk (no new non-manifold edge or vertex), and neither changes
+    which remaining vertices are on the surface.  Each round removes a vertex-disjoint set (the
+    so the conditions checked on the round's
+    mesh still hold after the others' removal (greedy in index order); rounds repeat until nothing
+    is removable.
+
+    Args:
+        tets: (T, 4) integer, a conforming tet mesh with a manifold boundary.
+        allowed: (T,) bool, the tets that may be removed (``None``: all).  At a sharp edge of the target
+            the four vertices do not end up coplanar, and removing the tet would cut the edge.
+        max_rounds: Upper bound on the rounds.
+
+    Returns:
+        (T,) bool, True for the tets kept.
+    """
+    t_all = np.asarray(tets, dtype=np.int64)
+    keep_all = np.ones(len(t_all), dtype=bool)
+    if len(t_all) == 0:
+        return keep_all
+    nv = int(t_all.max()) + 1
+    # Removal never changes which vertices are on the surface, so that set is computed once; a boundary
+    # face has three surface vertices, and so do both tets that could hold it: working on the tets with
+    # >= 3 surface vertices (the shell, ~10% of a template) gives every boundary face and edge exactly.
+    surf = np.zeros(nv, dtype=bool)
+    surf[boundary_faces(t_all).ravel()] = True
+    shell = np.flatnonzero(surf[t_all].sum(axis=1) >= 3)
+    t = t_all[shell]
+    may = np.ones(len(t), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)[shell]
+    keep = np.ones(len(t), dtype=bool)
+    for _ in range(max_rounds):
+        live = np.flatnonzero(keep)
+        tl = t[live]
+        faces = tl[:, TET_FACES].reshape(-1, 3)  # face k of a tet is opposite its vertex k
+        _, inv, cnt = np.unique(row_keys(np.sort(faces, axis=1)), return_inverse=True, return_counts=True)
+        bnd = ((cnt[inv.ravel()] == 1) & surf[faces].all(axis=1)).reshape(-1, 4)
+        k = bnd.sum(axis=1)
+        cand = np.flatnonzero(surf[tl].all(axis=1) & (k >= 2) & (k <= 3) & may[live])
+        if len(cand) == 0:
+            break
+        ok = np.ones(len(cand), dtype=bool)
+        b = bnd[cand]
+        vs = tl[cand]
+        three = k[cand] == 3
+        if three.any():  # apex = the vertex opposite the one interior face; it must be in no other tet
+            vcount = np.bincount(tl.ravel(), minlength=nv)
+            apex = vs[three, np.argmin(b[three], axis=1)]
+            ok[three] = vcount[apex] == 1
+        two = ~three
+        if two.any():  # e' = the two vertices opposite the boundary faces; it must not be a boundary edge yet
+            bf = faces[bnd.ravel()]
+            be = np.sort(bf[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+            bkeys = np.unique(be[:, 0] * nv + be[:, 1])
+            idx = np.argsort(~b[two], axis=1, kind="stable")[:, :2]  # the two True columns first
+            ends = np.sort(np.take_along_axis(vs[two], idx, axis=1), axis=1)
+            ok[two] = ~np.isin(ends[:, 0] * nv + ends[:, 1], bkeys)
+        cand, vs = cand[ok], vs[ok]
+        if len(cand) == 0:
+            break
+        # greedy in index order: a candidate goes unless an earlier removed one shares a vertex (a
+        # stricter rule, lowest index among all candidates at each vertex, strands ~7% of them at a
+        # state where they are no longer removable)
+        used: set[int] = set()
+        chosen = []
+        for c, (a, b_, c_, d) in zip(cand.tolist(), vs.tolist()):
+            if a in used or b_ in used or c_ in used or d in used:
+                continue
+            used.update((a, b_, c_, d))
+            chosen.append(c)
+        keep[live[np.asarray(chosen, dtype=np.int64)]] = False
+    keep_all[shell] = keep
+    return keep_all
+
+
 @dataclass
 class Template:
     """The tet mesh made from a voxel grid, with its boundary.
@@ -135,15 +222,17 @@ class Template:
     grid: VoxelGrid
 
 
-def voxels_to_tets(grid: VoxelGrid, *, clean: bool = True) -> Template:
+def voxels_to_tets(grid: VoxelGrid, *, clean: bool = True, peel: bool = False) -> Template:
     """Split every filled voxel into 6 Kuhn tets (paper §3.1) and extract the boundary surface.
 
     Args:
         grid: Occupancy grid and its placement.
         clean: Run :func:`make_manifold` first. With ``clean=False`` a non-manifold grid raises.
+        peel: Remove the boundary tets with four surface vertices (:func:`peel_surface_tets`): they
+            become slivers when the surface is fitted closely.  Unused vertices are dropped.
 
     Returns:
-        The template: ``6 * filled`` tets, shared vertices deduplicated, all volumes > 0.
+        The template: ``6 * filled`` tets (less the peeled ones), shared vertices deduplicated, all volumes > 0.
 
     Raises:
         InvalidVoxelError: empty grid, or a non-manifold grid with ``clean=False``.
@@ -172,13 +261,38 @@ def voxels_to_tets(grid: VoxelGrid, *, clean: bool = True) -> Template:
     tets = local[:, KUHN_TETS].reshape(-1, 4)
     gi = np.stack(np.unravel_index(used, tuple(r + 1)), axis=1)
     points = origin + gi * grid.pitch
+    voxel_index = np.repeat(vox, 6, axis=0).astype(np.int32)
     faces = boundary_faces(tets)
     mesh = TetMesh(points, tets, faces)
-    return Template(
+    template = Template(
         mesh=mesh,
         surface_vertices=np.unique(faces).astype(np.int64),
         surface_faces=mesh.surface_faces,
         cell_size=grid.pitch,
-        voxel_index=np.repeat(vox, 6, axis=0).astype(np.int32),
+        voxel_index=voxel_index,
         grid=VoxelGrid(occ, origin, grid.pitch),
     )
+    return peel_template(template)[0] if peel else template
+
+
+def peel_template(template: Template, allowed: np.ndarray | None = None) -> tuple[Template, np.ndarray]:
+    """The template less the tets :func:`peel_surface_tets` removes, unused vertices dropped.
+
+    Args:
+        template: A template (e.g. from :func:`voxels_to_tets`).
+        allowed: (T,) bool, tets that may be removed (``None``: all).
+
+    Returns:
+        ``(template, old_to_new)``: the peeled template and, per old vertex, its new index or -1, (V,) int64.
+    """
+    mesh = template.mesh
+    kept = peel_surface_tets(mesh.tets, allowed=allowed)
+    alive, tets = np.unique(mesh.tets[kept], return_inverse=True)
+    tets = tets.reshape(-1, 4)
+    old_to_new = np.full(len(mesh.points), -1, dtype=np.int64)
+    old_to_new[alive] = np.arange(len(alive))
+    faces = boundary_faces(tets)
+    out = TetMesh(mesh.points[alive], tets, faces)
+    return Template(mesh=out, surface_vertices=np.unique(faces).astype(np.int64), surface_faces=out.surface_faces,
+                    cell_size=template.cell_size, voxel_index=template.voxel_index[kept],
+                    grid=template.grid), old_to_new

@@ -136,3 +136,50 @@ def test_placement_in_space():
     np.testing.assert_allclose(tp.mesh.points.min(0), [10.5, 20.5, 30.5])
     np.testing.assert_allclose(tp.mesh.points.max(0), [11.0, 21.0, 31.0])
     assert tp.cell_size == 0.5
+
+
+def _ball_grid(n=14, r=5.3):
+    c = (np.indices((n, n, n)) + 0.5 - n / 2)
+    return (c ** 2).sum(axis=0) < r * r
+
+
+def test_peel_removes_four_surface_vertex_tets_and_keeps_a_manifold_boundary():
+    """Peeling a voxel ball leaves no tet with four surface vertices, a closed manifold boundary of the same
+    Euler characteristic, the same surface vertices, positive tets, and conforming faces."""
+    from nvmg_warp.tetra import peel_template
+
+    grid = VoxelGrid(_ball_grid(), np.zeros(3), 1.0)
+    tpl = voxels_to_tets(grid)
+    on = np.zeros(len(tpl.mesh.points), bool)
+    on[tpl.surface_vertices] = True
+    before = int(on[tpl.mesh.tets].all(axis=1).sum())
+    assert before > 0
+    peeled, old_to_new = peel_template(tpl)
+    topo = check_conforming(peeled)
+    assert topo["euler_characteristic"] == 2
+    on2 = np.zeros(len(peeled.mesh.points), bool)
+    on2[peeled.surface_vertices] = True
+    assert int(on2[peeled.mesh.tets].all(axis=1).sum()) == 0
+    assert len(tpl.mesh.tets) - len(peeled.mesh.tets) == before
+    # no remaining vertex changed side (spike apexes of three-face tets go away entirely)
+    alive = old_to_new >= 0
+    np.testing.assert_array_equal(on[alive], on2[old_to_new[alive]])
+    np.testing.assert_array_equal(peeled.mesh.points, tpl.mesh.points[alive])
+    assert len(peeled.voxel_index) == len(peeled.mesh.tets)
+
+
+def test_peel_respects_allowed_and_the_flag():
+    from nvmg_warp.tetra import peel_surface_tets
+
+    grid = VoxelGrid(_ball_grid(10, 3.9), np.zeros(3), 1.0)
+    tpl = voxels_to_tets(grid)
+    assert peel_surface_tets(tpl.mesh.tets, allowed=np.zeros(len(tpl.mesh.tets), bool)).all()
+    assert len(voxels_to_tets(grid, peel=True).mesh.tets) < len(tpl.mesh.tets)
+    box = voxels_to_tets(VoxelGrid(box_grid_local(), np.zeros(3), 1.0), peel=True)
+    check_conforming(box)
+
+
+def box_grid_local():
+    occ = np.zeros((7, 7, 7), bool)
+    occ[1:6, 1:5, 1:4] = True
+    return occ

@@ -281,3 +281,20 @@ def test_step_bound_matches_reference_lower_bound(device, mesh):
     va = wp.zeros(len(x), dtype=float, device=device)
     barrier.launch_tet_step_bound_vertex(vec3(x, device), vec3(dirn, device), i32(t, device), 0.1, 1.0, va)
     assert (va.numpy() >= float(alpha.numpy()[0]) - 1e-7).all() and va.numpy().min() < 1.0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_relaxed_queries_match_numpy(mesh, device):
+    """q_s = v_s + r w_s (mean of the surface neighbours - v_s), per surface vertex, float64 numpy reference."""
+    tpl, x = small_template()
+    s = tpl.surface_vertices
+    off, nb = neighbor_csr(face_edges(tpl.surface_faces.astype(np.int64)), s, len(x))
+    rng = np.random.default_rng(3)
+    w = rng.uniform(0.0, 1.0, len(s)).astype(np.float32)
+    out = wp.zeros(len(s), dtype=wp.vec3, device=device)
+    projection.launch_relaxed_queries(vec3(x, device), i32(s, device), i32(off, device), i32(nb, device), 0.7,
+                                      wp.array(w, dtype=float, device=device), out)
+    xf = _f32(x)
+    mean = np.stack([xf[nb[off[k]:off[k + 1]]].mean(axis=0) for k in range(len(s))])
+    expect = xf[s] + 0.7 * w[:, None].astype(np.float64) * (mean - xf[s])
+    np.testing.assert_allclose(out.numpy(), expect, rtol=1e-5, atol=1e-5)

@@ -1,0 +1,278 @@
+"""Surface fidelity of the mesher (issue 13): Chamfer, Hausdorff, sharp features, thin parts, tet quality.
+
+Composes the stages as ``pipeline.mesh_surface`` does (voxelize -> [thin-part fix] -> template ->
+[feature-aware targets] -> deform -> measure), so the levers can be switched from the command line
+before the pipeline wires them.  Prints one row per mesh and the median and worst of each figure.
+
+    python benchmarks/fidelity.py [--meshes DIR_OR_FILES ...] [--cad] [--resolution 32]
+        [--targets closest|feature] [--thin] [--set key=value ...] [--json out.json]
+
+``--cad`` adds the sharp-edged parts made here with manifold3d (a rotated cube, a gear, a lego-like
+brick, a thin rod and a thin plate); for those the sharp-feature figure (the largest distance from a
+point of an input edge with a normal turn > 60 deg to the output surface, in cells) and the thin-part
+figures are printed as well.  Lengths are in units of the input's longest bounding-box side (the unit
+box), except the ``/cell`` columns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+DEV = "/work/shared/data/dev-meshes"
+
+
+# ------------------------------------------------------------------------------------------- shapes
+
+
+def _manifold_mesh(m) -> tuple[np.ndarray, np.ndarray]:
+    mm = m.to_mesh()
+    return np.asarray(mm.vert_properties[:, :3], dtype=np.float64), np.asarray(mm.tri_verts, dtype=np.int64)
+
+
+def cad_shapes() -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Sharp-edged test parts (manifold3d): name -> (vertices (n,3) f64, faces (m,3) int64), ~unit size."""
+    from manifold3d import CrossSection, Manifold
+
+    out = {}
+    cube = Manifold.cube([1.0, 1.0, 1.0], center=True)
+    out["cube_rot"] = _manifold_mesh(cube.rotate([23.0, 31.0, 17.0]))
+    # gear: 12 trapezoidal teeth on a disc, extruded, axis tilted off the grid
+    n_teeth, r_root, r_tip = 12, 0.38, 0.5
+    pts = []
+    for i in range(n_teeth):
+        a0 = 2 * np.pi * i / n_teeth
+        w = 2 * np.pi / n_teeth
+        for frac, r in ((0.0, r_root), (0.2, r_tip), (0.45, r_tip), (0.65, r_root)):
+            a = a0 + frac * w
+            pts.append((r * np.cos(a), r * np.sin(a)))
+    gear = Manifold.extrude(CrossSection([pts]), 0.3).translate([0, 0, -0.15])
+    gear = gear - Manifold.cylinder(0.5, 0.12, 0.12, 48).translate([0, 0, -0.25])
+    out["gear"] = _manifold_mesh(gear.rotate([11.0, 7.0, 0.0]))
+    # lego-like brick: 2x4 studs on a box, hollow underneath
+    body = Manifold.cube([1.0, 0.5, 0.3]).translate([-0.5, -0.25, 0.0])
+    hollow = Manifold.cube([0.9, 0.4, 0.22]).translate([-0.45, -0.2, -0.01])
+    brick = body - hollow
+    for i in range(4):
+        for j in range(2):
+            brick = brick + Manifold.cylinder(0.08, 0.075, 0.075, 32).translate([-0.375 + 0.25 * i,
+                                                                                 -0.125 + 0.25 * j, 0.3])
+    out["brick"] = _manifold_mesh(brick.rotate([0.0, 0.0, 9.0]))
+    # thin parts: a plate 0.02 thick (0.6 cell at 32^3) and a rod 0.025 across, on a block
+    plate = Manifold.cube([1.0, 0.8, 0.02], center=True)
+    out["thin_plate"] = _manifold_mesh(plate.rotate([0.0, 0.0, 5.0]))
+    rod = Manifold.cylinder(1.0, 0.0125, 0.0125, 24).rotate([0.0, 90.0, 0.0]).translate([-0.5, 0.0, 0.1])
+    block = Manifold.cube([0.3, 0.3, 0.3], center=True).translate([-0.35, 0.0, 0.0])
+    out["thin_rod"] = _manifold_mesh(rod + block)
+    return out
+
+
+# ------------------------------------------------------------------------------------------ measures
+
+
+def sharp_edges(v: np.ndarray, f: np.ndarray, angle_deg: float = 60.0) -> np.ndarray:
+    """Edges whose two faces' normals turn by more than ``angle_deg``, shape (k, 2, 3) endpoints, f64."""
+    from nvmg_warp.optim import adjacent_face_pairs
+    from nvmg_warp.quality import face_normals
+
+    n = face_normals(v, f)
+    pairs = adjacent_face_pairs(f)
+    if len(pairs) == 0:
+        return np.zeros((0, 2, 3))
+    cos = np.einsum("ij,ij->i", n[pairs[:, 0]], n[pairs[:, 1]])
+    sharp = pairs[cos < np.cos(np.radians(angle_deg))]
+    out = []
+    for a, b in sharp:
+        shared = np.intersect1d(f[a], f[b])
+        if len(shared) == 2:
+            out.append(v[shared])
+    return np.asarray(out).reshape(-1, 2, 3)
+
+
+def feature_error(edges: np.ndarray, out_v, out_f, spacing: float) -> float:
+    """Largest distance from points on ``edges`` (every ``spacing``) to the surface ``(out_v, out_f)``."""
+    from nvmg_warp.closest import SurfaceClosestPoint
+
+    if len(edges) == 0:
+        return float("nan")
+    pts = []
+    for a, b in edges:
+        k = max(int(np.ceil(np.linalg.norm(b - a) / spacing)), 1)
+        t = np.linspace(0.0, 1.0, k + 1)[:, None]
+        pts.append(a + t * (b - a))
+    p = np.concatenate(pts)
+    c = SurfaceClosestPoint(out_v, out_f, device="cpu")(p)
+    return float(np.linalg.norm(c - p, axis=1).max())
+
+
+def hausdorff(a, b, *, samples=20000, seed=0) -> float:
+    """Symmetric Hausdorff distance (samples plus vertices of both), the reference ``b``'s buried faces left out."""
+    from nvmg_warp.closest import SurfaceClosestPoint
+    from nvmg_warp.quality import buried_faces, sample_surface
+
+    pa = np.concatenate([sample_surface(*a, samples, seed=seed), np.asarray(a[0])[np.unique(a[1])]])
+    pb, fb = sample_surface(*b, samples, seed=seed + 1, return_faces=True)
+    buried = buried_faces(np.asarray(b[0], np.float64), np.asarray(b[1]))
+    keep = ~buried[fb]
+    if keep.sum() >= max(16, samples // 100):
+        pb = pb[keep]
+        bf = np.asarray(b[1])[~buried]
+    else:
+        bf = np.asarray(b[1])
+    pb = np.concatenate([pb, np.asarray(b[0])[np.unique(bf)]])
+    da = np.linalg.norm(SurfaceClosestPoint(*b, device="cpu")(pa) - pa, axis=1).max()
+    db = np.linalg.norm(SurfaceClosestPoint(*a, device="cpu")(pb) - pb, axis=1).max()
+    return float(max(da, db))
+
+
+def two_thick_fraction(points, tets, surface_vertices) -> float:
+    """Fraction of tets with at least one interior vertex (a slab one tet thick has none)."""
+    interior = np.ones(len(points), dtype=bool)
+    interior[surface_vertices] = False
+    return float(interior[tets].any(axis=1).mean())
+
+
+# ------------------------------------------------------------------------------------------ pipeline
+
+
+def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=False):
+    """Voxelize -> template -> deform (as ``pipeline.mesh_surface``) with the levers; returns dict of figures."""
+    import warp as wp
+
+    from nvmg_warp import quality as q
+    from nvmg_warp.closest import SurfaceClosestPoint
+    from nvmg_warp.optim import deform
+    from nvmg_warp.surface import validate_surface
+    from nvmg_warp.tetra import voxels_to_tets
+    from nvmg_warp.voxelize import voxelize_mesh
+
+    t0 = time.perf_counter()
+    v, f = validate_surface(v, f)
+    grid = voxelize_mesh(v, f, resolution, device=device)
+    if thin:
+        from nvmg_warp.thin import thicken_thin_parts
+
+        grid = thicken_thin_parts(grid, v, f, device=device)
+    if targets in ("feature", "flat"):  # the levers of nvmg_warp.targets (peel by flat targets, features)
+        from nvmg_warp.targets import fit_template
+
+        tpl, closest = fit_template(grid, v, f, device=device, features=targets == "feature")
+    else:
+        tpl = voxels_to_tets(grid, peel=peel)
+        closest = SurfaceClosestPoint(v, f, device=device)
+    t1 = time.perf_counter()
+    res = deform(tpl, closest, config=config, device=device, seed=seed)
+    wp.synchronize()
+    t2 = time.perf_counter()
+    p, tets, sf = res.points, tpl.mesh.tets, tpl.surface_faces
+    extent = float(np.ptp(v[np.unique(f)], axis=0).max())
+    cell = tpl.cell_size / extent
+    det = np.einsum("ij,ij->i", p[tets[:, 1]] - p[tets[:, 0]],
+                    np.cross(p[tets[:, 2]] - p[tets[:, 0]], p[tets[:, 3]] - p[tets[:, 0]]))
+    row = dict(tets=len(tets), inverted=int((det <= 0).sum()),
+               tet_ar_max=float(q.tet_aspect_ratio(p, tets).max()),
+               dih_min=float(q.dihedral_angles(p, tets).min()),
+               tri_ar_mean=float(q.tri_aspect_ratio(p, sf).mean()),
+               self_int=int(len(q.self_intersections(p, sf))),
+               chamfer=q.chamfer_distance((p, sf), (v, f)),
+               hausdorff=hausdorff((p, sf), (v, f)) / extent,
+               cell=cell, deform_s=t2 - t1, mesh_s=t2 - t0)
+    row["hausdorff_cells"] = row["hausdorff"] / cell
+    return row, (p, tets, sf, tpl)
+
+
+def _parse_set(items):
+    from nvmg_warp.config import DeformConfig
+
+    out = {}
+    types = {k: type(getattr(DeformConfig(), k)) for k in DeformConfig.__dataclass_fields__}
+    for it in items or []:
+        k, _, val = it.partition("=")
+        t = types[k]
+        out[k] = (val.lower() in ("1", "true", "yes")) if t is bool else t(val)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--meshes", nargs="*", default=None, help="folders or .obj files (default: the dev meshes)")
+    ap.add_argument("--no-dev", action="store_true", help="do not add the dev meshes by default")
+    ap.add_argument("--cad", action="store_true", help="add the manifold3d CAD/thin parts")
+    ap.add_argument("--only", nargs="*", default=None, help="keep meshes whose name contains one of these")
+    ap.add_argument("--resolution", type=int, default=32)
+    ap.add_argument("--targets", choices=("closest", "flat", "feature"), default="closest")
+    ap.add_argument("--thin", action="store_true", help="thicken thin parts (nvmg_warp.thin)")
+    ap.add_argument("--peel", action="store_true", help="voxels_to_tets(peel=True)")
+    ap.add_argument("--set", nargs="*", default=None, help="DeformConfig overrides key=value")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    import warp as wp
+
+    wp.config.log_level = 30
+    wp.config.quiet = True
+    from nvmg_warp.config import DeformConfig
+    from nvmg_warp.surface import load_surface
+
+    cfg = DeformConfig().replace(**_parse_set(args.set))
+    items: list[tuple[str, np.ndarray, np.ndarray]] = []
+    paths = []
+    for m in (args.meshes if args.meshes is not None else ([] if args.no_dev else [DEV])):
+        p = Path(m)
+        paths += sorted(p.glob("*.obj")) if p.is_dir() else [p]
+    for p in paths:
+        v, f = load_surface(p)
+        items.append((p.stem.replace("pybullet__", ""), v, f))
+    if args.cad:
+        items += [(k, *vf) for k, vf in cad_shapes().items()]
+    if args.only:
+        items = [it for it in items if any(s in it[0] for s in args.only)]
+    rows = []
+    for name, v, f in items:
+        row, (p, tets, sf, tpl) = mesh_one(v, f, resolution=args.resolution, config=cfg, targets=args.targets,
+                                           thin=args.thin, device=args.device, seed=args.seed, peel=args.peel)
+        row["mesh"] = name
+        edges = sharp_edges(v, f) if name in ("cube_rot", "gear", "brick") else np.zeros((0, 2, 3))
+        if len(edges):
+            row["feature_cells"] = feature_error(edges, p, sf, 0.05 * tpl.cell_size) / tpl.cell_size
+        if name.startswith("thin_"):
+            row["two_thick"] = two_thick_fraction(p, tets, tpl.surface_vertices)
+        rows.append(row)
+        print(f"{name:28s} tets {row['tets']:6d} inv {row['inverted']} AR {row['tet_ar_max']:.2f} "
+              f"dih {row['dih_min']:.1f} triAR {row['tri_ar_mean']:.3f} SI {row['self_int']} "
+              f"CD {row['chamfer']:.2e} HD {row['hausdorff_cells']:.2f} cells"
+              + (f" feat {row['feature_cells']:.2f} cells" if "feature_cells" in row else "")
+              + (f" 2-thick {row['two_thick']:.2f}" if "two_thick" in row else "")
+              + f" deform {row['deform_s']:.2f}s mesh {row['mesh_s']:.2f}s", flush=True)
+    print(f"\nresolution {args.resolution}, targets {args.targets}, thin {args.thin}, peel {args.peel}, "
+          f"overrides {args.set or {}}; "
+          f"{os.cpu_count()} cores (shared, under load)")
+    print("| figure | median | worst |\n|---|---|---|")
+    spec = [("inverted tets", "inverted", max, "{:.0f}"), ("tet AR max", "tet_ar_max", max, "{:.2f}"),
+            ("min dihedral [deg]", "dih_min", min, "{:.1f}"), ("tri AR mean", "tri_ar_mean", max, "{:.3f}"),
+            ("self-int. pairs", "self_int", max, "{:.0f}"), ("Chamfer [unit box]", "chamfer", max, "{:.2e}"),
+            ("Hausdorff [cells]", "hausdorff_cells", max, "{:.2f}"),
+            ("sharp-feature error [cells]", "feature_cells", max, "{:.2f}"),
+            ("two-tets-thick fraction", "two_thick", min, "{:.2f}"),
+            ("deform [s]", "deform_s", max, "{:.2f}"), ("voxelize..deform [s]", "mesh_s", max, "{:.2f}")]
+    for label, key, worst, fmt in spec:
+        vals = [r[key] for r in rows if key in r]
+        if vals:
+            wr = worst(range(len(vals)), key=lambda i: vals[i])
+            names = [r["mesh"] for r in rows if key in r]
+            print(f"| {label} | {fmt.format(float(np.median(vals)))} | {fmt.format(vals[wr])} ({names[wr]}) |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    raise SystemExit(main())
