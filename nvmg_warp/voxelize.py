@@ -248,6 +248,8 @@ def voxelize_mesh(vertices, faces, resolution: int | None = None, *, pitch: floa
             origin_local = origin_local - pitch * float(phase) * np.array([1.0, 1.0 / golden, 1.0 / golden**2])
             shape = tuple(int(n) + 1 for n in shape)
     else:
+        if phase:
+            raise InvalidVoxelError(f"phase {phase!r} needs pitch= (a resolution grid is placed by the bounding box)")
         r = 32 if resolution is None else resolution
         if not _is_int(r) or r < 2:
             raise InvalidVoxelError(f"resolution must be an int >= 2, got {resolution!r}")

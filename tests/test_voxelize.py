@@ -177,3 +177,20 @@ def test_template_memory_estimate_scales_and_refuses_absurd_sizes():
     for bad in (0, -3, 2.5, "32", (4, 4), True):
         with pytest.raises(InvalidVoxelError):
             template_memory_bytes(bad)
+
+
+def test_phase_shifts_the_pitch_grid_and_is_validated():
+    s = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+    base = voxelize_mesh(s.vertices, s.faces, pitch=0.25, device="cpu")
+    shifted = voxelize_mesh(s.vertices, s.faces, pitch=0.25, phase=0.4, device="cpu")
+    golden = (1 + 5**0.5) / 2
+    np.testing.assert_allclose(base.origin - shifted.origin, 0.25 * 0.4 * np.array([1, 1 / golden, 1 / golden**2]))
+    assert shifted.resolution == tuple(n + 1 for n in base.resolution)
+    # the same shape, sampled elsewhere: similar volume, different voxels
+    assert shifted.filled_count == pytest.approx(base.filled_count, rel=0.15)
+    assert not np.array_equal(shifted.occupancy[:-1, :-1, :-1], base.occupancy)
+    for phase in (1.0, -0.1, float("nan")):
+        with pytest.raises(InvalidVoxelError, match="phase must be in"):
+            voxelize_mesh(s.vertices, s.faces, pitch=0.25, phase=phase, device="cpu")
+    with pytest.raises(InvalidVoxelError, match="needs pitch"):
+        voxelize_mesh(s.vertices, s.faces, 16, phase=0.3, device="cpu")
