@@ -3,8 +3,8 @@
 Warp prints its initialisation banner ("Warp 1.x initialized: ...") and one "Module ... load on
 device ... took ..." line per kernel module to *stdout* at its default log level (``LOG_INFO``).  A
 library must not write to stdout, so every nvmg-warp module that initialises Warp goes through
-:func:`init_warp`, which raises the threshold to ``LOG_WARNING`` first; warnings and errors still reach
-stderr.
+:func:`init_warp`, which raises the threshold to ``LOG_WARNING`` first (sets ``wp.config.quiet`` on
+older Warp versions); warnings and errors still reach stderr.
 """
 
 from __future__ import annotations
@@ -27,9 +27,12 @@ def init_warp(*, quiet: bool = True):
     """
     import warp as wp
 
-    if quiet and wp.config.log_level < wp.LOG_WARNING:
+    if quiet:
         # set before wp.init(): the banner is printed from inside it
-        wp.config.log_level = wp.LOG_WARNING
+        if hasattr(wp.config, "log_level"):  # recent Warp (1.20 here): a log-level threshold
+            wp.config.log_level = max(wp.config.log_level, getattr(wp, "LOG_WARNING", 30))
+        if hasattr(wp.config, "quiet"):  # older Warp (the project allows >= 1.5; 1.9 has it): a flag
+            wp.config.quiet = True
     if quiet and not _INITIALISED:
         _init_without_driver_notice(wp)
     else:
