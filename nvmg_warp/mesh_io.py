@@ -28,7 +28,7 @@ def load_tet_mesh(path: str | os.PathLike) -> TetMesh:
 
     path = Path(path)
     if not path.is_file():
-        raise InvalidMeshError(f"{path}: no such file")
+        raise InvalidMeshError(f"{path}: " + ("not a regular file" if path.exists() else "no such file"))
     if path.stat().st_size == 0:
         raise InvalidMeshError(f"{path}: file is empty")
     try:

@@ -52,7 +52,7 @@ def load_surface(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
 
     path = Path(path)
     if not path.is_file():
-        raise InvalidMeshError(f"{path}: no such file")
+        raise InvalidMeshError(f"{path}: " + ("not a regular file" if path.exists() else "no such file"))
     suffix = path.suffix.lower()
     if suffix not in SURFACE_SUFFIXES:
         raise InvalidMeshError(f"{path}: unsupported surface format {path.suffix!r} "

@@ -246,8 +246,15 @@ def test_missing_and_directory_paths(tmp_path):
     with pytest.raises(InvalidMeshError, match="no such file"):
         load_surface(tmp_path / "missing.obj")
     (tmp_path / "dir.obj").mkdir()
-    with pytest.raises(InvalidMeshError, match="no such file"):
+    with pytest.raises(InvalidMeshError, match="dir.obj: not a regular file"):
         load_surface(tmp_path / "dir.obj")
+    from nvmg_warp.mesh_io import load_tet_mesh
+
+    (tmp_path / "dir.msh").mkdir()
+    with pytest.raises(InvalidMeshError, match="dir.msh: not a regular file"):
+        load_tet_mesh(tmp_path / "dir.msh")
+    with pytest.raises(InvalidMeshError, match="no such file"):
+        load_tet_mesh(tmp_path / "missing.msh")
 
 
 @pytest.mark.parametrize(("records", "faces"), [
