@@ -146,7 +146,7 @@ class Example:
         x = self.bunny_points()
         assert np.isfinite(x).all() and np.isfinite(self.data.qpos).all(), "non-finite state"
         assert self.watch.min_ratio > 0, f"a tet inverted (min volume ratio {self.watch.min_ratio:.3f})"
-        assert len(self.hold) >= 5, f"run too short to reach the hold ({len(self.hold)} hold frames; use --iters >= 40)"
+        assert len(self.hold) >= 10, f"run too short to check the hold ({len(self.hold)} frames; use --iters >= 30)"
         s = self.summary()
         lifted = 0.5 * self.lift_height
         assert abs(self.hold[-1][1] - self.lift_height) < 0.1 * self.lift_height, \

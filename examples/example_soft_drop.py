@@ -6,6 +6,7 @@
 #
 # Run:
 #   python examples/example_soft_drop.py --headless --iters 100 --output-dir out/drop
+#   python examples/example_soft_drop.py --headless --test --iters 15 --target-tets 300     (CI)
 #   MUJOCO_GL=egl python examples/example_soft_drop.py --device cuda:0 --headless   (GPU machine)
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import FlexVolumeWatch, StripRecorder, make_parser  # noqa: E402
+from _common import FlexVolumeWatch, StripRecorder, generate_sim_body, make_parser  # noqa: E402
 
 
 def peanut(radius: float = 0.04):
@@ -37,11 +38,9 @@ class Example:
     def __init__(self, *, device=None, output_dir="example_output", target_tets=400):
         import mujoco
 
-        from nvmg_warp.sim import generate_sim_body, write_sim_outputs
-
         self.output_dir = Path(output_dir)
         self.body = generate_sim_body(peanut(), target_tets=target_tets, device=device, name="peanut")
-        self.paths = write_sim_outputs(self.body, self.output_dir, "peanut")
+        self.paths = self.body.save(self.output_dir, "peanut")
         self.model = mujoco.MjModel.from_xml_path(str(self.paths["xml"]))
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
@@ -49,6 +48,7 @@ class Example:
         self.recorder = StripRecorder(self.model, camera="side")
         self.recorder.capture(self.data)
         self.frame = 0
+        self.min_z = np.inf  # lowest vertex over the run [m]
 
     def step(self):
         import mujoco
@@ -56,6 +56,7 @@ class Example:
         for _ in range(self.substeps):
             mujoco.mj_step(self.model, self.data)
         self.watch.update(self.data)
+        self.min_z = min(self.min_z, float(self.data.flexvert_xpos[:, 2].min()))
         self.frame += 1
         self.recorder.capture(self.data)
 
@@ -66,16 +67,19 @@ class Example:
 
     def test_final(self):
         x = self.data.flexvert_xpos
+        r = float(self.model.flex_radius[0])
         assert np.isfinite(x).all(), "non-finite state"
+        # the drop must have happened: the body reached the floor (rests one contact radius above it)
+        assert self.min_z < 2 * r, f"body never reached the floor (lowest vertex {self.min_z:.4f} m; run longer)"
         assert self.watch.min_ratio > 0, f"a tet inverted (min volume ratio {self.watch.min_ratio:.3f})"
-        assert x[:, 2].min() > -self.model.flex_radius[0], "body fell through the floor"
+        assert self.min_z > -r, f"body fell through the floor (lowest vertex {self.min_z:.4f} m)"
         warnings = [int(self.data.warning[i].number) for i in range(len(self.data.warning))]
         assert not any(warnings), f"MuJoCo warnings {warnings}"
 
 
 if __name__ == "__main__":
-    args = make_parser("Drop a soft body on a floor", iters=100).parse_args()
-    ex = Example(device=args.device, output_dir=args.output_dir)
+    args = make_parser("Drop a soft body on a floor", iters=100, target_tets=400).parse_args()
+    ex = Example(device=args.device, output_dir=args.output_dir, target_tets=args.target_tets)
     for _ in range(args.iters):
         ex.step()
     strip = ex.render()

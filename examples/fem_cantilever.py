@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import make_parser  # noqa: E402
+from _common import generate_sim_body, make_parser  # noqa: E402
 
 RHO, G, E, NU = 1000.0, 9.81, 1e5, 0.0
 LENGTH, WIDTH = 0.2, 0.04
@@ -38,7 +38,6 @@ class Example:
 
     def mesh_path(self, n: int) -> Path:
         from nvmg_warp.export import export
-        from nvmg_warp.sim import generate_sim_body
         from nvmg_warp.voxelize import VoxelGrid
 
         pitch = WIDTH / n
