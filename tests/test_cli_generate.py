@@ -32,7 +32,7 @@ def test_generate_cli_writes_npy_and_preview(tmp_path):
 
 @pytest.mark.parametrize("argv, message", [
     (["--category", "spaceship"], "unknown category"),
-    (["--category", "chair", "-n", "0"], "-n must be"),
+    (["--category", "chair", "-n", "0"], "argument -n: must be in"),
     (["--category", "chair", "--weights", "/nonexistent.pt"], "not found"),
 ])
 def test_generate_cli_bad_input_exits_2(tmp_path, capsys, argv, message):
