@@ -1,0 +1,114 @@
+"""MeshOptions: TOML tables and flags reach the files (material, contact, placement), and round-trip."""
+
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nvmg_warp.cli import main
+from nvmg_warp.errors import ConfigError
+from nvmg_warp.options import MeshOptions, Placement, load_options, options_to_toml
+
+DATA = Path(__file__).parent / "data"
+
+
+def test_toml_tables_and_round_trip():
+    text = """
+[mesh]
+target_tets = 900
+up = "y"
+scale = 0.05
+formats = ["gmsh22"]
+[deform]
+steps = 7
+[material]
+young = 2.5e5
+poisson = 0.4
+density = 1100.0
+dof = "trilinear"
+[contact]
+friction = 1.2
+solref = [0.004, 1.0]
+[placement]
+origin = "centroid"
+pos = [0.1, 0.2, 0.3]
+euler = [0, 0, 90]
+"""
+    o = load_options(text=text).validate(check_device=False)
+    assert (o.target_tets, o.up, o.scale, o.formats, o.deform.steps) == (900, "y", 0.05, ("gmsh22",), 7)
+    m = o.material
+    assert (m.young, m.poisson, m.density, m.dof, m.friction, m.solref) == (2.5e5, 0.4, 1100.0, "trilinear", 1.2,
+                                                                          (0.004, 1.0))
+    assert o.placement == Placement(origin="centroid", pos=(0.1, 0.2, 0.3), euler=(0.0, 0.0, 90.0))
+    again = load_options(text=options_to_toml(o)).validate(check_device=False)
+    assert again == o
+
+
+@pytest.mark.parametrize("text, match", [
+    ("[materials]\nyoung = 1.0\n", r"\[materials\]"),
+    ("[material]\nfriction = 1.0\n", r"material.friction"),  # a contact key in the material table
+    ("[contact]\nyoung = 1.0\n", r"contact.young"),
+    ("[placement]\norigin = 'top'\n", r"origin"),
+    ("[placement]\npos = [1, 2]\n", r"pos"),
+    ("[mesh]\nformats = 'vtu'\n", r"formats"),
+    ("[mesh]\nscale = true\n", r"scale"),
+])
+def test_toml_errors_name_the_key(text, match):
+    with pytest.raises(ConfigError, match=match):
+        load_options(text=text).validate(check_device=False)
+
+
+def test_placement_rotations_are_proper():
+    for pl in (Placement(euler=(10.0, -20.0, 30.0)), Placement(quat=(0.3, 0.1, -0.5, 0.2))):
+        r = pl.rotation()
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(r) == pytest.approx(1.0)
+    np.testing.assert_allclose(Placement(euler=(0, 0, 90)).rotation() @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(Placement(quat=(np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4))).rotation(),
+                               Placement(euler=(0, 0, 90)).rotation(), atol=1e-12)
+
+
+def test_material_contact_and_placement_flags_reach_mujoco(tmp_path, capsys):
+    """Flags -> MeshOptions -> body files; MuJoCo loads the written scene and body as they are."""
+    mujoco = pytest.importorskip("mujoco")
+    out = tmp_path / "o"
+    rc = main(["mesh", str(DATA / "racecar_meshes_cone.obj"), "-o", str(out), "--for-sim", "--scale", "0.2",
+               "--target-tets", "500", "--steps", "5", "--young", "3e5", "--poisson", "0.35", "--mass", "0.25",
+               "--friction", "1.1", "--pos", "0.5", "-0.25", "1.0", "--euler", "0", "0", "90", "--quiet", "--json"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out)["results"][0]
+    body = ET.parse(res["files"]["body_xml"]).getroot().find(".//flexcomp")
+    assert [float(x) for x in body.get("pos").split()] == [0.5, -0.25, 1.0]
+    assert float(body.get("mass")) == pytest.approx(0.25)
+    assert float(body.find("elasticity").get("young")) == 3e5
+    assert float(body.find("elasticity").get("poisson")) == 0.35
+    assert float(body.find("contact").get("friction").split()[0]) == 1.1
+    # the body frame's origin is the bottom centre: lowest point at z = 0 in the body frame
+    model = mujoco.MjModel.from_xml_path(res["files"]["body_xml"])
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    x = data.flexvert_xpos
+    assert x[:, 2].min() == pytest.approx(1.0, abs=1e-6)
+    np.testing.assert_allclose(0.5 * (x.min(0) + x.max(0))[:2], [0.5, -0.25], atol=1e-6)
+    q = json.loads(Path(res["files"]["quality"]).read_text())
+    frame = np.asarray(q["frame"])
+    assert frame.shape == (4, 4) and np.linalg.det(frame[:3, :3]) > 0
+    assert q["sim"]["mass_kg"] == pytest.approx(0.25)
+
+
+def test_generate_sim_body_keywords_override_options():
+    import trimesh
+
+    from nvmg_warp.pipeline import generate_sim_body
+
+    box = trimesh.creation.box(extents=(0.1, 0.06, 0.04))
+    opts = MeshOptions(resolution=6, placement=Placement(origin="input"))
+    b = generate_sim_body(box, opts, deform=False, check=False, young=5e5, density=500.0)
+    assert b.material.young == 5e5 and b.material.density == 500.0
+    np.testing.assert_allclose(0.5 * (b.points.min(0) + b.points.max(0)), 0.0, atol=0.02)
+    with pytest.raises(TypeError, match="colour"):
+        generate_sim_body(box, opts, deform=False, check=False, colour="red")
