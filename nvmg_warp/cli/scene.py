@@ -59,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
         raise NvmgError(f"--check-steps must be >= 0, got {args.check_steps}")
 
     def log(msg: str) -> None:
-        if not args.quiet and not args.json:
+        # progress for a person watching; kept off captured stderr, where errors are one line
+        if not args.quiet and not args.json and sys.stderr.isatty():
             print(msg, file=sys.stderr)
 
     scene = load_scene_toml(args.spec, device=args.device, log=log, seed=args.seed)

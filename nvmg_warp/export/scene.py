@@ -992,6 +992,8 @@ def scene_from_spec(spec: dict, *, base_dir: str | os.PathLike = ".", device: st
     scene = Scene(name=head.get("name", "scene"), options=opt, floor=bool(head.get("floor", True)),
                   floor_friction=float(head.get("floor_friction", 1.0)),
                   check_overlap=bool(head.get("check_overlap", True)))
+    # every table and key is checked before any body is meshed: bad input fails at once
+    softs = []
     for i, s in enumerate(_tables(spec, "soft")):
         where = f"[[soft]] #{i + 1}"
         _unknown(s, _SOFT_KEYS, where)
@@ -1000,9 +1002,6 @@ def scene_from_spec(spec: dict, *, base_dir: str | os.PathLike = ".", device: st
         mat_t, con_t = s.get("material", {}), s.get("contact", {})
         _unknown(mat_t, _MATERIAL_KEYS, f"{where} material")
         _unknown(con_t, _CONTACT_KEYS, f"{where} contact")
-        src = s["source"]
-        src_path = _resolve(base, src)
-        source = str(src_path) if src_path.exists() or Path(src).suffix else src
         fields_ = {k: (tuple(v) if isinstance(v, list) else v) for k, v in {**mat_t, **con_t}.items()}
         try:
             mat = FlexMaterial().with_(**fields_).validate()
@@ -1010,7 +1009,44 @@ def scene_from_spec(spec: dict, *, base_dir: str | os.PathLike = ".", device: st
             raise SceneError(f"{where}: {exc}") from exc
         if "scale" in s and "size" in s:
             raise SceneError(f"{where}: give scale or size, not both")
-        name = s.get("name") or Path(str(src)).stem
+        src = s["source"]
+        name = _check_name(s.get("name") or Path(str(src)).stem, f"{where} soft body")
+        if name in [n for n, *_ in softs]:
+            raise SceneError(f"duplicate name {name!r}: every body in a scene needs its own name")
+        if s.get("origin", "bottom") not in ORIGINS:
+            raise SceneError(f"{where}: origin must be one of {', '.join(ORIGINS)}, got {s['origin']!r}")
+        _vec3(s.get("pos", (0.0, 0.0, 0.0)), f"{where}: pos")
+        _orientation(s.get("quat"), s.get("euler"), where)
+        softs.append((name, where, s, mat))
+    for i, r in enumerate(_tables(spec, "rigid")):
+        where = f"[[rigid]] #{i + 1}"
+        _unknown(r, _RIGID_KEYS, where)
+        if "type" not in r or "name" not in r:
+            raise SceneError(f"{where}: needs name and type (one of {', '.join(RIGID_KINDS)})")
+        mesh = r.get("mesh")
+        if isinstance(mesh, str):
+            mesh = str(_resolve(base, mesh))
+        try:
+            _add_rigid_from_table(scene, r, mesh)
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, SceneError):
+                raise
+            raise SceneError(f"{where} ({r['name']}): {exc}") from exc
+    for i, g in enumerate(_tables(spec, "gripper")):
+        _unknown(g, _GRIPPER_KEYS, f"[[gripper]] #{i + 1}")
+        try:
+            scene.add_gripper(ParallelGripper(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in g.items()}))
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, SceneError):
+                raise
+            raise SceneError(f"[[gripper]] #{i + 1}: {exc}") from exc
+    for name, where, s, mat in softs:
+        if name in scene.names():
+            raise SceneError(f"duplicate name {name!r}: every body in a scene needs its own name")
+    for name, where, s, mat in softs:
+        src = s["source"]
+        src_path = _resolve(base, src)
+        source = str(src_path) if src_path.exists() or Path(src).suffix else src
         # only what the spec sets is passed on: an unset scale keeps the library's unit check
         # (a body over 10 m or 1 t without scale/size is refused)
         kwargs = {k: s[k] for k in ("resolution", "target_tets", "scale", "size", "up") if k in s}
@@ -1023,27 +1059,20 @@ def scene_from_spec(spec: dict, *, base_dir: str | os.PathLike = ".", device: st
             raise SceneError(f"{where} ({name}): {exc}") from exc
         scene.add_soft(body, name=name, pos=s.get("pos", (0.0, 0.0, 0.0)), quat=s.get("quat"), euler=s.get("euler"),
                        origin=s.get("origin", "bottom"), material=mat)
-    for i, r in enumerate(_tables(spec, "rigid")):
-        where = f"[[rigid]] #{i + 1}"
-        _unknown(r, _RIGID_KEYS, where)
-        if "type" not in r or "name" not in r:
-            raise SceneError(f"{where}: needs name and type (one of {', '.join(RIGID_KINDS)})")
-        mesh = r.get("mesh")
-        if isinstance(mesh, str):
-            mesh = str(_resolve(base, mesh))
-        scene.add_rigid(r["type"], name=r["name"], size=r.get("size"), pos=r.get("pos", (0.0, 0.0, 0.0)),
-                        quat=r.get("quat"), euler=r.get("euler"), joint=r.get("joint", "free"),
-                        axis=r.get("axis", (0.0, 0.0, 1.0)), kp=r.get("kp"), force_limit=r.get("force_limit"),
-                        ctrlrange=r.get("ctrlrange", (-1.0, 1.0)), damping=float(r.get("damping", 0.0)),
-                        gravcomp=bool(r.get("gravcomp", False)),
-                        mass=r.get("mass"), density=float(r.get("density", 1000.0)),
-                        friction=r.get("friction", (1.0, 0.005, 0.0001)), condim=int(r.get("condim", 3)),
-                        solref=r.get("solref"), solimp=r.get("solimp"), priority=int(r.get("priority", 0)),
-                        rgba=r.get("rgba", (0.6, 0.6, 0.65, 1.0)), mesh=mesh, scale=float(r.get("scale", 1.0)))
-    for i, g in enumerate(_tables(spec, "gripper")):
-        _unknown(g, _GRIPPER_KEYS, f"[[gripper]] #{i + 1}")
-        scene.add_gripper(ParallelGripper(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in g.items()}))
     return scene.validate()
+
+
+def _add_rigid_from_table(scene: Scene, r: dict, mesh) -> RigidObject:
+    """One ``[[rigid]]`` table (keys already checked) added to ``scene``."""
+    return scene.add_rigid(r["type"], name=r["name"], size=r.get("size"), pos=r.get("pos", (0.0, 0.0, 0.0)),
+                           quat=r.get("quat"), euler=r.get("euler"), joint=r.get("joint", "free"),
+                           axis=r.get("axis", (0.0, 0.0, 1.0)), kp=r.get("kp"), force_limit=r.get("force_limit"),
+                           ctrlrange=r.get("ctrlrange", (-1.0, 1.0)), damping=float(r.get("damping", 0.0)),
+                           gravcomp=bool(r.get("gravcomp", False)),
+                           mass=r.get("mass"), density=float(r.get("density", 1000.0)),
+                           friction=r.get("friction", (1.0, 0.005, 0.0001)), condim=int(r.get("condim", 3)),
+                           solref=r.get("solref"), solimp=r.get("solimp"), priority=int(r.get("priority", 0)),
+                           rgba=r.get("rgba", (0.6, 0.6, 0.65, 1.0)), mesh=mesh, scale=float(r.get("scale", 1.0)))
 
 
 def _tables(spec: dict, key: str) -> list[dict]:
