@@ -8,7 +8,7 @@ before the pipeline wires them.  Prints one row per mesh and the median and wors
         [--targets closest|feature] [--thin] [--set key=value ...] [--json out.json]
 
 ``--cad`` adds the sharp-edged parts made here with manifold3d (a rotated cube, a gear, a lego-like
-brick, a thin rod and a thin plate); for those the sharp-feature figure (the largest distance from a
+brick, a thin rod, a plate and a sheet); for those the sharp-feature figure (the largest distance from a
 point of an input edge with a normal turn > 60 deg to the output surface, in cells) and the thin-part
 figures are printed as well.  Lengths are in units of the input's longest bounding-box side (the unit
 box), except the ``/cell`` columns.
@@ -67,6 +67,8 @@ def cad_shapes() -> dict[str, tuple[np.ndarray, np.ndarray]]:
     # thin parts: a plate 0.02 thick (0.6 cell at 32^3) and a rod 0.025 across, on a block
     plate = Manifold.cube([1.0, 0.8, 0.02], center=True)
     out["thin_plate"] = _manifold_mesh(plate.rotate([0.0, 0.0, 5.0]))
+    sheet = Manifold.cube([1.0, 0.8, 0.01], center=True)  # 0.3 cell at 32^3: one voxel layer
+    out["thin_sheet"] = _manifold_mesh(sheet.rotate([0.0, 0.0, 5.0]))
     rod = Manifold.cylinder(1.0, 0.0125, 0.0125, 24).rotate([0.0, 90.0, 0.0]).translate([-0.5, 0.0, 0.1])
     block = Manifold.cube([0.3, 0.3, 0.3], center=True).translate([-0.35, 0.0, 0.0])
     out["thin_rod"] = _manifold_mesh(rod + block)
