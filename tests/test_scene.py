@@ -279,3 +279,19 @@ def test_cli_scene_writes_and_reports(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown kind 'cone'" in err[0]
     assert not (tmp_path / "bad").exists()
+
+
+def test_cli_help_example_is_a_valid_scene(tmp_path):
+    """The SPEC.toml printed by ``nvmg-warp scene --help`` builds and writes (bunny at 300 tets)."""
+    from pathlib import Path
+
+    from nvmg_warp.cli.scene import EPILOG
+
+    bunny = Path(__file__).resolve().parents[1] / "nvmg_warp" / "assets" / "meshes" / "bunny.obj"
+    text = "\n".join(line[2:] for line in EPILOG.splitlines()[1:])
+    text = text.replace('"bunny.obj"', f'"{bunny.as_posix()}"').replace("target_tets = 1500", "target_tets = 300")
+    (tmp_path / "s.toml").write_text(text)
+    scene = load_scene_toml(tmp_path / "s.toml")
+    paths = scene.write(tmp_path / "out", check_steps=5)
+    model = mujoco.MjModel.from_xml_path(str(paths["xml"]))
+    assert model.nflex == 1 and model.nu == 3 and model.body("block").id > 0

@@ -31,9 +31,11 @@ example SPEC.toml:
   type = "box"                  # box sphere capsule cylinder ellipsoid mesh
   size = [0.02, 0.02, 0.02]     # MuJoCo size (half-extents)
   pos = [0.1, 0, 0.02]
-  [[gripper]]
-  pos = [0, 0, 0.035]
-  opening = 0.055
+  [[gripper]]                   # two fingers closing along x, a lift; actuators NAME_lift/_left/_right
+  pos = [0, 0, 0.035]           # grasp centre [m]
+  opening = 0.055               # open gap between the pads [m]
+  reach = 0.045                 # palm height above the grasp centre [m]
+  finger_force = 5.0            # per-finger force limit [N]
 """
 
 
