@@ -295,3 +295,26 @@ def test_cli_help_example_is_a_valid_scene(tmp_path):
     paths = scene.write(tmp_path / "out", check_steps=5)
     model = mujoco.MjModel.from_xml_path(str(paths["xml"]))
     assert model.nflex == 1 and model.nu == 3 and model.body("block").id > 0
+
+
+def test_tet_mesh_sources_are_used_as_they_are(tmp_path, cube):
+    """A finished .msh (e.g. ``mesh --for-sim`` output) is placed without remeshing; inverted order is flipped."""
+    from nvmg_warp.export import export
+    from nvmg_warp.export.scene import load_tet_body
+    from nvmg_warp.mesh import TetMesh
+
+    export(TetMesh(cube.points, cube.tets, cube.surface_faces), tmp_path / "c.msh", "gmsh")
+    export(TetMesh(cube.points * 100.0, cube.tets[:, [0, 2, 1, 3]], None), tmp_path / "flipped_cm.vtu", "vtu")
+    spec = tmp_path / "s.toml"
+    spec.write_text('[[soft]]\nsource = "c.msh"\n[[soft]]\nsource = "flipped_cm.vtu"\nscale = 0.01\n'
+                    'pos = [0.1, 0, 0]\n')
+    scene = load_scene_toml(spec)
+    assert [len(s.tets) for s in scene.soft] == [cube.tet_count, cube.tet_count]
+    np.testing.assert_allclose(np.ptp(scene.soft[1].points, axis=0), np.ptp(cube.points, axis=0), rtol=1e-12)
+    model = mujoco.MjModel.from_xml_path(str(scene.write(tmp_path / "out")["xml"]))
+    assert model.nflex == 2
+    spec.write_text('[[soft]]\nsource = "c.msh"\ntarget_tets = 100\n')
+    with pytest.raises(SceneError, match="target_tets: a tet mesh source is used as it is"):
+        load_scene_toml(spec)
+    with pytest.raises(NvmgError, match="no such file"):
+        load_tet_body(tmp_path / "none.msh")

@@ -35,10 +35,14 @@ from nvmg_warp.errors import ConfigError, ExportError
 from .mjcf import FlexMaterial, SceneOptions, contact_for_body, flexcomp_element
 
 __all__ = ["Scene", "SceneError", "SoftPlacement", "RigidObject", "ParallelGripper", "GripperControl",
-           "RIGID_KINDS", "ORIGINS", "JOINTS", "euler_to_quat", "quat_to_matrix", "load_scene_toml", "scene_from_spec"]
+           "RIGID_KINDS", "ORIGINS", "JOINTS", "TET_SUFFIXES", "load_tet_body", "euler_to_quat", "quat_to_matrix",
+           "load_scene_toml", "scene_from_spec"]
 
 #: Rigid geom kinds and the length of their MuJoCo ``size``.
 RIGID_KINDS = {"box": 3, "sphere": 1, "capsule": 2, "cylinder": 2, "ellipsoid": 3, "mesh": 0}
+
+#: Soft-body sources read as finished tet meshes (``mesh --for-sim`` output, other meshers' files).
+TET_SUFFIXES = (".msh", ".vtu", ".vtk", ".mesh", ".inp")
 
 #: How a rigid object is attached: a free joint, welded to the world, or a slide (optionally actuated).
 JOINTS = ("free", "fixed", "slide")
@@ -1050,16 +1054,73 @@ def scene_from_spec(spec: dict, *, base_dir: str | os.PathLike = ".", device: st
         # only what the spec sets is passed on: an unset scale keeps the library's unit check
         # (a body over 10 m or 1 t without scale/size is refused)
         kwargs = {k: s[k] for k in ("resolution", "target_tets", "scale", "size", "up") if k in s}
-        if log is not None:
-            log(f"meshing {name} from {src}")
         try:
-            body = generate_sim_body(source, device=device, seed=int(s.get("seed", seed)),
-                                     deform=bool(s.get("deform", True)), name=name, material=mat, **kwargs)
+            if Path(source).suffix.lower() in TET_SUFFIXES:
+                extra = sorted(set(kwargs) - {"scale", "size"}) + (["deform"] if "deform" in s else [])
+                if extra:
+                    raise SceneError(f"{', '.join(extra)}: a tet mesh source is used as it is (only scale or size)")
+                if log is not None:
+                    log(f"reading {name} from {src}")
+                body = load_tet_body(source, name=name, material=mat, scale=kwargs.get("scale"),
+                                     size=kwargs.get("size"))
+            else:
+                if log is not None:
+                    log(f"meshing {name} from {src}")
+                body = generate_sim_body(source, device=device, seed=int(s.get("seed", seed)),
+                                         deform=bool(s.get("deform", True)), name=name, material=mat, **kwargs)
         except (TypeError, ValueError, NvmgError) as exc:  # name the body whose settings failed
             raise SceneError(f"{where} ({name}): {exc}") from exc
         scene.add_soft(body, name=name, pos=s.get("pos", (0.0, 0.0, 0.0)), quat=s.get("quat"), euler=s.get("euler"),
                        origin=s.get("origin", "bottom"), material=mat)
     return scene.validate()
+
+
+def load_tet_body(path: str | os.PathLike, *, name: str | None = None, material: FlexMaterial | None = None,
+                  scale: float | None = None, size: float | None = None):
+    """A :class:`~nvmg_warp.sim.SimBody` from a finished tet mesh file (any meshio volume format).
+
+    The tets are used as they are (no remeshing): welded, the largest face-connected part kept and
+    slivers refused (:func:`~nvmg_warp.topology.prepare_sim_mesh`). Files storing every tet with the
+    opposite orientation are flipped; mixed orientations are refused.
+
+    Args:
+        path: .msh / .vtu / .mesh / .inp ... file.
+        name: Body name; default the file stem (up to its first dot).
+        material: Material; default :class:`~nvmg_warp.export.mjcf.FlexMaterial`.
+        scale: Factor from the file's units to metres.
+        size: Rescale so the longest bounding-box side is ``size`` metres (after ``scale``).
+
+    Raises:
+        InvalidMeshError: Unreadable file, no tets, mixed orientation; InvertedTetError: slivers.
+    """
+    from nvmg_warp.errors import InvalidMeshError
+    from nvmg_warp.mesh import signed_volumes
+    from nvmg_warp.mesh_io import load_tet_mesh
+    from nvmg_warp.sim import SimBody
+    from nvmg_warp.topology import prepare_sim_mesh
+
+    path = Path(path)
+    tm = load_tet_mesh(path)
+    p = np.asarray(tm.points, dtype=np.float64)
+    t = np.asarray(tm.tets, dtype=np.int64)
+    for what, v in (("scale", scale), ("size", size)):
+        if v is not None and not (isinstance(v, (int, float)) and v > 0):
+            raise SceneError(f"{path.name}: {what} must be > 0, got {v!r}")
+    if scale is not None:
+        p = p * float(scale)
+    if size is not None:
+        lo = p.min(0)
+        p = lo + (p - lo) * (float(size) / float((p.max(0) - lo).max()))
+    vol = signed_volumes(p, t)
+    if (vol < 0).all():
+        t = t[:, [0, 2, 1, 3]]
+    elif (vol < 0).any() and (vol > 0).any():
+        raise InvalidMeshError(f"{path}: {int((vol < 0).sum())} of {len(t)} tets have the opposite orientation "
+                               "of the others (inverted elements)")
+    mesh, info = prepare_sim_mesh(p, t)
+    return SimBody(mesh.points, mesh.tets, mesh.surface_faces, quality={"preparation": info},
+                   material=material or FlexMaterial(), name=name or path.name.split(".")[0],
+                   meta={"source_kind": "tets", "source": str(path)})
 
 
 def _add_rigid_from_table(scene: Scene, r: dict, mesh) -> RigidObject:
@@ -1092,7 +1153,8 @@ def load_scene_toml(path: str | os.PathLike, *, device: str | None = None, log=N
         [scene]                       # name, timestep [s], iterations, gravity, floor, floor_friction,
         name = "grasp"                #   check_overlap
         [[soft]]                      # one per soft body
-        source = "bunny.obj"          # required: surface/voxel file (relative to this file) or category
+        source = "bunny.obj"          # required: surface/voxel file (relative to this file), category, or
+                                      #   a finished tet mesh (.msh/.vtu/.mesh/.inp: used as is)
         size = 0.07                   # longest side [m]  (or scale = input units -> m); up = "y"
         target_tets = 1000            # or resolution
         pos = [0, 0, 0]               # where origin goes [m]
