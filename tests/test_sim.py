@@ -178,7 +178,9 @@ def test_sources_and_scale(tmp_path):
     assert b3.tet_count == 6 * 32
     m = b3.to_meshio()
     assert {c.type for c in m.cells} == {"tetra", "triangle"}
-    assert "<flexcomp" in b3.to_mjcf(scene=False) and "<option" not in b3.to_mjcf(scene=False)
+    body_xml = b3.to_mjcf(scene=False)
+    # the include-able body carries the one option its flex needs (tests/test_physics.py: default options)
+    assert "<flexcomp" in body_xml and '<option integrator="discrete"' in body_xml and "<floor" not in body_xml
     with pytest.raises(InvalidMeshError):
         generate_sim_body(tmp_path / "missing.obj")
 

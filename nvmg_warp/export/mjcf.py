@@ -11,9 +11,11 @@ Facts about MuJoCo 4.0.1 this module respects (measured, see issue 4):
 * ``damping="0"`` triggers the warning "flex is not rigid and has no ... passive forces"; the
   default damping is positive.
 
-The body XML (:func:`body_mjcf`) has no ``<option>``: it is meant to be included in a user's model
-(``<include file="NAME.body.xml"/>`` at the top level of their ``<mujoco>``), which must use
-``integrator="discrete"``. The scene (:func:`scene_mjcf`) adds option, floor, light and camera.
+The body XML (:func:`body_mjcf`) is meant to be included in a user's model (``<include
+file="NAME.body.xml"/>`` at the top level of their ``<mujoco>``); it carries the one ``<option>`` the
+flex needs (:data:`BODY_OPTION`: ``integrator="discrete"``, ``iterations="2000"``) and says so in a
+comment. The scene (:func:`scene_mjcf`) adds option, floor, light and camera. Contact and time step come
+from :func:`contact_for_body`.
 """
 
 from __future__ import annotations
@@ -335,18 +337,50 @@ def _tostring(root: ET.Element) -> str:
     return ET.tostring(root, encoding="unicode") + "\n"
 
 
+#: What an included body needs from the including model (:func:`body_mjcf` writes it as an ``<option>``).
+#: Flex elasticity in MuJoCo 4.0 is integrated implicitly only by ``integrator="discrete"``: under the
+#: default ``Euler`` a 3000-tet 0.1 m body at 1 MPa blows up in 7 steps (``Nan, Inf or huge value in
+#: QACC``); ``implicit``/``implicitfast`` are compile errors. The M+K solve of the discrete integrator
+#: shares the solver's iteration cap, and MuJoCo's default 100 leaves it unconverged on every step
+#: (``mjWARN_INERTIA``); 2000 is a cap, not a cost (the solvers stop at their tolerance).
+BODY_OPTION = {"integrator": "discrete", "iterations": "2000"}
+
+
 def body_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | None = None,
               material: FlexMaterial | None = None, pos=(0.0, 0.0, 0.0), quat=None,
-              timestep: float | None = None) -> str:
-    """MJCF with the flexcomp alone (``<mujoco><worldbody><flexcomp/></worldbody></mujoco>``).
+              timestep: float | None = None, option: bool = True) -> str:
+    """MJCF with the flexcomp alone, for ``<include file="NAME.body.xml"/>`` in a user's model.
 
-    No ``<option>``: include it in a model that sets ``integrator="discrete"``. Arguments as in
-    :func:`flexcomp_element`.
+    Args:
+        name: Flexcomp name.
+        points: Rest vertex positions [m] in the flexcomp frame, (V,3) float64.
+        tets: (T,4) int.
+        file: .msh reference or ``None`` (inline).
+        material: Material and contact parameters.
+        pos: Flexcomp position [m] in the user's world.
+        quat: Flexcomp orientation ``(w, x, y, z)``.
+        timestep: Time step [s] the contact is made for (``None``: :func:`contact_for_body`'s).
+        option: Carry ``<option integrator="discrete" iterations="2000"/>`` (:data:`BODY_OPTION`), what
+            the body needs to stay stable in a model with MuJoCo's default options. MJCF merges
+            ``<option>`` elements in document order, so this sets the including model's integrator
+            and iteration cap unless a later ``<option>`` overrides them (a comment in the file says so).
+
+    Returns:
+        ``<mujoco>`` text with the option (if asked) and ``<worldbody><flexcomp/></worldbody>``.
     """
+    mat = (material or FlexMaterial()).validate()
+    c = contact_for_body(np.asarray(points, dtype=np.float64), tets, mat, timestep=timestep)
     root = ET.Element("mujoco", {"model": f"{name}_body"})
+    root.append(ET.Comment(
+        f" Soft body {name}: MuJoCo flexcomp dim=3 ({len(tets)} tets). Needs integrator=\"discrete\" (flex "
+        f"elasticity; Euler blows up, implicit/implicitfast do not compile) and an iteration cap >= 2000 for "
+        f"the M+K solve; the <option> below sets both in the including model unless a later <option> "
+        f"overrides them. Contact made for timestep <= {c.timestep:g} s (solref timeconst = 2 steps; "
+        f"MuJoCo raises it to 2 x a larger timestep, softening the contact). "))
+    if option:
+        ET.SubElement(root, "option", dict(BODY_OPTION))
     wb = ET.SubElement(root, "worldbody")
-    wb.append(flexcomp_element(name, points, tets, file=file, material=material, pos=pos, quat=quat,
-                               timestep=timestep))
+    wb.append(flexcomp_element(name, points, tets, file=file, material=mat, pos=pos, quat=quat, contact=c))
     return _tostring(root)
 
 

@@ -19,7 +19,7 @@ from nvmg_warp.mesh import signed_volumes
 
 from .mjcf import FlexMaterial, SceneOptions, _fmt, _vec, contact_for_body, scene_mjcf
 
-__all__ = ["press_force", "press_mjcf", "run_press", "GRAVITY"]
+__all__ = ["press_force", "press_mjcf", "run_press", "run_compression", "run_cantilever", "box_tets", "GRAVITY"]
 
 GRAVITY = 9.81
 
@@ -178,3 +178,115 @@ def run_press(points: np.ndarray, tets: np.ndarray, *, material: FlexMaterial | 
     })
     out["passes"] = bool(finite and above <= 0.02 and sink < 0.02 and inv_max == 0)
     return out
+
+
+def box_tets(cells: tuple[int, int, int], pitch: float) -> tuple[np.ndarray, np.ndarray]:
+    """A voxel box of ``cells`` (nx, ny, nz) cubes of side ``pitch`` [m], Kuhn-split into tets.
+
+    Returns:
+        ``(points (V,3) float64 [m] with the minimum corner at the origin, tets (T,4) int32)``.
+    """
+    from nvmg_warp.tetra import voxels_to_tets
+    from nvmg_warp.voxelize import VoxelGrid
+
+    occ = np.zeros(tuple(int(c) + 2 for c in cells), dtype=bool)
+    occ[1:-1, 1:-1, 1:-1] = True
+    tpl = voxels_to_tets(VoxelGrid(occ, np.zeros(3), float(pitch)))
+    p = tpl.mesh.points - tpl.mesh.points.min(0)
+    return p, np.asarray(tpl.mesh.tets)
+
+
+def _tributary(points: np.ndarray, ids: np.ndarray, axes: tuple[int, int]) -> np.ndarray:
+    """Weights (sum 1) of the grid vertices ``ids`` of a flat face: 1 inside, 1/2 on edges, 1/4 at corners."""
+    w = np.ones(len(ids))
+    for k in axes:
+        c = points[ids, k]
+        w *= np.where(np.isclose(c, c.min()) | np.isclose(c, c.max()), 0.5, 1.0)
+    return w / w.sum()
+
+
+def run_compression(*, cells: int = 4, side: float = 0.1, strain: float = 0.01, young: float = 1e6,
+                    poisson: float = 0.3, duration: float = 0.4, timestep: float = 0.002) -> dict:
+    """Uniaxial compression of a meshed cube against linear elasticity.
+
+    The cube (``cells`` voxels a side, 6 Kuhn tets each) stands on a frictionless floor with gravity
+    off; its top face carries a dead load ``strain * young * side^2`` [N] spread over the top vertices by
+    tributary area and ramped up over the first third of ``duration``. Uniaxial stress
+    ``sigma = strain * young`` gives the analytic axial strain ``strain`` and lateral strain
+    ``poisson * strain``. Strains are measured between vertex layers (top minus bottom mean z, side
+    minus side mean x), so floor penetration does not enter.
+
+    Returns:
+        dict with ``axial_strain``, ``axial_analytic``, ``axial_ratio`` (measured / analytic),
+        ``lateral_strain``, ``lateral_analytic``, ``tets``, ``finite``.
+    """
+    mujoco = _mujoco()
+    p, t = box_tets((cells, cells, cells), side / cells)
+    # overdamped Rayleigh damping (beta * omega_1 >> 2) settles every mode in a few beta
+    mat = FlexMaterial(young=young, poisson=poisson, damping=0.02, density=1000.0, condim=1, friction=0.0)
+    xml = scene_mjcf("cube", p, t, material=mat,
+                     options=SceneOptions(gravity=(0.0, 0.0, 0.0), timestep=timestep, drop_height=0.0))
+    root = ET.fromstring(xml)
+    root.find(".//geom[@name='floor']").set("condim", "1")  # frictionless: the base may spread
+    model = mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    vb = model.flex_vertbodyid.copy()
+    top = np.flatnonzero(np.isclose(p[:, 2], side))
+    bot = np.flatnonzero(np.isclose(p[:, 2], 0.0))
+    right = np.flatnonzero(np.isclose(p[:, 0], side))
+    left = np.flatnonzero(np.isclose(p[:, 0], 0.0))
+    load = strain * young * side * side * _tributary(p, top, (0, 1))
+    steps = int(round(duration / model.opt.timestep))
+    for i in range(steps):
+        data.xfrc_applied[vb[top], 2] = -load * min(1.0, 3.0 * (i + 1) / steps)
+        mujoco.mj_step(model, data)
+    x = data.flexvert_xpos
+    h = x[top, 2].mean() - x[bot, 2].mean()
+    w = x[right, 0].mean() - x[left, 0].mean()
+    axial = (side - h) / side
+    return {"axial_strain": float(axial), "axial_analytic": float(strain), "axial_ratio": float(axial / strain),
+            "lateral_strain": float((w - side) / side), "lateral_analytic": float(poisson * strain),
+            "tets": int(len(t)), "finite": bool(np.isfinite(x).all()), "young": young, "poisson": poisson}
+
+
+def run_cantilever(*, cells: int = 4, width: float = 0.02, aspect: int = 5, young: float = 1e6,
+                   poisson: float = 0.3, density: float = 1000.0, duration: float = 0.4,
+                   timestep: float = 0.002) -> dict:
+    """A square cantilever clamped at x=0 sagging under its own weight, against beam theory.
+
+    The beam is ``aspect * width`` long with ``cells`` voxels through its ``width`` (square section);
+    every vertex of the root face is pinned. Analytic tip deflection under the distributed weight
+    ``w = density g width^2``: Euler-Bernoulli ``w L^4 / (8 E I)`` plus the Timoshenko shear term
+    ``w L^2 / (2 kappa G A)`` (kappa 5/6).
+
+    Returns:
+        dict with ``tip_deflection_m`` (mean over the tip face), ``analytic_m`` (Timoshenko),
+        ``euler_bernoulli_m``, ``ratio`` (measured / analytic), ``tets``, ``finite``.
+    """
+    mujoco = _mujoco()
+    p, t = box_tets((cells * aspect, cells, cells), width / cells)
+    length = width * aspect
+    mat = FlexMaterial(young=young, poisson=poisson, damping=0.05, density=density)
+    xml = scene_mjcf("beam", p, t, material=mat, options=SceneOptions(timestep=timestep), pos=(0.0, 0.0, 1.0))
+    root = ET.fromstring(xml)
+    fc = root.find(".//flexcomp")
+    ET.SubElement(fc, "pin", {"id": " ".join(str(int(i)) for i in np.flatnonzero(np.isclose(p[:, 0], 0.0)))})
+    model = mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    x0 = data.flexvert_xpos.copy()
+    tip = np.flatnonzero(np.isclose(p[:, 0], length))
+    for _ in range(int(round(duration / model.opt.timestep))):
+        mujoco.mj_step(model, data)
+    x = data.flexvert_xpos
+    delta = -float((x[tip, 2] - x0[tip, 2]).mean())
+    g = float(np.linalg.norm(model.opt.gravity))
+    area, inertia = width * width, width ** 4 / 12.0
+    w = density * g * area
+    shear = young / (2 * (1 + poisson))
+    eb = w * length ** 4 / (8 * young * inertia)
+    timo = eb + w * length ** 2 / (2 * (5.0 / 6.0) * shear * area)
+    return {"tip_deflection_m": delta, "analytic_m": timo, "euler_bernoulli_m": eb, "ratio": delta / timo,
+            "tets": int(len(t)), "cells_through_width": int(cells), "finite": bool(np.isfinite(x).all())}
