@@ -50,6 +50,7 @@ class Example:
     def __init__(self, *, device=None, output_dir="example_output", iters=160, target_tets=1500):
         import mujoco
 
+        from nvmg_warp.export.mjcf import SceneOptions
         from nvmg_warp.export.scene import GripperControl, ParallelGripper, Scene
 
         self.output_dir = Path(output_dir)
@@ -59,7 +60,9 @@ class Example:
         ext = np.ptp(self.body.points, axis=0)
         self.height = float(ext[2])
         weight = self.body.mass * 9.81
-        scene = Scene("gripper_lift")
+        # Newton, not CG: the grasp's ~80 hard contacts (solimp 0.9999) take CG 200-1800 iterations a
+        # step and Newton 4, for half the time per step (measured at 1600 tets, 23 vs 12 ms CPU)
+        scene = Scene("gripper_lift", options=SceneOptions(solver="Newton"))
         self.soft = scene.add_soft(self.body, name="bunny", pos=(0.0, 0.0, 0.0))
         # fingers close along x (the bunny's narrow side), 1 cm clear of it on each side when open;
         # 4 x 4 cm pads centred on its centre of mass (in y and z), so its weight puts no torque
@@ -79,7 +82,8 @@ class Example:
         self.recorder = StripRecorder(self.model, camera="side")
         self.recorder.capture(self.data)
         self.frame = 0
-        self.step_seconds = 0.0
+        self.step_seconds = 0.0  # wall clock in mj_step [s]
+        self.step_cpu_seconds = 0.0  # CPU time of this process in mj_step [s] (less inflated on a busy machine)
         self.radius = float(self.model.flex_radius[0])
         # per hold frame: time [s], lift [m], lowest vertex z [m], centroid z - lift [m], centroid x
         # offset from the pads' midpoint [m], half the pad gap [m], deepest vertex inside a pad [m]
@@ -109,10 +113,11 @@ class Example:
 
         width, up = self.targets()
         self.control.set(self.data, width=width, lift=up)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(self.substeps):
             mujoco.mj_step(self.model, self.data)
         self.step_seconds += time.perf_counter() - t0
+        self.step_cpu_seconds += time.process_time() - c0
         self.frame += 1
         self.watch.update(self.data)
         x = self.bunny_points()
@@ -133,8 +138,10 @@ class Example:
         self.recorder.close()
         return path
 
-    def ms_per_step(self) -> float:
-        return 1e3 * self.step_seconds / max(self.frame * self.substeps, 1)
+    def ms_per_step(self, *, cpu: bool = False) -> float:
+        """Mean time per MuJoCo step [ms], wall clock (or this process's CPU time)."""
+        t = self.step_cpu_seconds if cpu else self.step_seconds
+        return 1e3 * t / max(self.frame * self.substeps, 1)
 
     def summary(self) -> dict:
         h = np.array(self.hold)
@@ -169,7 +176,8 @@ if __name__ == "__main__":
         ex.step()
     strip = ex.render()
     print(f"{ex.body.tet_count} tets, {ex.body.mass * 1e3:.1f} g, {ex.frame * ex.substeps} steps of "
-          f"{ex.model.opt.timestep * 1e3:g} ms, {ex.ms_per_step():.2f} ms per step; "
+          f"{ex.model.opt.timestep * 1e3:g} ms, {ex.ms_per_step():.2f} ms per step "
+          f"(CPU {ex.ms_per_step(cpu=True):.2f}); "
           f"strip: {strip} ({ex.recorder.backend})")
     print("   t [s]  lift [mm]  bottom [mm]  centroid-lift [mm]  pad penetration [mm]")
     for r in ex.log[:: max(len(ex.log) // 16, 1)] + ex.log[-1:]:
