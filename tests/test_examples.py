@@ -20,7 +20,7 @@ EXAMPLES = sorted(p.name for p in (ROOT / "examples").glob("*.py") if not p.name
 
 #: The shortened command line of each example (besides --device cpu --headless --test --output-dir).
 CI_ARGS = {
-    "example_gripper_lift.py": ["--iters", "50", "--target-tets", "400"],  # close, lift, 0.6 s hold
+    "example_gripper_lift.py": ["--iters", "60", "--target-tets", "400"],  # close, lift, 0.75 s hold
     "example_soft_drop.py": ["--iters", "15", "--target-tets", "300"],  # 0.3 s: falls 5 cm and lands
     "example_soft_press.py": ["--iters", "40", "--target-tets", "300"],  # plate down, squeeze, back up
     "example_soft_stack.py": ["--iters", "20", "--target-tets", "400"],  # the cube lands on the slab
