@@ -6,7 +6,7 @@
 #
 # Run:
 #   python examples/example_soft_stack.py --headless --iters 150 --output-dir out/stack
-#   python examples/example_soft_stack.py --headless --test --iters 20 --target-tets 300    (CI)
+#   python examples/example_soft_stack.py --headless --test --iters 20 --target-tets 400    (CI)
 from __future__ import annotations
 
 import sys
