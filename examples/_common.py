@@ -26,11 +26,9 @@ def make_parser(description: str, *, iters: int, target_tets: int | None = None)
 
 
 def generate_sim_body(source, **kwargs):
-    """:func:`nvmg_warp.generate_sim_body` (imported here so the examples need one place to change)."""
-    try:
-        from nvmg_warp.pipeline import generate_sim_body as gen
-    except ImportError:  # before the restructure of issue 12 it lived in nvmg_warp.sim
-        from nvmg_warp.sim import generate_sim_body as gen
+    """:func:`nvmg_warp.pipeline.generate_sim_body` (one import for every example)."""
+    from nvmg_warp.pipeline import generate_sim_body as gen
+
     return gen(source, **kwargs)
 
 
