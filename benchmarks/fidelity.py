@@ -169,7 +169,12 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
         tpl = voxels_to_tets(grid, peel=peel)
         closest = SurfaceClosestPoint(v, f, device=device)
     t1 = time.perf_counter()
-    res = deform(tpl, closest, config=config, device=device, seed=seed)
+    if targets == "feature":  # re-run without the pins that folded the surface (targets.deform_fitted)
+        from nvmg_warp.targets import deform_fitted
+
+        res, _, runs = deform_fitted(tpl, closest, config=config, device=device, seed=seed)
+    else:
+        res, runs = deform(tpl, closest, config=config, device=device, seed=seed), 1
     wp.synchronize()
     t2 = time.perf_counter()
     p, tets, sf = res.points, tpl.mesh.tets, tpl.surface_faces
@@ -184,7 +189,7 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
                self_int=int(len(q.self_intersections(p, sf))),
                chamfer=q.chamfer_distance((p, sf), (v, f)),
                hausdorff=hausdorff((p, sf), (v, f)) / extent,
-               cell=cell, deform_s=t2 - t1, mesh_s=t2 - t0)
+               cell=cell, deform_s=t2 - t1, mesh_s=t2 - t0, runs=runs)
     row["hausdorff_cells"] = row["hausdorff"] / cell
     return row, (p, tets, sf, tpl)
 

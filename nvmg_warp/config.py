@@ -72,6 +72,13 @@ class DeformConfig:
             the flip-free bound allows.
         snap_rounds: Guarded rounds of that final snap (per-vertex fractions, then the exact global
             bound; 1 round with every vertex free is the plain guarded step of earlier versions).
+        snap_max_aspect: With ``snap_final``: keep the snap from raising any tet's aspect ratio above this
+            (0: unchecked).  The vertices of a spoiled tet move less, round by round
+            (``snap_iterations``), from the pre-snap state; the result is never worse than not snapping.
+        snap_min_dihedral: Likewise for the smallest dihedral angle [deg].
+        snap_iterations: Rounds of that quality-kept snap.
+        snap_self_intersections: The quality-kept snap also holds back the vertices of surface triangles
+            it makes self-intersect.
         relaxation: Tangential relaxation of the targets, in [0, 1]: each surface vertex targets the
             closest point of ``v + relaxation * (mean of its surface neighbours - v)`` instead of that of
             ``v``, so the vertices even out along the surface while the data term pulls them onto it
@@ -119,6 +126,10 @@ class DeformConfig:
     min_det_ratio: float = 1e-3
     snap_final: bool = False
     snap_rounds: int = 1
+    snap_max_aspect: float = 0.0
+    snap_min_dihedral: float = 0.0
+    snap_iterations: int = 4
+    snap_self_intersections: bool = True
     relaxation: float = 0.0
     check_gradient_eps: float = 1e-2
     flip_guard: bool = True
@@ -132,6 +143,12 @@ class DeformConfig:
             raise ConfigError(f"deform.steps must be >= 0, got {self.steps}")
         if self.noise_halving_steps < 1:
             raise ConfigError(f"deform.noise_halving_steps must be >= 1, got {self.noise_halving_steps}")
+        if self.snap_iterations < 1:
+            raise ConfigError(f"deform.snap_iterations must be >= 1, got {self.snap_iterations}")
+        if not (math.isfinite(self.snap_max_aspect) and self.snap_max_aspect >= 0):
+            raise ConfigError(f"deform.snap_max_aspect must be finite and >= 0, got {self.snap_max_aspect}")
+        if not (math.isfinite(self.snap_min_dihedral) and 0 <= self.snap_min_dihedral < 70.5):
+            raise ConfigError(f"deform.snap_min_dihedral must be in [0, 70.5), got {self.snap_min_dihedral}")
         if self.snap_rounds < 1:
             raise ConfigError(f"deform.snap_rounds must be >= 1, got {self.snap_rounds}")
         if self.noise_free_steps < 0:

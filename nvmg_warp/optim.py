@@ -347,6 +347,67 @@ class DeformProblem:
         return alpha
 
 
+def _tet_quality(x: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    from .quality import dihedral_angles, tet_aspect_ratio
+
+    return tet_aspect_ratio(x, tets), dihedral_angles(x, tets).min(axis=1)
+
+
+def _quality_snap(prob: DeformProblem, dloc: np.ndarray, tets: np.ndarray, faces: np.ndarray, cfg: DeformConfig) -> None:
+    """Final snap that keeps the tet quality: vertices of tets it would spoil move less.
+
+    Every round restarts from the pre-snap state and runs the guarded snap (:meth:`DeformProblem.snap`,
+    exactly flip-free) with each vertex's move scaled by its factor; the factors of the vertices of
+    tets above ``snap_max_aspect`` / below ``snap_min_dihedral`` (unless already so before the snap)
+    are halved for the next round; after ``snap_iterations`` rounds the vertices of the tets around the
+    remaining ones are held back entirely, a ring more per round (4 rounds).  Then the vertices of surface triangles it
+    made self-intersect are held back the same way.  If the result is still worse than the pre-snap
+    state by those measures, the pre-snap state is kept.  Only surface vertices move, so only the
+    tets touching the surface are measured.
+    """
+    from .quality import self_intersections
+
+    x_pre = prob.x.numpy().copy()
+    moving = np.zeros(len(x_pre), dtype=bool)
+    moving[prob.surface_vertices_np] = True
+    t = tets[moving[tets].any(axis=1)]
+    ar0, dh0 = _tet_quality(x_pre.astype(np.float64), t)
+    scale = np.ones(len(x_pre), dtype=np.float32)
+    rounds = max(int(cfg.snap_iterations), 1)
+
+    def run(sc):
+        prob.x.assign(x_pre)
+        prob.direction.assign(dloc * sc[:, None])
+        prob.snap(prob.direction, rounds=cfg.snap_rounds)
+        return prob.x.numpy().astype(np.float64)
+
+    for it in range(rounds + 4):
+        x = run(scale)
+        ar, dh = _tet_quality(x, t)
+        bad = ((ar > cfg.snap_max_aspect) & (ar > ar0)) | ((dh < cfg.snap_min_dihedral) & (dh < dh0))
+        if not bad.any():
+            break
+        verts = np.unique(t[bad])
+        if it < rounds:
+            scale[verts] *= 0.5
+        else:  # then hold back whole tets around what is still spoiled, growing by a ring per round
+            scale[np.unique(t[np.isin(t, verts).any(axis=1)])] = 0.0
+    worse = bool(bad.any()) and (ar.max() > max(cfg.snap_max_aspect, ar0.max())
+                                 or dh.min() < min(cfg.snap_min_dihedral, dh0.min()))
+    if not worse and cfg.snap_self_intersections:
+        si0 = len(self_intersections(x_pre.astype(np.float64), faces))
+        for _ in range(2):
+            si = self_intersections(x, faces)
+            if len(si) <= si0:
+                break
+            scale[np.unique(faces[si.ravel()])] = 0.0
+            x = run(scale)
+        else:
+            worse = len(self_intersections(x, faces)) > si0
+    if worse:  # never worse than not snapping
+        prob.x.assign(x_pre)
+
+
 def _step_seed(seed: int, step: int) -> int:
     """Noise stream of one step: distinct per (seed, step), reproducible, int32."""
     return (int(seed) * 1_000_003 + int(step) * 7919 + 12345) % 2_147_483_647
@@ -508,8 +569,11 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         h = np.asarray(closest_point(xs), dtype=np.float64)  # host path: the snap runs once
         dloc = np.zeros((prob.vertex_count, 3), dtype=np.float32)
         dloc[prob.surface_vertices_np] = (prob.to_local(h) - prob.to_local(xs)).astype(np.float32)
-        prob.direction.assign(dloc)
-        prob.snap(prob.direction, rounds=cfg.snap_rounds)
+        if cfg.snap_max_aspect > 0:
+            _quality_snap(prob, dloc, np.asarray(tets, dtype=np.int64), np.asarray(sfaces, dtype=np.int64), cfg)
+        else:
+            prob.direction.assign(dloc)
+            prob.snap(prob.direction, rounds=cfg.snap_rounds)
     out = prob.points_world()
     d = _dets64(prob.to_local(out), np.asarray(tets, dtype=np.int64))
     if cfg.flip_guard and not (d > 0).all():  # pragma: no cover - guarded by the step bound; float32 -> float64 round-off only

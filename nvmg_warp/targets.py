@@ -45,7 +45,8 @@ def weld(vertices: np.ndarray, faces: np.ndarray, *, tol: float = 1e-7) -> tuple
     return v[first], f2[ok]
 
 
-def feature_lines(vertices: np.ndarray, faces: np.ndarray, *, angle_deg: float = 40.0, outer_only: bool = True):
+def feature_lines(vertices: np.ndarray, faces: np.ndarray, *, angle_deg: float = 40.0, outer_only: bool = True,
+                  return_normals: bool = False):
     """Sharp edges and corners of a triangle mesh.
 
     An edge is sharp when it is shared by exactly two faces whose normals turn by more than
@@ -55,7 +56,9 @@ def feature_lines(vertices: np.ndarray, faces: np.ndarray, *, angle_deg: float =
     is left out: the solid's surface does not follow it.
 
     Returns:
-        ``(segments (k, 2, 3) float64, corners (c, 3) float64)``.
+        ``(segments (k, 2, 3) float64, corners (c, 3) float64)``; with ``return_normals`` also the unit
+        mean normal of each segment's two faces (k, 3) and the area-weighted vertex normal of each
+        corner (c, 3) (outward where the mesh is consistently oriented).
     """
     from .optim import adjacent_face_pairs
     from .quality import face_normals
@@ -63,12 +66,12 @@ def feature_lines(vertices: np.ndarray, faces: np.ndarray, *, angle_deg: float =
 
     v, f = weld(vertices, faces)
     if len(f) == 0:
-        return np.zeros((0, 2, 3)), np.zeros((0, 3))
+        return _empty(return_normals)
     f = orient_consistently(v, f)
     n = face_normals(v, f)
     pairs = adjacent_face_pairs(f)
     if len(pairs) == 0:
-        return np.zeros((0, 2, 3)), np.zeros((0, 3))
+        return _empty(return_normals)
     cos = np.einsum("ij,ij->i", n[pairs[:, 0]], n[pairs[:, 1]])
     sharp = pairs[cos < np.cos(np.radians(angle_deg))]
     if outer_only and len(sharp):
@@ -78,14 +81,17 @@ def feature_lines(vertices: np.ndarray, faces: np.ndarray, *, angle_deg: float =
         buried = buried_faces(v, f)
         sharp = sharp[~(buried[sharp[:, 0]] | buried[sharp[:, 1]])]
         if len(sharp) == 0:
-            return np.zeros((0, 2, 3)), np.zeros((0, 3))
+            return _empty(return_normals)
     fa, fb = np.sort(f[sharp[:, 0]], axis=1), np.sort(f[sharp[:, 1]], axis=1)
     # the shared edge: the two vertices of face a that are also in face b
     inb = (fa[:, :, None] == fb[:, None, :]).any(axis=2)
-    edges = np.sort(fa[inb].reshape(-1, 2), axis=1) if inb.sum() == 2 * len(fa) else np.zeros((0, 2), np.int64)
-    if len(edges) == 0:
-        return np.zeros((0, 2, 3)), np.zeros((0, 3))
-    edges = np.unique(edges, axis=0)
+    if inb.sum() != 2 * len(fa):
+        return _empty(return_normals)
+    edges = np.sort(fa[inb].reshape(-1, 2), axis=1)
+    pair_n = n[sharp[:, 0]] + n[sharp[:, 1]]
+    edges, inv = np.unique(edges, axis=0, return_inverse=True)
+    seg_n = np.zeros((len(edges), 3))
+    np.add.at(seg_n, inv.ravel(), pair_n)
     deg = np.bincount(edges.ravel(), minlength=len(v))
     corner = (deg == 1) | (deg > 2)
     two = np.flatnonzero(deg == 2)
@@ -97,7 +103,35 @@ def feature_lines(vertices: np.ndarray, faces: np.ndarray, *, angle_deg: float =
         d1, d2 = v[a] - v[two], v[b] - v[two]
         c = np.einsum("ij,ij->i", d1, d2) / np.maximum(np.linalg.norm(d1, axis=1) * np.linalg.norm(d2, axis=1), 1e-30)
         corner[two[c > -np.cos(np.radians(30.0))]] = True
-    return v[edges], v[np.flatnonzero(corner)]
+    cidx = np.flatnonzero(corner)
+    if not return_normals:
+        return v[edges], v[cidx]
+    area_n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    vn = np.zeros((len(v), 3))
+    for k in range(3):
+        np.add.at(vn, f[:, k], area_n)
+    return v[edges], v[cidx], _unit(seg_n), _unit(vn[cidx])
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    ln = np.linalg.norm(a, axis=1, keepdims=True)
+    return np.divide(a, ln, out=np.zeros_like(a), where=ln > 0)
+
+
+def _empty(normals: bool):
+    out = (np.zeros((0, 2, 3)), np.zeros((0, 3)))
+    return out + (np.zeros((0, 3)), np.zeros((0, 3))) if normals else out
+
+
+def _template_normals(template: Template) -> np.ndarray:
+    """Area-weighted outward normals of the template's surface vertices, (S, 3) unit, surface-row order."""
+    p = template.mesh.points
+    f = np.asarray(template.surface_faces, dtype=np.int64)
+    area_n = np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]])
+    vn = np.zeros((len(p), 3))
+    for k in range(3):
+        np.add.at(vn, f[:, k], area_n)
+    return _unit(vn[template.surface_vertices])
 
 
 def _closest_on_segments(p: np.ndarray, seg: np.ndarray) -> np.ndarray:
@@ -121,6 +155,7 @@ class FeatureTargets:
         angle_deg: Normal turn above which an input edge is sharp.
         feature_radius: Vertices within this many cells of a feature are not relaxed.
         claim_radius: A feature point claims its nearest surface vertex only within this many cells.
+        pin_blend: A pinned vertex targets ``closest + pin_blend (feature point - closest)`` (1: the feature point).
         device: Warp device of the BVH.
 
     Attributes:
@@ -129,12 +164,14 @@ class FeatureTargets:
         segments, corners: The input's sharp edges (k, 2, 3) and corners (c, 3).
     """
 
-    def __init__(self, vertices, faces, *, cell_size: float, angle_deg: float = 40.0, feature_radius: float = 1.5,
-                 claim_radius: float = 0.9, device=None):
+    def __init__(self, vertices, faces, *, cell_size: float, angle_deg: float = 40.0, feature_radius: float = 0.0,
+                 claim_radius: float = 0.9, pin_blend: float = 1.0, device=None):
         self.closest = SurfaceClosestPoint(vertices, faces, device=device)
         self.cell = float(cell_size)
-        self.segments, self.corners = feature_lines(vertices, faces, angle_deg=angle_deg)
+        self.segments, self.corners, self.segment_normals, self.corner_normals = feature_lines(
+            vertices, faces, angle_deg=angle_deg, return_normals=True)
         self.feature_radius = float(feature_radius)
+        self.pin_blend = float(pin_blend)
         self.claim_radius = float(claim_radius)
         self.fixed = None
         self.fixed_points = None
@@ -165,7 +202,9 @@ class FeatureTargets:
         tree = cKDTree(xs)
         pts, sid = self._samples(0.1 * self.cell)
         dist, owner = tree.query(pts)
-        near = dist < self.claim_radius * self.cell
+        # a feature claims only a vertex facing the same way (not one across a thin wall or gap)
+        vn = _template_normals(template)
+        near = (dist < self.claim_radius * self.cell) & (np.einsum("ij,ij->i", vn[owner], self.segment_normals[sid]) > 0)
         pts, sid, owner = pts[near], sid[near], owner[near]
         if len(owner):
             # each claimed vertex goes to its nearest point of the segments that claimed it
@@ -180,7 +219,7 @@ class FeatureTargets:
             claim[owner[first]] = d[first]
         if len(self.corners):
             dc, oc = tree.query(self.corners)
-            ok = dc < 1.5 * self.claim_radius * self.cell
+            ok = (dc < 1.5 * self.claim_radius * self.cell) & (np.einsum("ij,ij->i", vn[oc], self.corner_normals) > 0)
             self.fixed[oc[ok]] = True
             self.fixed_points[oc[ok]] = self.corners[ok]
             claim[oc[ok]] = -1.0  # corners are never released
@@ -221,7 +260,8 @@ class FeatureTargets:
         """Targets of the surface vertices at ``points`` (S, 3) [m] -> (S, 3) float64."""
         out = self.closest(points)
         if self.fixed is not None and self.fixed.any() and len(out) == len(self.fixed):
-            out[self.fixed] = self.fixed_points[self.fixed]
+            fx = self.fixed
+            out[fx] += self.pin_blend * (self.fixed_points[fx] - out[fx])
         return out
 
 
@@ -245,7 +285,7 @@ def flat_tets(template: Template, targets: np.ndarray, *, det_ratio: float = 0.2
 
 
 def fit_template(grid: VoxelGrid, vertices, faces, *, device=None, features: bool = True,
-                 angle_deg: float = 40.0) -> tuple[Template, FeatureTargets | SurfaceClosestPoint]:
+                 angle_deg: float = 40.0, **feature_args) -> tuple[Template, FeatureTargets | SurfaceClosestPoint]:
     """Template and targets for fitting ``(vertices, faces)`` closely (in place of ``voxels_to_tets``).
 
     Builds the Kuhn template of ``grid``, computes the targets of its surface vertices, peels the
@@ -259,13 +299,16 @@ def fit_template(grid: VoxelGrid, vertices, faces, *, device=None, features: boo
         features: Keep sharp edges (:class:`FeatureTargets`); False: plain closest points, every
             four-surface-vertex tet whose targets are flat peeled.
         angle_deg: Sharp-edge threshold of :func:`feature_lines`.
+        **feature_args: Further keyword arguments of :class:`FeatureTargets` (``feature_radius``,
+            ``claim_radius``).
 
     Returns:
         ``(template, targets)``: pass both to ``nvmg_warp.optim.deform`` (with ``DeformConfig.relaxation``).
     """
     tpl = voxels_to_tets(grid)
     if features:
-        tg = FeatureTargets(vertices, faces, cell_size=tpl.cell_size, angle_deg=angle_deg, device=device).bind(tpl)
+        tg = FeatureTargets(vertices, faces, cell_size=tpl.cell_size, angle_deg=angle_deg, device=device,
+                            **feature_args).bind(tpl)
     else:
         tg = SurfaceClosestPoint(vertices, faces, device=device)
     xs = tpl.mesh.points[tpl.surface_vertices]
@@ -273,3 +316,36 @@ def fit_template(grid: VoxelGrid, vertices, faces, *, device=None, features: boo
     if features:
         tg.bind(peeled)
     return peeled, tg
+
+
+def deform_fitted(template: Template, targets, *, config=None, device=None, seed: int = 0, callback=None,
+                  retries: int = 2):
+    """``nvmg_warp.optim.deform`` with feature targets, re-run without the pins that folded the surface.
+
+    A vertex pinned to a feature point can be pulled past its neighbours, so that triangles of its fan
+    overlap (the tets stay positive: the step bound guarantees that, not a fold-free surface).  When
+    the deformed surface self-intersects, the pins of the vertices of the intersecting triangles and
+    of their surface neighbours are released and the deformation re-runs from the template, at most
+    ``retries`` times.
+
+    Returns:
+        ``(DeformResult, self_intersecting_pairs (k, 2) int64 of the returned surface, runs)``.
+    """
+    from .optim import deform
+    from .quality import self_intersections
+
+    runs = 0
+    while True:
+        res = deform(template, targets, config=config, device=device, seed=seed, callback=callback)
+        runs += 1
+        si = self_intersections(res.points, template.surface_faces)
+        if len(si) == 0 or runs > retries or not isinstance(targets, FeatureTargets) or not targets.fixed.any():
+            return res, si, runs
+        row = np.full(len(template.mesh.points), -1, dtype=np.int64)
+        row[template.surface_vertices] = np.arange(len(template.surface_vertices))
+        bad = np.unique(template.surface_faces[si.ravel()])
+        ring = np.isin(template.surface_faces, bad).any(axis=1)
+        release = row[np.unique(template.surface_faces[ring])]
+        if not targets.fixed[release].any():
+            return res, si, runs
+        targets.fixed[release] = False

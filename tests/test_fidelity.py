@@ -98,3 +98,18 @@ def test_feature_targets_follow_sharp_edges_better_without_flips(fitted_box):
     e0 = _edge_error(seg, r0.points, tpl0.surface_faces) / grid.pitch
     e1 = _edge_error(seg, r1.points, tpl.surface_faces) / grid.pitch
     assert e1 < 0.8 * e0, (e0, e1)
+
+
+def test_deform_fitted_reports_a_clean_surface_and_releases_pins(fitted_box):
+    """deform_fitted returns a flip-free result with the self-intersections of its surface (re-running
+    without the pins of folded triangles), and pins never grow."""
+    from nvmg_warp.quality import self_intersections
+    from nvmg_warp.targets import deform_fitted
+
+    v, f, grid = fitted_box
+    tpl, tg = fit_template(grid, v, f, device="cpu")
+    pinned = int(tg.fixed.sum())
+    res, si, runs = deform_fitted(tpl, tg, config=DeformConfig(steps=30, relaxation=1.0), device="cpu")
+    assert 1 <= runs <= 3 and int(tg.fixed.sum()) <= pinned
+    np.testing.assert_array_equal(si, self_intersections(res.points, tpl.surface_faces))
+    assert res.min_det_ratio > 0

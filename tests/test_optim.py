@@ -95,3 +95,49 @@ def test_config_toml_round_trip_and_validation(tmp_path):
         DeformConfig(keep_fraction=1.5)
     assert DeformConfig().noise_scale(0) == DeformConfig().noise_k0
     assert DeformConfig().noise_scale(10) == DeformConfig().noise_k0 / 2
+
+
+@pytest.mark.parametrize("bad", [dict(relaxation=1.5), dict(relaxation=-0.1), dict(snap_iterations=0),
+                                 dict(snap_max_aspect=-1.0), dict(snap_min_dihedral=80.0)])
+def test_fidelity_options_validated(bad):
+    with pytest.raises(ConfigError):
+        DeformConfig(**bad)
+
+
+def test_relaxation_evens_out_the_surface_without_flips(ball):
+    """Tangentially relaxed targets give better surface triangles than plain closest points; no tet flips."""
+    from nvmg_warp.quality import tri_aspect_ratio
+
+    tpl, cp, radius = ball
+    out = {}
+    for w in (0.0, 1.0):
+        res = deform(tpl, cp, config=DeformConfig(steps=40, relaxation=w), device="cpu")
+        assert (_dets(res.points, tpl.mesh.tets) > 0).all()
+        r = np.abs(np.linalg.norm(res.points[tpl.surface_vertices], axis=1) - radius)
+        out[w] = (tri_aspect_ratio(res.points, tpl.surface_faces).mean(), r.mean())
+    assert out[1.0][0] < out[0.0][0] - 0.02, out
+    assert out[1.0][1] < 0.3  # still on the sphere (cells)
+
+
+def test_quality_kept_snap_fits_closer_and_keeps_the_tets(ball):
+    """The final snap with snap_max_aspect moves the surface closer than no snap, while no tet's aspect ratio
+    ends above max(limit, its pre-snap value) and no dihedral below the limit unless it was before."""
+    from nvmg_warp.quality import dihedral_angles, self_intersections, tet_aspect_ratio
+
+    tpl, cp, _ = ball
+    base = DeformConfig(steps=40, relaxation=1.0)
+    r0 = deform(tpl, cp, config=base, device="cpu")
+    r1 = deform(tpl, cp, config=base.replace(snap_final=True, snap_max_aspect=4.0, snap_min_dihedral=12.0),
+                device="cpu")
+    s = tpl.surface_vertices
+    d0 = np.linalg.norm(cp(r0.points[s]) - r0.points[s], axis=1).mean()
+    d1 = np.linalg.norm(cp(r1.points[s]) - r1.points[s], axis=1).mean()
+    assert d1 < 0.7 * d0, (d0, d1)
+    t = tpl.mesh.tets
+    assert (_dets(r1.points, t) > 0).all()
+    ar0, ar1 = tet_aspect_ratio(r0.points, t), tet_aspect_ratio(r1.points, t)
+    assert ar1.max() <= max(4.0, ar0.max()) + 1e-9
+    dh0, dh1 = dihedral_angles(r0.points, t).min(), dihedral_angles(r1.points, t).min()
+    assert dh1 >= min(12.0, dh0) - 1e-9
+    assert len(self_intersections(r1.points, tpl.surface_faces)) <= len(self_intersections(r0.points,
+                                                                                            tpl.surface_faces))
