@@ -13,6 +13,7 @@ import signal
 import sys
 import tempfile
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -22,6 +23,28 @@ SIGTERM_EXIT_CODE = 143
 _live_tmp: set[Path] = set()  # temporary files of the atomic writes in progress (all threads)
 # re-entrant: the SIGTERM handler runs in the main thread, possibly while that thread holds the lock
 _live_lock = threading.RLock()
+_sigterm = threading.Event()  # set by the handler of install_signal_cleanup
+_atexit_registered = False
+
+
+def sigterm_received() -> bool:
+    """True once SIGTERM arrived under :func:`install_signal_cleanup` (the process is on its way out).
+
+    The CLI's exception handlers use it to stay silent about an error that is only the consequence of
+    the termination (library code that caught the :class:`Terminated` and raised something else).
+    """
+    return _sigterm.is_set()
+
+
+def _exit_143_after_sigterm() -> None:
+    # an atexit hook: whatever exit status the unwinding ended with (a library may have turned the
+    # Terminated into another error and the CLI into exit 1), a terminated process exits 143
+    if _sigterm.is_set():
+        remove_temporary_files()
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        os._exit(SIGTERM_EXIT_CODE)
 
 
 class Terminated(SystemExit):
@@ -32,37 +55,83 @@ class Terminated(SystemExit):
     """
 
 
-def install_signal_cleanup(*, message: str = "nvmg-warp: terminated by SIGTERM; temporary files removed") -> bool:
+def install_signal_cleanup(*, message: str = "nvmg-warp: terminated by SIGTERM; temporary files removed",
+                           grace_s: float = 3.0) -> bool:
     """Make SIGTERM behave like SIGINT: remove atomic writes' temporary files, then exit 143.
 
     The handler (1) ignores further SIGTERMs, (2) deletes every temporary file of an
-    :func:`atomic_path` in progress, in any thread, (3) writes ``message`` as one line to stderr and
-    (4) raises :class:`Terminated` (``SystemExit(143)``) in the main thread, so the stack unwinds
-    through ``finally`` blocks and no final file is replaced by a partial one.  Python runs signal
-    handlers between bytecodes of the main thread: a long native call (one Warp launch, one torch op)
-    finishes before the handler runs.
+    :func:`atomic_path` in progress, in any thread, (3) writes ``message`` as one line to stderr,
+    (4) starts a watchdog thread and (5) raises :class:`Terminated` (``SystemExit(143)``) in the main
+    thread, so the stack unwinds through ``finally`` blocks and no final file is replaced by a partial
+    one.  An ``atexit`` hook makes the exit status 143 however the unwinding ended.
+
+    The watchdog ends the process with ``os._exit(143)`` (after removing the temporary files again)
+    if it is still alive ``grace_s`` seconds later.  Two cases need it: Python runs signal handlers
+    only between bytecodes of the main thread, so a long native call (one Warp launch, one torch op)
+    delays the exception; and some libraries swallow it (trimesh wraps its optional imports in
+    ``except BaseException``; a SIGTERM that lands in such an import was seen to let the run finish
+    with exit 0).
 
     Call it from the CLI's ``main``; repeated calls are harmless.  Library code never installs it.
+
+    Args:
+        message: The stderr line.
+        grace_s: Seconds the normal unwinding gets before the hard exit [s].
 
     Returns:
         True when installed; False (nothing changed) outside the main thread, where Python cannot
         set signal handlers (e.g. ``main([...])`` called from a worker thread).
     """
+    global _atexit_registered
     if threading.current_thread() is not threading.main_thread():
         return False
+    if not _atexit_registered:
+        import atexit
+
+        atexit.register(_exit_143_after_sigterm)
+        _atexit_registered = True
+
+    def _watchdog():
+        time.sleep(grace_s)
+        # still alive: the exception was swallowed or the main thread is stuck in native code
+        remove_temporary_files()
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        os._exit(SIGTERM_EXIT_CODE)
 
     def _on_sigterm(signum, frame):
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        _sigterm.set()
         remove_temporary_files()
         try:
             sys.stderr.write(message.rstrip("\n") + "\n")
             sys.stderr.flush()
         except (OSError, ValueError):  # stderr closed: still exit cleanly
             pass
+        threading.Thread(target=_watchdog, name="nvmg-sigterm-watchdog", daemon=True).start()
         raise Terminated(SIGTERM_EXIT_CODE)
 
     signal.signal(signal.SIGTERM, _on_sigterm)
     return True
+
+
+@contextlib.contextmanager
+def track_temporary(path: str | os.PathLike) -> Iterator[Path]:
+    """Register a temporary file made by other means than :func:`atomic_path` for the SIGTERM cleanup.
+
+    Inside the ``with`` block a SIGTERM (after :func:`install_signal_cleanup`) deletes ``path`` even if
+    the unwinding never reaches the caller's own cleanup (see the watchdog).  The file itself is neither
+    created nor removed by this context manager.
+    """
+    p = Path(path)
+    with _live_lock:
+        _live_tmp.add(p)
+    try:
+        yield p
+    finally:
+        with _live_lock:
+            _live_tmp.discard(p)
 
 
 def remove_temporary_files() -> list[Path]:

@@ -166,6 +166,90 @@ def test_sigterm_removes_temporary_files_and_exits_143(tmp_path):
     assert (out / "result.txt").read_text() == "previous run"
 
 
+SWALLOWER = """
+import sys, time
+from pathlib import Path
+from nvmg_warp._io import atomic_path, install_signal_cleanup, track_temporary
+
+install_signal_cleanup(grace_s=1.0)
+out = Path(sys.argv[1])
+staged = out / ".staged.vtu"  # made by other means than atomic_path, registered for the cleanup
+staged.write_text("staged")
+with track_temporary(staged), atomic_path(out / "result.txt") as tmp:
+    tmp.write_text("partial")
+    print(tmp, flush=True)
+    for _ in range(600):
+        try:
+            time.sleep(0.1)
+        except BaseException:  # as trimesh's optional imports do: the Terminated is swallowed
+            pass
+    tmp.write_text("complete")
+print("finished", flush=True)
+"""
+
+
+def test_sigterm_swallowed_by_library_code_still_exits_143_after_the_grace_period(tmp_path):
+    import time
+
+    script = tmp_path / "swallower.py"
+    script.write_text(SWALLOWER)
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = subprocess.Popen([sys.executable, str(script), str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        tmp = Path(proc.stdout.readline().strip())
+        assert tmp.is_file() and (out / ".staged.vtu").is_file()
+        time.sleep(0.5)  # let the child reach its swallowing loop
+        t0 = time.perf_counter()
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+        waited = time.perf_counter() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, stderr
+    assert 0.9 < waited < 20, waited  # the watchdog's grace period, not the script's 60 s
+    assert stderr.strip().splitlines() == ["nvmg-warp: terminated by SIGTERM; temporary files removed"]
+    assert "finished" not in stdout
+    assert list(out.iterdir()) == [], "temporary and tracked files removed, no final file"
+
+
+CONVERTER = """
+import sys, time
+from pathlib import Path
+from nvmg_warp._io import atomic_path, install_signal_cleanup, sigterm_received
+
+install_signal_cleanup(grace_s=60.0)
+try:
+    with atomic_path(Path(sys.argv[1]) / "result.txt") as tmp:
+        tmp.write_text("partial")
+        print(tmp, flush=True)
+        time.sleep(60)
+except BaseException:  # a library turning the Terminated into its own error, a CLI into exit 1
+    sys.stderr.write(f"converted, sigterm_received={sigterm_received()}\\n")
+    sys.exit(1)
+"""
+
+
+def test_sigterm_turned_into_another_exit_status_still_exits_143(tmp_path):
+    script = tmp_path / "converter.py"
+    script.write_text(CONVERTER)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        tmp = Path(proc.stdout.readline().strip())
+        assert tmp.is_file()
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=30)  # well before the 60 s grace period
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, stderr
+    assert stderr.strip().splitlines()[-1] == "converted, sigterm_received=True"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["converter.py"]
+
+
 def test_signal_cleanup_outside_the_main_thread_changes_nothing():
     import threading
 
