@@ -84,7 +84,8 @@ def default_meshes(n: int | None) -> list[tuple[str, str]]:
 # --------------------------------------------------------------------------- peers (worker side)
 
 
-def _sweep(run, x0: float, target: int, tol: float, exponent: float, history: list, lo: float, hi: float) -> dict:
+def _sweep(run, x0: float, target: int, tol: float, exponent: float, history: list, lo: float, hi: float,
+           on_best=None, deadline: float | None = None) -> dict:
     """Secant search in log space on a size knob ``x`` in [lo, hi] (tet count falls like x^-exponent).
 
     Stops early when the knob is at its bound and the count is still on the wrong side (a peer's
@@ -102,6 +103,10 @@ def _sweep(run, x0: float, target: int, tol: float, exponent: float, history: li
         best = min(tried, key=lambda r: abs(np.log(max(r["tets"], 1) / target)))
         if best is tried[-1]:
             keep = (pts, tets)
+        if on_best is not None:  # saved after every run: a timeout still leaves the best so far
+            on_best(dict(points=keep[0], tets=keep[1], tried=tried, best=best))
+        if deadline is not None and time.perf_counter() + 1.5 * dt > deadline:
+            break  # the next run would not finish in time
         if abs(n - target) <= tol * target:
             break
         if (x >= hi and n > target) or (x <= lo and n < target):
@@ -127,7 +132,7 @@ def _sweep(run, x0: float, target: int, tol: float, exponent: float, history: li
     return dict(points=keep[0], tets=keep[1], tried=tried, best=best)
 
 
-def run_ftetwild_budget(v, f, target, tol, history, threads):
+def run_ftetwild_budget(v, f, target, tol, history, threads, **kw):
     from peers import _load_ftetwild
 
     tet = _load_ftetwild()
@@ -144,10 +149,10 @@ def run_ftetwild_budget(v, f, target, tol, history, threads):
     else:  # regular tets of edge l have volume l^3 / (6 sqrt 2); guess half the bbox volume filled
         vol = 0.5 * float(np.prod(v.max(0) - v.min(0)))
         x0 = (vol * 6 * np.sqrt(2) / target) ** (1 / 3)
-    return _sweep(run, x0, target, tol, 3.0, history, lo=SIZE / 400, hi=SIZE / 4)
+    return _sweep(run, x0, target, tol, 3.0, history, lo=SIZE / 400, hi=SIZE / 4, **kw)
 
 
-def run_tetgen_budget(v, f, target, tol, history, threads):
+def run_tetgen_budget(v, f, target, tol, history, threads, **kw):
     import tetgen
 
     def run(maxvol):
@@ -161,24 +166,35 @@ def run_tetgen_budget(v, f, target, tol, history, threads):
         x0 = h["x"] * (h["tets"] / target)
     else:
         x0 = 0.5 * float(np.prod(v.max(0) - v.min(0))) / target
-    return _sweep(run, x0, target, tol, 1.0, history, lo=1e-9 * SIZE**3, hi=0.1 * SIZE**3)
+    return _sweep(run, x0, target, tol, 1.0, history, lo=1e-9 * SIZE**3, hi=0.1 * SIZE**3, **kw)
 
 
 WORKERS = {"ftetwild": run_ftetwild_budget, "tetgen": run_tetgen_budget}
 
 
 def worker(args) -> int:
+    t0 = time.perf_counter()
     v, f = normalised_input(args.mesh)
     history = json.loads(args.history) if args.history else []
-    res = {"ok": False}
+
+    def save(r):
+        np.savez(args.result + ".tmp.npz", points=r["points"], tets=r["tets"])
+        os.replace(args.result + ".tmp.npz", args.result + ".npz")
+        _atomic_json(args.result, {"ok": True, "tried": r["tried"], "wall_s": r["best"]["wall_s"],
+                                   "x": r["best"]["x"]})
+
     try:
-        r = WORKERS[args.worker](v, f, args.budget, args.tolerance, history, args.threads)
-        np.savez(args.result + ".npz", points=r["points"], tets=r["tets"])
-        res = {"ok": True, "tried": r["tried"], "wall_s": r["best"]["wall_s"], "x": r["best"]["x"]}
+        WORKERS[args.worker](v, f, args.budget, args.tolerance, history, args.threads, on_best=save,
+                             deadline=t0 + args.deadline if args.deadline else None)
     except Exception as exc:  # recorded, not raised
-        res["error"] = f"{type(exc).__name__}: {exc}"[:300]
-    Path(args.result).write_text(json.dumps(res))
+        if not os.path.exists(args.result):
+            _atomic_json(args.result, {"ok": False, "error": f"{type(exc).__name__}: {exc}"[:300]})
     return 0
+
+
+def _atomic_json(path, obj):
+    Path(path + ".tmp").write_text(json.dumps(obj))
+    os.replace(path + ".tmp", path)
 
 
 # --------------------------------------------------------------------------- driver side
@@ -209,15 +225,19 @@ def run_peer(peer, mesh, target, history, args) -> dict:
         res_path = os.path.join(d, "r.json")
         cmd = [sys.executable, os.path.abspath(__file__), "--worker", peer, "--mesh", mesh, "--result", res_path,
                "--budget", str(target), "--tolerance", str(args.tolerance), "--threads", str(args.threads),
-               "--history", json.dumps(history)]
+               "--history", json.dumps(history), "--deadline", str(0.8 * args.timeout)]
+        timed_out = False
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
         except subprocess.TimeoutExpired:
-            return {"ok": False, "error": f"timeout after {args.timeout:.0f} s"}
+            timed_out = True
+            if not os.path.exists(res_path):
+                return {"ok": False, "error": f"timeout after {args.timeout:.0f} s"}
         if not os.path.exists(res_path):
             tail = (proc.stderr or proc.stdout or "").strip().splitlines()[-1:]
             return {"ok": False, "error": f"crashed (exit {proc.returncode}){': ' + tail[0][:150] if tail else ''}"}
         r = json.loads(Path(res_path).read_text())
+        r["timed_out"] = timed_out  # True: the best run before the timeout
         if r.get("ok"):
             z = np.load(res_path + ".npz")
             r["points"], r["tets"] = z["points"], z["tets"]
@@ -338,6 +358,24 @@ def print_report(meta, runs):
     print(per_mesh(runs, budgets, peers))
 
 
+def merge_reports(paths: list[str]) -> tuple[dict, list[dict]]:
+    """Meta of the first file and the union of the runs (a successful run wins over a failed one)."""
+    meta, by_key = None, {}
+    for p in paths:
+        d = json.loads(Path(p).read_text())
+        meta = meta or d
+        for r in d["runs"]:
+            k = (r["mesh"], r["budget"], r["peer"])
+            if k not in by_key or (r.get("ok") and not by_key[k].get("ok")):
+                by_key[k] = r
+    names = []
+    for p in paths:
+        names += [m for m in json.loads(Path(p).read_text())["meshes"] if m not in names]
+    meshes_done = sorted({k[0] for k in by_key})
+    meta = {**meta, "meshes": meshes_done or names}
+    return meta, list(by_key.values())
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("meshes_paths", nargs="*", help="surface files instead of the corpus")
@@ -349,21 +387,26 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=240.0, help="seconds per (peer, mesh, budget)")
     ap.add_argument("--threads", type=int, default=1, help="fTetWild threads (default 1)")
     ap.add_argument("--out", default=None, help="write every run as JSON here (updated as it goes)")
-    ap.add_argument("--report", default=None, help="only print the tables of an earlier --out JSON")
+    ap.add_argument("--report", default=None,
+                    help="only print the tables of earlier --out JSON files (comma list: merged)")
+    ap.add_argument("--reverse", action="store_true",
+                    help="meshes in reverse order (a second process from the other end, merged with --report)")
     ap.add_argument("--resume", default=None,
-                    help="earlier --out JSON: keep its successful runs, run only what is missing or failed")
-    ap.add_argument("--redo", default="", help="with --resume: peers to run again even where they succeeded")
+                    help="earlier --out JSON: keep its runs, run only what is missing")
+    ap.add_argument("--redo", default="", help="with --resume: peers to run again (all their runs)")
+    ap.add_argument("--retry-failed", action="store_true", help="with --resume: run failed runs again")
     ap.add_argument("--worker", choices=list(WORKERS), help=argparse.SUPPRESS)
     ap.add_argument("--mesh", help=argparse.SUPPRESS)
     ap.add_argument("--result", help=argparse.SUPPRESS)
     ap.add_argument("--budget", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--history", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--deadline", type=float, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         return worker(args)
     if args.report:
-        d = json.loads(Path(args.report).read_text())
-        print_report(d, d["runs"])
+        d, runs = merge_reports(args.report.split(","))
+        print_report(d, runs)
         return 0
     import warp as wp
 
@@ -371,6 +414,8 @@ def main(argv=None) -> int:
     budgets = [int(x) for x in args.budgets.split(",")]
     peers = [p.strip() for p in args.peers.split(",") if p.strip()]
     meshes = [(Path(p).stem, p) for p in args.meshes_paths] or default_meshes(None if args.all else args.meshes)
+    if args.reverse:
+        meshes = meshes[::-1]
     meta = dict(budgets=budgets, peers=peers, tolerance=args.tolerance, machine=_machine(),
                 meshes=[m[0] for m in meshes], timeout_s=args.timeout)
     runs: list[dict] = []
@@ -378,7 +423,7 @@ def main(argv=None) -> int:
     if args.resume and Path(args.resume).is_file():
         redo = set(args.redo.split(",")) if args.redo else set()
         for r in json.loads(Path(args.resume).read_text())["runs"]:
-            if r.get("ok") and r["peer"] not in redo:
+            if r["peer"] not in redo and (r.get("ok") or not args.retry_failed):
                 done[(r["mesh"], r["budget"], r["peer"])] = r
     for name, path in meshes:
         v, f = normalised_input(path)
@@ -400,6 +445,7 @@ def main(argv=None) -> int:
                             raise RuntimeError(out.get("error", "failed"))
                         history[peer] += out["tried"]
                         row["tried"] = out["tried"]
+                        row["timed_out"] = out.get("timed_out", False)
                     row.update(measure(out["points"], out["tets"], v, f, out.get("faces")))
                     row["wall_s"] = out["wall_s"]
                     tol = 0.10 if peer == "nvmg" else args.tolerance

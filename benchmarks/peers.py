@@ -2,10 +2,11 @@
 
 Run::
 
-    python benchmarks/peers.py [MESH ...] [--resolution 32] [--timeout 300] [--out peers.json]
+    python benchmarks/peers.py [MESH ... | --corpus [N]] [--resolution 32] [--timeout 300] [--out peers.json]
                                [--peers ftetwild,tetgen,gmsh,mc,nvmg] [--device cpu]
 
-Default meshes: ``/work/shared/data/dev-meshes/*.obj`` (some open, multi-part, self-intersecting).
+Default meshes: ``/work/shared/data/dev-meshes/*.obj`` (some open, multi-part, self-intersecting);
+``--corpus [N]``: the real-mesh corpus of ``benchmarks/corpus.py`` (see /work/notes/CORPUS.md).
 Every (peer, mesh) run is a subprocess of this script (``--worker``) with a timeout, so a segfault
 (TetGen on bad input) or a hang is recorded as a failure instead of ending the benchmark.
 
@@ -487,6 +488,9 @@ def _write_json(args, meshes, peers, results) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("meshes", nargs="*", help=f"surface meshes (default {DEFAULT_MESHES})")
+    ap.add_argument("--corpus", type=int, nargs="?", const=0, default=None, metavar="N",
+                    help="the real-mesh corpus of benchmarks/corpus.py instead (first N in the mixed order of "
+                         "budget_curve.py; no N: all of it)")
     ap.add_argument("--peers", default=",".join(PEERS), help=f"comma list out of {','.join(PEERS)}")
     ap.add_argument("--resolution", type=int, default=32, help="voxel resolution of ours / MC (default 32)")
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds per (peer, mesh) run")
@@ -507,7 +511,13 @@ def main(argv=None) -> int:
                      f"(L = longest bbox side of the input; timeout {d['timeout_s']} s). "
                      f"Machine: {d['machine']}")
         return 0
-    meshes = args.meshes or sorted(glob.glob(DEFAULT_MESHES), key=os.path.getsize)  # small first
+    if args.corpus is not None:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        from budget_curve import default_meshes
+
+        meshes = [p for _, p in default_meshes(args.corpus or None)]
+    else:
+        meshes = args.meshes or sorted(glob.glob(DEFAULT_MESHES), key=os.path.getsize)  # small first
     if not meshes:
         print("no meshes", file=sys.stderr)
         return 2
