@@ -130,6 +130,14 @@ def test_duplicate_names_are_refused(cube):
         scene.add_gripper(pos=(0, 0.5, 0.05))
     with pytest.raises(SceneError, match="floor"):
         scene.add_sphere("floor", 0.01, pos=(0, 0, 1))
+    # MuJoCo names the vertex bodies of flexcomp "cube" cube_0, cube_1, ...
+    with pytest.raises(SceneError, match="vertex body of soft body 'cube'"):
+        scene.add_box("cube_7", (0.01, 0.01, 0.01), pos=(0.7, 0, 0.01))
+    scene.add_box("ball_3", (0.01, 0.01, 0.01), pos=(0.9, 0, 0.01))
+    with pytest.raises(SceneError, match="would clash with 'ball_3'"):
+        scene.add_soft(cube, name="ball", pos=(0.2, 0.2, 0))
+    with pytest.raises(SceneError, match="expected a SimBody"):
+        scene.add_soft("not a body", name="x")
 
 
 @pytest.mark.parametrize("call, message", [

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import shutil
 import tempfile
 import xml.etree.ElementTree as ET
@@ -339,7 +340,7 @@ class ParallelGripper:
     def part_names(self) -> list[str]:
         """Every body, joint, geom and actuator name the gripper takes."""
         n = self.name
-        return [n, *self.actuators[1:], *self.pad_geoms, f"{n}_palm", f"{n}_left_link", f"{n}_right_link"]
+        return [n, *self.actuators, *self.pad_geoms, f"{n}_palm", f"{n}_left_link", f"{n}_right_link"]
 
     @property
     def pad_geoms(self) -> tuple[str, str]:
@@ -513,10 +514,21 @@ class Scene:
             out += g.part_names()
         return out + (["floor"] if self.floor else [])
 
-    def _claim(self, name: str, what: str) -> str:
+    def _claim(self, name: str, what: str, *, soft: bool = False) -> str:
         _check_name(name, what)
-        if name in self.names():
+        taken = self.names()
+        if name in taken:
             raise SceneError(f"duplicate name {name!r}: every body in a scene needs its own name")
+        # MuJoCo names a flexcomp's vertex bodies NAME_0, NAME_1, ...
+        for s in self.soft:
+            if re.fullmatch(rf"{re.escape(s.name)}_\d+", name):
+                raise SceneError(f"name {name!r} is taken by a vertex body of soft body {s.name!r} "
+                                 f"(MuJoCo names them {s.name}_0, {s.name}_1, ...)")
+        if soft:
+            clash = [n for n in taken if re.fullmatch(rf"{re.escape(name)}_\d+", n)]
+            if clash:
+                raise SceneError(f"soft body name {name!r} would clash with {clash[0]!r} "
+                                 f"(MuJoCo names its vertex bodies {name}_0, {name}_1, ...)")
         return name
 
     def add_soft(self, body, *, name: str | None = None, pos=None, quat=None, euler=None,
@@ -537,11 +549,14 @@ class Scene:
         Returns:
             The :class:`SoftPlacement`.
         """
-        name = self._claim(name or getattr(body, "name", None) or "body", "soft body")
+        name = self._claim(name or getattr(body, "name", None) or "body", "soft body", soft=True)
         if origin not in ORIGINS:
             raise SceneError(f"soft body {name}: origin must be one of {', '.join(ORIGINS)}, got {origin!r}")
-        pts = np.asarray(getattr(body, "points", None), dtype=np.float64)
-        tets = np.asarray(getattr(body, "tets", None))
+        try:
+            pts = np.asarray(getattr(body, "points", None), dtype=np.float64)
+            tets = np.asarray(getattr(body, "tets", None))
+        except (TypeError, ValueError):
+            pts = tets = np.zeros(0)
         if pts.ndim != 2 or pts.shape[1:] != (3,) or tets.ndim != 2 or tets.shape[1:] != (4,) or not len(tets):
             raise SceneError(f"soft body {name}: expected a SimBody with points (V,3) and tets (T,4), "
                              f"got {type(body).__name__}")
