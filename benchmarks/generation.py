@@ -6,25 +6,21 @@ row ``held-out voxels -> NVMG``: the voxel grids of *other* held-out shapes (see
 reference ones) meshed by NVMG, i.e. what NVMG scores if the generator were perfect (the mesher's
 ceiling; 1-NN near 50 % is the floor any method can reach). All sets are compared with the held-out
 procedural meshes of the class (``nvmg_warp.metrics.shapes``: per-shape bounding box to [-1, 1]^3,
-``--points`` uniform surface points). CD on all points; EMD (exact Hungarian or the Sinkhorn lower
-bound) on ``--emd-points`` of them and the first ``--emd-n`` shapes: **EMD at fewer than 2048 points
-is larger and not comparable with the paper's numbers** (the header says what was run).
+``--points`` uniform surface points). CD exact on all points (KD-trees); EMD exact on ``--emd-points``
+farthest-point subsets, computed only where the metrics' minima can depend on it
+(``nvmg_warp.metrics.parallel.evaluate_clouds``); ``--emd-check`` pairs per row are solved on all points
+too and the subset EMD's error is printed. **EMD at fewer than 2048 points is not the paper's number**.
 
     python benchmarks/generation.py [--classes chair,table] [--n 100] [--points 2048] [--emd exact]
-        [--emd-points 256] [--emd-n 100] [--workers 2] [--cache DIR] [--out results/generation]
+        [--emd-points 256] [--emd-check 3] [--workers 2] [--cache DIR] [--out results/generation]
         [--samples-npz FILE | --device cuda --save-samples FILE [--sample-only]]
+    python benchmarks/generation.py --eval-timing [--n 100] [--workers 2]   # eval generation's defaults
 
 ``--out X`` writes ``X.md`` (the table) and ``X.json`` (numbers, settings, per-stage timings).
 
-Cost (measured on a shared 2-CPU VM; per class at n = 100 and three rows there are 49 800 cloud pairs
-per metric): sampling 13.5 s per grid at DDIM 20 on the 2 CPUs (redraws included; ~34 s at the default
-50 steps), so sample on a GPU (``--device cuda --save-samples samples.npz --sample-only``) and evaluate
-with ``--samples-npz``; NVMG mesh + sampling ~1.1 s per grid per core, marching cubes 0.06 s;
-CD (KD-tree, 2048 points) 6.7 ms per pair per core; exact EMD per pair per core on surface clouds
-0.012 s at 256 points, 0.075 s at 512, 0.61 s at 1024, 4.1 s at 2048. The defaults (n = 100,
-CD at 2048, exact EMD at 256 points) take about 45 min on 2 cores from GPU-made samples; on 16 cores
-``--emd-points 512`` takes about 25 min. Exact EMD at 2048 points (the paper's count) is out of reach
-on CPUs (~18 h on 16 cores): use ``--emd approx --device cuda`` (the Sinkhorn lower bound) for that.
+Cost: see ``--eval-timing`` (100 vs 100 clouds) and the per-stage table printed at the end; NVMG mesh +
+sampling is ~1-2 s per grid per core, marching cubes 0.06 s. Sample on a GPU (``--device cuda
+--save-samples samples.npz --sample-only``) or with the fast default sampler on the CPU.
 """
 
 from __future__ import annotations
@@ -100,42 +96,21 @@ def _timed_matrices(fn, watch: Stopwatch, stage: str, pairs: int):
     return out
 
 
-def reference_matrices(reference: np.ndarray, args, cache: str, watch: Stopwatch) -> None:
-    """Reference-reference matrices, computed once per class (the rows then find them in the cache)."""
-    from nvmg_warp.metrics.parallel import distance_matrix, subsample
-
-    r = len(reference)
-    _timed_matrices(lambda: distance_matrix(reference, reference, metric="cd", symmetric=True,
-                                            workers=args.workers, cache_dir=cache),
-                    watch, f"CD matrices ({args.points} pts, KD-tree)", r * (r - 1) // 2)
-    if args.emd != "none":
-        # the subset evaluate_clouds takes of the references (seed + 1_000_003)
-        er = subsample(reference[: args.emd_n], min(args.emd_points, args.points), seed=args.seed + 1_000_003)
-        r = len(er)
-        _timed_matrices(lambda: distance_matrix(er, er, metric=f"emd_{args.emd}", symmetric=True,
-                                                workers=args.workers, cache_dir=cache, device=args.device),
-                        watch, f"EMD-{args.emd} matrices ({min(args.emd_points, args.points)} pts)", r * (r - 1) // 2)
-
-
 def evaluate_row(samples: np.ndarray, reference: np.ndarray, args, cache: str, watch: Stopwatch) -> dict:
-    """The six metrics of one sample set (CD on everything, EMD on the first --emd-n at --emd-points)."""
+    """The six metrics of one sample set (CD on all points; exact EMD on --emd-points FPS subsets, pruned)."""
     from nvmg_warp.metrics.parallel import evaluate_clouds
 
     s, r = len(samples), len(reference)
-    pairs = s * (s - 1) // 2 + s * r  # rr was computed (and timed) by reference_matrices
-    d = _timed_matrices(lambda: evaluate_clouds(samples, reference, emd=None, workers=args.workers,
-                                                cache_dir=cache, device=args.device).to_dict(),
-                        watch, f"CD matrices ({args.points} pts, KD-tree)", pairs)
-    if args.emd != "none":
-        es, er = samples[: args.emd_n], reference[: args.emd_n]
-        s, r = len(es), len(er)
-        pairs = s * (s - 1) // 2 + s * r
-        e = _timed_matrices(lambda: evaluate_clouds(es, er, emd=args.emd, cd=False, emd_points=args.emd_points,
-                                                    seed=args.seed, workers=args.workers, cache_dir=cache,
-                                                    device=args.device).to_dict(),
-                            watch, f"EMD-{args.emd} matrices ({min(args.emd_points, args.points)} pts)", pairs)
-        for k in ("1nn_emd", "mmd_emd", "cov_emd"):
-            d[k] = e[k]
+    pairs = s * (s - 1) // 2 + r * (r - 1) // 2 + s * r
+    t = time.perf_counter()
+    res = evaluate_clouds(samples, reference, emd=None if args.emd == "none" else args.emd,
+                          emd_points=args.emd_points, emd_check=args.emd_check, seed=args.seed, workers=args.workers,
+                          cache_dir=cache, device=args.device)
+    watch.add(f"metrics (CD {args.points} pts KD-tree + EMD-{args.emd} {args.emd_points} pts)",
+              time.perf_counter() - t, pairs)
+    d = res.to_dict()
+    d["emd_pairs"] = res.meta.get("emd_pairs")
+    d["emd_check"] = res.meta.get("emd_check")
     return d
 
 
@@ -149,7 +124,6 @@ def run_class(cat: str, args, cache: str, watch: Stopwatch) -> dict:
     t = time.perf_counter()
     reference = shapes.reference_clouds(cat, refs_n, **kw)
     watch.add("reference clouds (procedural mesh + sampling)", time.perf_counter() - t, refs_n)
-    reference_matrices(reference, args, cache, watch)
     for row in args.rows:
         t = time.perf_counter()
         if row in ("vox", "nvmg"):
@@ -178,10 +152,9 @@ def _f(x, scale=1.0, spec=".2f"):
 
 
 def markdown(results: dict, args) -> str:
-    emd = ("no EMD" if args.emd == "none" else
-           f"EMD {args.emd} on {min(args.emd_points, args.points)} points of the first "
-           f"{min(args.emd_n, args.n)} shapes" + ("" if args.emd_points >= 2048 else
-                                                 " (not comparable with 2048-point EMD)"))
+    kinds = {d.get("emd") for rows in results.values() for d in rows.values()} - {None}
+    emd = "no EMD" if args.emd == "none" else "; ".join(sorted(kinds)) + (
+        "" if args.emd_points >= args.points else f" (not comparable with {args.points}-point EMD)")
     head = (f"n = {args.n} samples per class vs {args.n} held-out procedural meshes, {args.points} surface points "
             f"each, per-shape bounding box to [-1, 1]^3; NVMG with {args.closest} closest points; "
             f"CD on all points (KD-tree, exact), {emd}. "
@@ -197,6 +170,48 @@ def markdown(results: dict, args) -> str:
     return "\n".join(lines)
 
 
+def _cpu_seconds() -> float:
+    import resource
+
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def eval_timing(args) -> int:
+    """`eval generation` defaults (evaluate_generation) on 100 vs 100 clouds: wall, CPU, EMD error."""
+    from nvmg_warp.metrics import shapes
+    from nvmg_warp.metrics.generation import evaluate_generation
+
+    n = args.n
+    cache = args.cache or tempfile.mkdtemp(prefix="nvmg-eval-timing-")
+    a = shapes.reference_clouds("chair", n, points=args.points, workers=args.workers, cache_dir=cache)
+    b = shapes.reference_clouds("chair", n, start=n, points=args.points, workers=args.workers, cache_dir=cache)
+    stages: dict = {}
+
+    def progress(stage, done, total):
+        now = (time.perf_counter(), _cpu_seconds())
+        stages.setdefault(stage, [now, now])[1] = now
+
+    t0, c0 = time.perf_counter(), _cpu_seconds()
+    res = evaluate_generation(a, b, workers=args.workers, emd_check=args.emd_check, progress=progress)
+    wall, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
+    m = res.meta
+    print(f"eval generation defaults, {n} vs {n} held-out chair clouds ({args.points} points), "
+          f"{args.workers} workers, {os.cpu_count()} CPUs (load average at start "
+          f"{os.getloadavg()[0]:.1f}):")
+    print(f"wall {wall:.1f} s, CPU {cpu:.1f} s (all processes)")
+    for k, ((w0, c_0), (w1, c_1)) in stages.items():
+        print(f"  {k}: wall {w1 - w0:.1f} s, CPU {c_1 - c_0:.1f} s")
+    print("EMD:", m["emd_kind"], "-", m.get("emd_pairs"))
+    if m.get("emd_check"):
+        e = m["emd_check"]
+        print(f"subset EMD vs exact EMD at {e['full_points']} points on {e['pairs']} nearest pairs: mean relative "
+              f"error {100 * e['mean_rel_error']:+.1f} %, max |error| {100 * e['max_abs_rel_error']:.1f} % "
+              f"({e['seconds_per_full_pair']:.1f} s per full pair)")
+    print(json.dumps(res.to_dict()))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--classes", default=",".join(CLASSES), help="comma list (default: all five)")
@@ -206,9 +221,13 @@ def main(argv=None) -> int:
                     help="exact (scipy Hungarian, CPU processes) or approx (Sinkhorn lower bound, torch; "
                          "use with --device cuda) or none")
     ap.add_argument("--emd-points", type=int, default=256,
-                    help="points per shape for the EMD (seeded subset; default 256; EMD at fewer points than "
-                         "2048 is larger than the paper's)")
-    ap.add_argument("--emd-n", type=int, default=None, help="EMD on the first N shapes of each set (default --n)")
+                    help="points per shape for the EMD (seeded farthest-point subset; default 256; EMD at fewer "
+                         "points than 2048 differs from the paper's: --emd-check measures by how much)")
+    ap.add_argument("--emd-check", type=int, default=3,
+                    help="pairs per row also solved at all points, to print the subset EMD's error (default 3)")
+    ap.add_argument("--eval-timing", action="store_true",
+                    help="only time `eval generation`'s defaults on 100 vs 100 held-out chair clouds (2048 "
+                         "points), wall and CPU seconds, and the subset EMD's error against the full EMD")
     ap.add_argument("--rows", default="vox,nvmg,ceiling",
                     help=f"rows per class, comma list of {','.join(ROWS)} (default vox,nvmg,ceiling)")
     ap.add_argument("--samples-npz", default=None,
@@ -234,7 +253,8 @@ def main(argv=None) -> int:
     for r in args.rows:
         if r not in ROWS:
             ap.error(f"unknown row {r!r}; choose from {', '.join(ROWS)}")
-    args.emd_n = args.n if args.emd_n is None else args.emd_n
+    if args.eval_timing:
+        return eval_timing(args)
     classes = [c.strip() for c in args.classes.split(",") if c.strip()]
 
     try:  # not needed to sample (a GPU box may lack Warp); quiet where the mesher will use it

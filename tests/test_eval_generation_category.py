@@ -156,3 +156,89 @@ def test_bad_grids_in_npz_exit_2(tmp_path, capsys):
     assert main(["eval", "generation", "--category", "chair", "--samples-npz", str(path), "--n", "1",
                  "--quiet"]) == 2
     assert "(K>0, r, r, r)" in capsys.readouterr().err
+
+
+def test_chamfer_matrix_equals_pairwise_chamfer():
+    """KD-tree CD matrices (threads, symmetric or not) equal the one-pair chamfer_distance to round-off."""
+    from nvmg_warp.metrics.distances import chamfer_distance
+    from nvmg_warp.metrics.parallel import chamfer_matrix
+
+    rng = np.random.default_rng(4)
+    a, b = rng.random((5, 40, 3)), rng.random((4, 33, 3)) * 1.5
+    want = np.array([[chamfer_distance(x, y) for y in b] for x in a])
+    np.testing.assert_allclose(chamfer_matrix(a, b, threads=2), want, rtol=1e-12, atol=1e-15)
+    want = np.array([[chamfer_distance(x, y) for y in a] for x in a])
+    np.testing.assert_allclose(chamfer_matrix(a, a, symmetric=True), want, rtol=1e-12, atol=1e-15)
+
+
+def test_fps_subset_spreads_points_and_is_seeded():
+    """Farthest-point subsets are subsets, seeded, and cover a cloud better than random subsets of the size."""
+    from scipy.spatial import cKDTree
+
+    from nvmg_warp.metrics.parallel import subsample
+
+    rng = np.random.default_rng(5)
+    x = rng.random((3, 500, 3))
+    f = subsample(x, 40, seed=2, method="fps")
+    assert f.shape == (3, 40, 3)
+    np.testing.assert_array_equal(f, subsample(x, 40, seed=2, method="fps"))
+    for c, s in zip(x, f):
+        assert {tuple(p) for p in s} <= {tuple(p) for p in c}
+        assert len({tuple(p) for p in s}) == 40
+    r = subsample(x, 40, seed=2, method="random")
+    cover = lambda full, sub: cKDTree(sub).query(full)[0].max()  # noqa: E731
+    assert all(cover(c, s) < cover(c, q) for c, s, q in zip(x, f, r))
+
+
+def test_emd_lower_bound_holds():
+    """The projection / centroid bound never exceeds the exact EMD."""
+    from nvmg_warp.metrics.distances import emd_exact
+    from nvmg_warp.metrics.parallel import emd_lower_bounds
+
+    rng = np.random.default_rng(6)
+    x = rng.random((6, 30, 3)) * rng.random((6, 1, 3)) + rng.random((6, 1, 3))
+    lb = emd_lower_bounds(x)
+    for i in range(6):
+        for j in range(6):
+            assert lb[i, j] <= emd_exact(x[i], x[j]) + 1e-12
+    assert (lb[~np.eye(6, dtype=bool)] > 0).all()
+
+
+@pytest.mark.parametrize("duplicates", [False, True])
+def test_pruned_emd_gives_the_metrics_of_the_full_matrices(duplicates):
+    """Skipping the EMD entries no minimum can use changes none of 1-NN / MMD / COV (ties included)."""
+    from nvmg_warp.metrics.distances import pairwise_distance_sets
+    from nvmg_warp.metrics.generation import metrics_from_distances
+    from nvmg_warp.metrics.parallel import pruned_emd_matrices
+
+    rng = np.random.default_rng(7)
+    # two families of clouds, the samples a bit off the references: a mix of near and far pairs
+    base = rng.random((4, 24, 3))
+    s = np.concatenate([base[rng.integers(4, size=9)] + 0.08 * rng.normal(size=(9, 24, 3))])
+    r = np.concatenate([base[rng.integers(4, size=8)] + 0.05 * rng.normal(size=(8, 24, 3))])
+    if duplicates:  # exact ties: copies of clouds across and within the sets
+        s[1], s[4], r[2] = r[0], r[0], s[3]
+    full = pairwise_distance_sets(s, r, metric="emd_exact")
+    pruned, stats = pruned_emd_matrices(s, r, workers=1)
+    assert stats["pairs_computed"] < stats["pairs_total"]  # something was skipped
+    want = metrics_from_distances(full["ss"], full["rr"], full["sr"])
+    got = metrics_from_distances(pruned["ss"], pruned["rr"], pruned["sr"])
+    assert got == pytest.approx(want, rel=1e-12, abs=1e-15)
+    finite = np.isfinite(pruned["sr"])
+    np.testing.assert_allclose(pruned["sr"][finite], full["sr"][finite], rtol=1e-12)
+
+
+def test_evaluate_clouds_reports_emd_kind_and_subset_error():
+    """The default exact EMD runs on subsets, says so, and measures its error against the full clouds."""
+    from nvmg_warp.metrics.parallel import evaluate_clouds
+
+    rng = np.random.default_rng(8)
+    s, r = rng.random((4, 300, 3)), rng.random((5, 300, 3)) + 0.1
+    res = evaluate_clouds(s, r, emd_points=64, emd_check=2)
+    m = res.meta
+    assert m["emd_points"] == 64 and "64-point farthest-point subsets" in m["emd_kind"]
+    assert m["emd_check"]["pairs"] == 2 and m["emd_check"]["full_points"] == 300
+    assert abs(m["emd_check"]["mean_rel_error"]) < 0.5
+    d = res.to_dict()
+    assert d["emd"] == m["emd_kind"] and d["emd_points"] == 64
+    assert 0 <= d["1nn_emd"] <= 100 and d["mmd_emd"] > 0

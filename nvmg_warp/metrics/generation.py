@@ -35,8 +35,9 @@ import numpy as np
 
 from .distances import MetricInputError, as_point_sets, pairwise_distance_sets
 
-#: Keys of :meth:`GenerationMetrics.to_dict` (JSON output of ``nvmg-warp eval generation``).
-RESULT_KEYS = ("1nn_cd", "1nn_emd", "mmd_cd", "mmd_emd", "cov_cd", "cov_emd")
+#: Keys of :meth:`GenerationMetrics.to_dict` (JSON output of ``nvmg-warp eval generation``): the six
+#: metrics, then the kind of EMD that was run (a sentence, or None) and its points per cloud.
+RESULT_KEYS = ("1nn_cd", "1nn_emd", "mmd_cd", "mmd_emd", "cov_cd", "cov_emd", "emd", "emd_points")
 
 
 def _check_matrix(d, name: str, shape: tuple[int | None, int | None] = (None, None)) -> np.ndarray:
@@ -129,10 +130,13 @@ class GenerationMetrics:
     meta: dict = field(default_factory=dict)
 
     def to_dict(self, *, meta: bool = False) -> dict:
-        """The six metrics under the keys of :data:`RESULT_KEYS` (plus ``meta`` if asked)."""
+        """The six metrics, the EMD kind and point count under :data:`RESULT_KEYS` (plus ``meta`` if asked)."""
         d = asdict(self)
+        m = self.meta
+        kind = m.get("emd_kind") or m.get("emd")
         out = {"1nn_cd": d["one_nn_cd"], "1nn_emd": d["one_nn_emd"], "mmd_cd": d["mmd_cd"],
-               "mmd_emd": d["mmd_emd"], "cov_cd": d["cov_cd"], "cov_emd": d["cov_emd"]}
+               "mmd_emd": d["mmd_emd"], "cov_cd": d["cov_cd"], "cov_emd": d["cov_emd"],
+               "emd": kind, "emd_points": m.get("emd_points") if kind else None}
         if meta:
             out["meta"] = dict(self.meta)
         return out
@@ -159,12 +163,21 @@ def evaluate_generation(samples, reference, *, emd: str | None = "auto", cd: boo
                         points: int = 2048, seed: int = 0, device=None, batch_size: int = 32,
                         cache_dir: str | Path | None = None, ties: str = "fractional",
                         progress: Callable[[str, int, int], None] | None = None,
-                        emd_kwargs: dict | None = None) -> GenerationMetrics:
+                        emd_kwargs: dict | None = None, emd_points: int | None = None,
+                        emd_subset: str = "fps", emd_check: int = 3, workers: int | None = None,
+                        prune: bool = True) -> GenerationMetrics:
     """1-NN, MMD and COV under CD and EMD between generated samples and references.
 
     This is the one entry point behind ``nvmg-warp eval generation``; the model-driven variant
     (``--category chair --n 500``) only has to produce ``samples`` (e.g. surface points of the
     generated meshes, shape (n, 2048, 3)) and the held-out ``reference`` set, then call this.
+
+    On a CPU (``emd`` "exact") the work is :func:`nvmg_warp.metrics.parallel.evaluate_clouds`: CD
+    exact on all points by KD-trees, and the exact EMD of ``emd_points``-point farthest-point subsets
+    (default 256) for only the matrix entries the minima can depend on, plus ``emd_check`` pairs
+    solved on all points to measure the subset's error (``meta["emd_check"]``). 100 vs 100 clouds of
+    2048 points: about 3 CPU-minutes (see ``benchmarks/generation.py --eval-timing``). The
+    approximate EMD (Sinkhorn, for CUDA devices) keeps the torch path.
 
     Args:
         samples: Generated clouds: array (S, N, 3), a sequence of (N, 3) arrays, or a path (folder
@@ -173,22 +186,31 @@ def evaluate_generation(samples, reference, *, emd: str | None = "auto", cd: boo
         reference: Reference clouds, same forms, same point count N.
         emd: ``"approx"`` (Sinkhorn dual bound, torch, for CUDA devices), ``"exact"`` (scipy
             Hungarian, CPU), ``"auto"`` (approx on a CUDA ``device``, else exact) or None (skip EMD).
-            The two are not comparable (see :mod:`.distances`); ``meta["emd"]`` records which ran.
+            The two are not comparable (see :mod:`.distances`); ``meta["emd_kind"]`` says what ran.
         cd: Compute the Chamfer-distance metrics.
         points: Points sampled per shape when loading from a path.
-        seed: Sampling seed when loading from a path (references use ``seed + REFERENCE_SEED_OFFSET``).
+        seed: Sampling seed when loading from a path (references use ``seed + REFERENCE_SEED_OFFSET``),
+            and seed of the EMD subsets.
         device: torch device for CD / approximate EMD.
-        batch_size: Clouds per torch call.
+        batch_size: Clouds per torch call (approximate EMD).
         cache_dir: Folder for cached distance matrices (``.npz`` keyed by content hash).
         ties: Tie rule of :func:`one_nn_accuracy`.
         progress: Called as ``progress(stage, done, total)``, stage in
             ``{"cd", "emd_approx", "emd_exact"}``.
         emd_kwargs: Keywords for :func:`~nvmg_warp.metrics.distances.emd_approx_batch`.
+        emd_points: Points per cloud for the EMD (exact: default 256; approx: default all).
+        emd_subset: ``"fps"`` (farthest-point, default) or ``"random"`` subsets for the EMD.
+        emd_check: Pairs also solved exactly on all points to measure the subset EMD's error.
+        workers: CPU processes / threads (default: all cores).
+        prune: Exact EMD only for the entries the metrics can depend on (same results).
 
     Returns:
         :class:`GenerationMetrics` (accuracies and coverages in percent).
     """
+    import os
+
     from .io import REFERENCE_SEED_OFFSET, load_point_sets
+    from .parallel import evaluate_clouds
 
     if emd not in (None, "auto", "approx", "exact"):
         raise MetricInputError(f"emd must be 'auto', 'approx', 'exact' or None, got {emd!r}")
@@ -203,19 +225,33 @@ def evaluate_generation(samples, reference, *, emd: str | None = "auto", cd: boo
     if samples.shape[1] != reference.shape[1]:
         raise MetricInputError(f"samples have {samples.shape[1]} points per cloud, references "
                                f"{reference.shape[1]}: resample them to the same count")
+    if emd != "approx":
+        res = evaluate_clouds(samples, reference, emd=emd, cd=cd, emd_points=emd_points, emd_subset=emd_subset,
+                              prune=prune, emd_check=emd_check, seed=seed,
+                              workers=workers or os.cpu_count() or 1, cache_dir=cache_dir, ties=ties,
+                              progress=progress)
+        return res
+    n_pts = int(samples.shape[1])
+    e_pts = n_pts if emd_points is None else min(int(emd_points), n_pts)
     result = GenerationMetrics(meta={"samples": len(samples), "references": len(reference),
-                                     "points": int(samples.shape[1]), "emd": emd, "ties": ties})
-    stages = (["cd"] if cd else []) + ([f"emd_{emd}"] if emd else [])
+                                     "points": n_pts, "emd": emd, "emd_points": e_pts, "ties": ties})
+    stages = (["cd"] if cd else []) + ["emd_approx"]
     for stage in stages:
         cb = None if progress is None else (lambda done, total, _s=stage: progress(_s, done, total))
-        mats = pairwise_distance_sets(samples, reference, metric=stage, device=device,
-                                      batch_size=batch_size, cache_dir=cache_dir, progress=cb,
-                                      emd_kwargs=emd_kwargs)
+        s, r = samples, reference
+        if stage != "cd" and e_pts < n_pts:
+            from .parallel import subsample
+
+            s, r = subsample(s, e_pts, seed=seed), subsample(r, e_pts, seed=seed + REFERENCE_SEED_OFFSET)
+        mats = pairwise_distance_sets(s, r, metric=stage, device=device, batch_size=batch_size,
+                                      cache_dir=cache_dir, progress=cb, emd_kwargs=emd_kwargs)
         m = metrics_from_distances(mats["ss"], mats["rr"], mats["sr"], ties=ties)
         tag = "cd" if stage == "cd" else "emd"
         setattr(result, f"one_nn_{tag}", m["1nn"])
         setattr(result, f"mmd_{tag}", m["mmd"])
         setattr(result, f"cov_{tag}", m["cov"])
+    result.meta["emd_kind"] = (f"Sinkhorn lower bound of the EMD (torch, {device or 'cpu'}) on "
+                               + (f"{e_pts}-point random subsets" if e_pts < n_pts else f"all {n_pts} points"))
     return result
 
 
