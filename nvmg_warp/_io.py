@@ -25,6 +25,7 @@ _live_tmp: set[Path] = set()  # temporary files of the atomic writes in progress
 _live_lock = threading.RLock()
 _sigterm = threading.Event()  # set by the handler of install_signal_cleanup
 _atexit_registered = False
+_stderr_fd: int | None = None  # a duplicate of fd 2 taken at install time (see _say)
 
 
 def sigterm_received() -> bool:
@@ -45,6 +46,22 @@ def _exit_143_after_sigterm() -> None:
             with contextlib.suppress(Exception):
                 stream.flush()
         os._exit(SIGTERM_EXIT_CODE)
+
+
+def _say(line: str) -> None:
+    # through the fd 2 of install time: code that redirects fd 2 for a while (init_warp captures
+    # Warp's native notices) must not swallow the termination line
+    with contextlib.suppress(Exception):
+        sys.stderr.flush()
+    data = (line.rstrip("\n") + "\n").encode(errors="replace")
+    try:
+        if _stderr_fd is None:
+            raise OSError
+        os.write(_stderr_fd, data)
+    except OSError:
+        with contextlib.suppress(Exception):  # stderr closed: still exit cleanly
+            sys.stderr.write(data.decode())
+            sys.stderr.flush()
 
 
 class Terminated(SystemExit):
@@ -82,9 +99,12 @@ def install_signal_cleanup(*, message: str = "nvmg-warp: terminated by SIGTERM; 
         True when installed; False (nothing changed) outside the main thread, where Python cannot
         set signal handlers (e.g. ``main([...])`` called from a worker thread).
     """
-    global _atexit_registered
+    global _atexit_registered, _stderr_fd
     if threading.current_thread() is not threading.main_thread():
         return False
+    if _stderr_fd is None:
+        with contextlib.suppress(OSError):
+            _stderr_fd = os.dup(2)
     if not _atexit_registered:
         import atexit
 
@@ -104,11 +124,7 @@ def install_signal_cleanup(*, message: str = "nvmg-warp: terminated by SIGTERM; 
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         _sigterm.set()
         remove_temporary_files()
-        try:
-            sys.stderr.write(message.rstrip("\n") + "\n")
-            sys.stderr.flush()
-        except (OSError, ValueError):  # stderr closed: still exit cleanly
-            pass
+        _say(message)
         threading.Thread(target=_watchdog, name="nvmg-sigterm-watchdog", daemon=True).start()
         raise Terminated(SIGTERM_EXIT_CODE)
 

@@ -48,6 +48,7 @@ _DRIVER_NOTICE = b"Warp CUDA warning: Could not find or load the NVIDIA CUDA dri
 
 def _init_without_driver_notice(wp) -> None:
     """``wp.init()`` with fd 2 captured; everything but the no-driver notice is passed on to stderr."""
+    import contextlib
     import os
     import sys
     import tempfile
@@ -64,15 +65,20 @@ def _init_without_driver_notice(wp) -> None:
         try:
             os.dup2(tmp.fileno(), 2)
             wp.init()
+            _INITIALISED = True
         finally:
+            # also when wp.init() raised (a SIGTERM's Terminated among others): whatever was written
+            # meanwhile, e.g. the SIGTERM handler's stderr line, must still reach stderr
+            with contextlib.suppress(Exception):
+                sys.stderr.flush()
             os.dup2(saved, 2)
             os.close(saved)
-        tmp.seek(0)
-        text = tmp.read()
-    _INITIALISED = True
-    rest = b"".join(line for line in text.splitlines(keepends=True) if not line.startswith(_DRIVER_NOTICE))
-    if rest:
-        sys.stderr.write(rest.decode(errors="replace"))
+            tmp.seek(0)
+            text = tmp.read()
+            rest = b"".join(line for line in text.splitlines(keepends=True) if not line.startswith(_DRIVER_NOTICE))
+            if rest:
+                sys.stderr.write(rest.decode(errors="replace"))
+                sys.stderr.flush()
 
 
 def check_device_name(name: str, cuda_device_count: int) -> str:
