@@ -92,7 +92,8 @@ def verify_checksum(path: str | os.PathLike, data: bytes) -> bool:
     if not side.is_file():
         if _is_shipped(path):
             raise CheckpointError(f"{path}: shipped checkpoint has no checksum file {side.name}; the package "
-                                  f"is incomplete (reinstall it)")
+                                  f"is incomplete (reinstall it; a maintainer who replaced the weights adds it "
+                                  f"with nvmg_warp.networks.checkpoint.write_checksum)")
         return False
     try:
         fields = side.read_text(encoding="utf-8").split()
