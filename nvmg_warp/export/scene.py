@@ -1,19 +1,21 @@
 """Several soft bodies and rigid objects in one MuJoCo scene: :class:`Scene` -> one MJCF + its .msh files.
 
 A :class:`Scene` holds soft bodies (:class:`~nvmg_warp.sim.SimBody`, placed by position, orientation
-and an origin rule), rigid objects (box, sphere, capsule, cylinder, ellipsoid, mesh; free or fixed),
-a floor and actuated two-finger grippers (:class:`ParallelGripper`). :meth:`Scene.write` writes
-``NAME.xml`` and one ``BODY.msh`` per soft body, every file first into a temporary folder beside the
-destination, compiled there by MuJoCo (when installed), then moved into place (.msh files first, the
-XML last): a failure leaves nothing new under the final names.
+and an origin rule), rigid objects (box, sphere, capsule, cylinder, ellipsoid, mesh; free, fixed, or
+on a slide driven by a force-limited position actuator), a floor and actuated two-finger grippers
+(:class:`ParallelGripper`). :meth:`Scene.write` writes ``NAME.xml`` and one ``BODY.msh`` per soft
+body, every file first into a temporary folder beside the destination, compiled and stepped there
+by MuJoCo (when installed), then moved into place (.msh files first, the XML last): a failure
+leaves nothing new under the final names.
 
 Conventions (SI units): positions [m]; ``quat`` is MuJoCo's ``(w, x, y, z)``; ``euler`` is in degrees,
 intrinsic x-y-z (MuJoCo's default ``eulerseq="xyz"``). Rigid ``size`` follows MuJoCo: box and
 ellipsoid half-extents (3,), sphere radius (1,), capsule and cylinder ``(radius, half_length)`` along
-the local z axis. Soft-body contact parameters come from the body's
-:class:`~nvmg_warp.export.mjcf.FlexMaterial` through :func:`~nvmg_warp.export.mjcf.flexcomp_element`;
-rigid geoms carry their own ``friction``/``condim``/``solref``/``solimp``, and ``priority`` makes
-theirs win in a contact with a soft body (MuJoCo uses the parameters of the higher-priority side).
+the local z axis. Soft-body contact parameters and the scene's time step come from
+:func:`~nvmg_warp.export.mjcf.contact_for_body` (the smallest step any body needs; every flex's
+solref made for it). In a rigid-soft contact MuJoCo mixes the two sides' solref/solimp by their
+``solmix`` (the flex's 1000 wins), takes the larger friction and condim; a rigid geom with
+``priority`` > 0 replaces the flex's parameters wholly, so leave it 0 unless its solref/solimp are set.
 
 Bad input raises :class:`SceneError` (a :class:`~nvmg_warp.errors.ConfigError`) naming the value.
 """
