@@ -203,6 +203,7 @@ def _spec(tmp_path, text: str):
 SPEC = """
 [scene]
 name = "spec"
+solver = "Newton"
 [[soft]]
 source = "cube.npy"
 size = 0.03
@@ -244,6 +245,7 @@ def test_toml_spec_builds_the_scene(tmp_path):
     paths = scene.write(tmp_path / "out")
     model = mujoco.MjModel.from_xml_path(str(paths["xml"]))
     assert model.nflex == 2 and model.nu == 4
+    assert model.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
     assert model.flex_friction[0][0] == pytest.approx(1.1)
     # mass = density x volume (500 kg/m^3 x 27 cm^3)
     vadr, vnum = int(model.flex_vertadr[0]), int(model.flex_vertnum[0])
@@ -265,6 +267,7 @@ def test_toml_spec_builds_the_scene(tmp_path):
     (lambda t: t.replace('source = "cube.npy"\nsize', 'source = "missing.obj"\nsize', 1), "missing.obj"),
     (lambda t: t + "\n[[soft]]\nname = 'x'\n", "needs source"),
     (lambda t: t.replace("[scene]", "[scene\n"), "not valid TOML"),
+    (lambda t: t.replace('solver = "Newton"', 'solver = "PGS"'), "solver must be one of CG, Newton"),
 ])
 def test_bad_toml_specs_raise_scene_errors(tmp_path, edit, message):
     path = _spec(tmp_path, edit(SPEC))

@@ -964,7 +964,8 @@ class Scene:
 
 # ----------------------------------------------------------------------------------------- TOML spec
 
-_SCENE_KEYS = {"name", "timestep", "iterations", "gravity", "floor", "floor_friction", "check_overlap"}
+_SCENE_KEYS = {"name", "timestep", "iterations", "solver", "gravity", "floor", "floor_friction", "check_overlap"}
+_SOLVERS = ("CG", "Newton")
 _SOFT_KEYS = {"name", "source", "scale", "size", "up", "target_tets", "resolution", "pos", "quat", "euler", "origin",
               "seed", "deform", "material", "contact"}
 _MATERIAL_KEYS = {"young", "poisson", "density", "mass", "damping", "dof"}
@@ -1008,8 +1009,11 @@ def scene_from_spec(spec: dict, *, base_dir: str | os.PathLike = ".", device: st
     head = spec.get("scene", {})
     _unknown(head, _SCENE_KEYS, "[scene]")
     opt = SceneOptions()
+    if head.get("solver", "CG") not in _SOLVERS:
+        raise SceneError(f"[scene] solver must be one of {', '.join(_SOLVERS)} (PGS does not run flex elasticity), "
+                         f"got {head['solver']!r}")
     opt = replace(opt, **{k: (tuple(head[k]) if k == "gravity" else head[k])
-                          for k in ("timestep", "iterations", "gravity") if k in head})
+                          for k in ("timestep", "iterations", "solver", "gravity") if k in head})
     scene = Scene(name=head.get("name", "scene"), options=opt, floor=bool(head.get("floor", True)),
                   floor_friction=float(head.get("floor_friction", 1.0)),
                   check_overlap=bool(head.get("check_overlap", True)))
@@ -1168,7 +1172,7 @@ def load_scene_toml(path: str | os.PathLike, *, device: str | None = None, log=N
     Format (every key optional unless marked; unknown tables and keys are errors)::
 
         [scene]                       # name, timestep [s], iterations, gravity, floor, floor_friction,
-        name = "grasp"                #   check_overlap
+        name = "grasp"                #   check_overlap, solver ("CG"; "Newton" for contact-rich grasps)
         [[soft]]                      # one per soft body
         source = "bunny.obj"          # required: surface/voxel file (relative to this file), category, or
                                       #   a finished tet mesh (.msh/.vtu/.mesh/.inp: used as is)
