@@ -492,6 +492,8 @@ def mesh_source(src: Source, opts: MeshOptions, *, target: int | None, deform: b
         else:
             template = voxels_to_tets(grid)
     info["resolution"] = int(max(template.grid.occupancy.shape))
+    if src.kind == "grid":
+        info["closest"] = "callable" if closest_point is not None else opts.closest
     return res, template, info
 
 
@@ -538,7 +540,8 @@ def generate_sim_body(source, options: MeshOptions | None = None, *, name: str |
             category name), or a :class:`Source` already read.
         options: Every setting (:class:`~nvmg_warp.options.MeshOptions`); default ``MeshOptions()``.
             Without ``resolution`` or ``target_tets`` it aims at
-            :data:`~nvmg_warp.sim.DEFAULT_TARGET_TETS` tets (within +-10 %).
+            :data:`~nvmg_warp.sim.DEFAULT_TARGET_TETS` tets (within +-10 %), except for a grid with
+            ``closest="neural"``, which is meshed as given.
         name: Body name (files, flexcomp); default from the source.
         check: Compile the body in MuJoCo and step it 50 times; raise
             :class:`~nvmg_warp.errors.ExportError` if MuJoCo rejects it or it goes unstable.
@@ -569,7 +572,8 @@ def generate_sim_body(source, options: MeshOptions | None = None, *, name: str |
     t_start = time.perf_counter()
     src = source if isinstance(source, Source) else load_source(source, seed=opts.seed, device=opts.device)
     target = opts.target_tets
-    if target is None and opts.resolution is None:
+    if target is None and opts.resolution is None and not (src.kind == "grid" and opts.closest == "neural"):
+        # (the neural predictor reads the grid as given: no default budget resamples it)
         target = DEFAULT_TARGET_TETS
     res, template, info = mesh_source(src, opts, target=target, deform=deform, quality=False,
                                        callback=callback, closest_point=closest_point)

@@ -112,3 +112,22 @@ def test_generate_sim_body_keywords_override_options():
     np.testing.assert_allclose(0.5 * (b.points.min(0) + b.points.max(0)), 0.0, atol=0.02)
     with pytest.raises(TypeError, match="colour"):
         generate_sim_body(box, opts, deform=False, check=False, colour="red")
+
+
+def test_closest_neural_reaches_the_for_sim_pipeline(tmp_path, capsys):
+    """``mesh X.npy --for-sim --closest neural`` runs the neural predictor (it used to run smooth silently)."""
+    occ = np.zeros((32, 32, 32), bool)
+    occ[10:22, 6:26, 8:20] = True
+    np.save(tmp_path / "blk.npy", occ)
+    points = {}
+    for kind in ("neural", "smooth"):
+        out = tmp_path / kind
+        assert main(["mesh", str(tmp_path / "blk.npy"), "-o", str(out), "--for-sim", "--closest", kind,
+                     "--scale", "0.1", "--steps", "8", "--resolution", "32", "--quiet"]) == 0
+        q = json.loads((out / "blk.quality.json").read_text())
+        assert q["sim"]["meta"]["closest"] == kind
+        import meshio
+
+        points[kind] = meshio.read(out / "blk.msh").points
+    assert points["neural"].shape == points["smooth"].shape  # same template: the grid as given
+    assert not np.allclose(points["neural"], points["smooth"])
