@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import signal
 import sys
 import tempfile
@@ -134,7 +135,7 @@ def install_signal_cleanup(*, message: str = "nvmg-warp: terminated by SIGTERM; 
 
 @contextlib.contextmanager
 def track_temporary(path: str | os.PathLike) -> Iterator[Path]:
-    """Register a temporary file made by other means than :func:`atomic_path` for the SIGTERM cleanup.
+    """Register a temporary file (or folder) made by other means than :func:`atomic_path` for the SIGTERM cleanup.
 
     Inside the ``with`` block a SIGTERM (after :func:`install_signal_cleanup`) deletes ``path`` even if
     the unwinding never reaches the caller's own cleanup (see the watchdog).  The file itself is neither
@@ -151,11 +152,15 @@ def track_temporary(path: str | os.PathLike) -> Iterator[Path]:
 
 
 def remove_temporary_files() -> list[Path]:
-    """Delete the temporary files of all :func:`atomic_path` writes in progress; returns those removed."""
+    """Delete the temporary files (and staging folders) of all writes in progress; returns those removed."""
     with _live_lock:
         paths = list(_live_tmp)
     removed = []
     for p in paths:
+        if p.is_dir():  # a staging folder of an output set (nvmg_warp.export.bundle)
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+            continue
         with contextlib.suppress(FileNotFoundError):
             p.unlink()
             removed.append(p)

@@ -84,7 +84,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the process exit code (0 ok, 1 failure, 2 bad input)."""
-    from nvmg_warp._io import install_signal_cleanup
+    from nvmg_warp._io import install_signal_cleanup, sigterm_received
     from nvmg_warp._warp import init_warp
 
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -103,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args._run(args) or 0)
     except NvmgError as exc:
+        if sigterm_received():  # only the consequence of the termination: its line is already out
+            return 143
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
@@ -113,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 - the contract: no traceback for any input
+        if sigterm_received():
+            return 143
         if os.environ.get("NVMG_DEBUG"):
             raise
         print(f"{prog}: internal error: {type(exc).__name__}: {exc} (NVMG_DEBUG=1 shows the traceback)",

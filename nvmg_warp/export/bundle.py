@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nvmg_warp._io import write_text_atomic
+from nvmg_warp._io import track_temporary, write_text_atomic
 from nvmg_warp.errors import ExportError
 
 from . import canonical_format, export, output_filename
@@ -84,7 +84,8 @@ def staged_outputs(outdir: str | os.PathLike, name: str):
         return final
 
     try:
-        yield stage, commit
+        with track_temporary(stage):  # a SIGTERM watchdog exit skips finally blocks: it removes it too
+            yield stage, commit
     finally:
         # also on Ctrl-C and on SIGTERM, which nvmg_warp._io.install_signal_cleanup turns into an exception
         shutil.rmtree(stage, ignore_errors=True)
