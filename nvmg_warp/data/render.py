@@ -24,10 +24,12 @@ def render_grid(
     elev: float = 20.0,
     azim: float = -55.0,
     dpi: int = 110,
+    face_colors: Sequence | None = None,
 ) -> Path:
     """Render meshes (objects with ``vertices`` (V, 3) and ``faces`` (F, 3), y-up) into a PNG grid.
 
     Faces are shaded by a fixed directional light (Lambert + ambient); written atomically.
+    ``face_colors``: per mesh ``None`` (the default blue) or base RGB in [0, 1] per face, shape (F, 3).
 
     Returns:
         The written path.
@@ -55,7 +57,9 @@ def render_grid(
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         light_m = np.array([light[0], -light[2], light[1]])
         shade = 0.3 + 0.7 * np.clip(n @ light_m, 0.0, 1.0)
-        colors = np.clip(shade[:, None] * base[None, :], 0, 1)
+        fc = None if face_colors is None else face_colors[idx]
+        rgb = base[None, :] if fc is None else np.asarray(fc, dtype=float).reshape(-1, 3)
+        colors = np.clip(shade[:, None] * rgb, 0, 1)
         # back-face culling: the painter's sort of Poly3DCollection then rarely misorders faces
         e, a = np.radians(elev), np.radians(azim)
         eye = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
@@ -83,3 +87,51 @@ def render_grid(
         return write_atomic(path, _save)
     finally:
         plt.close(fig)
+
+
+class _Surface:
+    def __init__(self, vertices, faces):
+        self.vertices, self.faces = vertices, faces
+
+
+def voxel_surface(occupancy: np.ndarray, labels: np.ndarray | None = None):
+    """Exposed voxel faces of a grid as a triangle mesh in the unit cube (y up), with a label per face.
+
+    Args:
+        occupancy: Grid (rx, ry, rz), bool, indexed [x, y, z].
+        labels: Integer label per voxel (same shape), e.g. which source an edited voxel came from.
+
+    Returns:
+        ``(mesh with .vertices (V, 3) float64 and .faces (F, 3) int64, face_labels (F,) int64)``.
+    """
+    occ = np.asarray(occupancy, bool)
+    lab = np.zeros(occ.shape, np.int64) if labels is None else np.asarray(labels, np.int64)
+    pad = np.pad(occ, 1)
+    pitch = 1.0 / max(occ.shape)
+    verts, faces, flabels = [], [], []
+    corners = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    for axis in range(3):
+        for side in (0, 1):
+            shift = [0, 0, 0]
+            shift[axis] = 1 if side else -1
+            nb = pad[tuple(slice(1 + s, pad.shape[i] - 1 + s) for i, s in enumerate(shift))]
+            idx = np.argwhere(occ & ~nb)
+            if not len(idx):
+                continue
+            # the unit square of this face, oriented outward: permute the corner axes
+            perm = [(axis + 1) % 3, (axis + 2) % 3, axis]
+            quad = np.zeros((4, 3))
+            for k in range(3):
+                quad[:, perm[k]] = corners[:, k]
+            quad[:, axis] = side
+            if not side:
+                quad = quad[::-1]
+            base = len(verts) and sum(len(v) for v in verts)
+            v = (idx[:, None, :] + quad[None]) * pitch
+            verts.append(v.reshape(-1, 3))
+            q = base + 4 * np.arange(len(idx))[:, None]
+            faces.append(np.concatenate([q + [0, 1, 2], q + [0, 2, 3]]))
+            flabels.append(np.tile(lab[tuple(idx.T)], 2))
+    if not verts:
+        return _Surface(np.zeros((0, 3)), np.zeros((0, 3), np.int64)), np.zeros(0, np.int64)
+    return _Surface(np.concatenate(verts), np.concatenate(faces)), np.concatenate(flabels)
