@@ -1,0 +1,171 @@
+"""Simulation table over real meshes (issue 11): tets vs target, drop stable, press passes, squeeze, ms/step.
+
+For every corpus mesh (benchmarks/corpus.py, ``load_corpus()``: robotics asset packages + CAD parts):
+``generate_sim_body(path, target_tets=N, size=S)`` -> (1) the stand-alone scene dropped from 5 cm,
+``--steps`` steps (:func:`nvmg_warp.export.mujoco_check.check_in_mujoco`: finite, no MuJoCo warning,
+no tet inverted, above the floor) and (2) the press of :func:`nvmg_warp.export.physics_check.run_press`
+(plate with force limit max(3 body weights, 5 N); passes = no vertex past the plate by 2 % of the
+height, < 2 % into the floor, no tet inverted). ms/step is the drop's wall time per ``mj_step``
+(MuJoCo steps on one thread).
+
+``--peer N``: for the first N meshes, also fTetWild's tets (benchmarks/peers.py, ideal edge length
+searched for the same tet budget) through the same scene (same material, contact rule and time step
+as ours), with the two drops timed alternately in one process.
+
+Run:
+    python benchmarks/sim_table.py [--target-tets 3000] [--size 0.08] [--steps 2000] [--limit 40]
+        [--peer 10] [--dof full] [--markdown sim_table.md] [--json rows.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import traceback
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+
+def ftetwild_tets(path: str, size: float, target: int, tries: int = 4):
+    """fTetWild tets of the surface at ``path`` scaled to longest side ``size`` [m], near ``target`` tets.
+
+    Returns:
+        ``(points (V,3) float64 [m], tets (T,4) int)`` after the same sim preparation as ours.
+    """
+    import numpy as np
+    from peers import run_ftetwild
+
+    from nvmg_warp.surface import load_surface
+    from nvmg_warp.topology import prepare_sim_mesh
+
+    v, f = load_surface(path)
+    v = np.asarray(v, dtype=np.float64)
+    v = (v - v.min(0)) * (size / float(np.ptp(v, axis=0).max()))
+
+    class _A:
+        threads = 1
+
+    frac = 0.05  # ideal edge length relative to the bbox diagonal; tet count ~ frac^-3
+    best = None
+    for _ in range(tries):
+        out = run_ftetwild(v, f, frac, _A())
+        n = len(out["tets"])
+        if best is None or abs(n - target) < abs(len(best["tets"]) - target):
+            best = out
+        if abs(n - target) <= 0.1 * target or n == 0:
+            break
+        frac *= (n / target) ** (1.0 / 3.0)
+    from nvmg_warp.mesh import signed_volumes
+
+    pts, tets = np.asarray(best["points"], dtype=np.float64), np.asarray(best["tets"], dtype=np.int64)
+    if signed_volumes(pts, tets).sum() < 0:  # fTetWild orients its tets the other way
+        tets = tets[:, [1, 0, 2, 3]]
+    mesh, _ = prepare_sim_mesh(pts, tets)
+    return mesh.points, mesh.tets
+
+
+def time_drop(points, tets, material, steps: int) -> dict:
+    """Drop scene of the given tets (our scene builder), ``steps`` steps: ms/step, stability."""
+    from nvmg_warp.export.mujoco_check import check_in_mujoco
+    from nvmg_warp.mesh import boundary_faces
+    from nvmg_warp.sim import SimBody
+
+    body = SimBody(points, tets, boundary_faces(tets), material=material, name="peer")
+    return check_in_mujoco(body, steps=steps)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--target-tets", type=int, default=3000)
+    ap.add_argument("--size", type=float, default=0.08, help="longest side [m]")
+    ap.add_argument("--steps", type=int, default=2000, help="drop steps")
+    ap.add_argument("--press", type=float, default=0.4, help="press duration [s] (0: no press)")
+    ap.add_argument("--dof", default="full", choices=("full", "trilinear", "quadratic"))
+    ap.add_argument("--start", type=int, default=0)
+    ap.add_argument("--limit", type=int, default=None)
+    ap.add_argument("--peer", type=int, default=0, help="fTetWild beside ours for the first N meshes")
+    ap.add_argument("--dev", action="store_true", help="also the 15 pybullet dev meshes")
+    ap.add_argument("--markdown", default=None)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+
+    from corpus import load_corpus
+
+    from nvmg_warp.export.mjcf import FlexMaterial
+    from nvmg_warp.export.mujoco_check import check_in_mujoco
+    from nvmg_warp.export.physics_check import run_press
+    from nvmg_warp.pipeline import generate_sim_body
+
+    mat = FlexMaterial(dof=args.dof)
+    items = load_corpus(include_dev=args.dev)[args.start: args.limit]
+    rows = []
+    for i, (name, path) in enumerate(items):
+        row = {"mesh": name, "target": args.target_tets}
+        try:
+            t0 = time.perf_counter()
+            body = generate_sim_body(path, target_tets=args.target_tets, size=args.size, device="cpu",
+                                     check=False, material=mat, name=name)
+            row["gen_s"] = time.perf_counter() - t0
+            row["tets"] = body.tet_count
+            row["tets_err"] = (body.tet_count - args.target_tets) / args.target_tets
+            peer = None
+            if i < args.peer:
+                try:
+                    pp, pt = ftetwild_tets(path, args.size, args.target_tets)
+                    peer = (pp, pt)
+                    row["peer_tets"] = int(len(pt))
+                except Exception as exc:  # noqa: BLE001 - the peer may fail on a mesh
+                    row["peer_error"] = f"{type(exc).__name__}: {exc}"[:120]
+            drop = check_in_mujoco(body, steps=args.steps)
+            row.update(drop_ok=bool(drop["ok"]), drop_inverted=int(drop["inverted_tets_max"]),
+                       drop_min_vr=float(drop["min_volume_ratio"]), ms=float(drop["time_per_step_ms"]),
+                       dt_ms=None, warnings={k: v for k, v in drop["warnings"].items() if v})
+            if peer is not None:
+                pd = time_drop(peer[0], peer[1], mat, args.steps)
+                row.update(peer_ms=float(pd["time_per_step_ms"]), peer_drop_ok=bool(pd["ok"]))
+                # time ours again right after the peer: the machine's load drifts
+                row["ms_again"] = float(check_in_mujoco(body, steps=min(args.steps, 500))["time_per_step_ms"])
+            if args.press > 0:
+                pr = run_press(body.points, body.tets, material=mat, duration=args.press)
+                row.update(press_ok=bool(pr["passes"]), squeeze=float(pr["squeeze"]),
+                           above=float(pr["above_plate_frac"]), sink=float(pr["floor_sink_frac"]),
+                           press_min_vr=float(pr["min_volume_ratio"]), dt_ms=1e3 * pr["timestep_s"])
+        except Exception as exc:  # noqa: BLE001 - a benchmark row records the failure
+            row["error"] = f"{type(exc).__name__}: {exc}"[:200]
+            traceback.print_exc()
+        rows.append(row)
+        print(json.dumps(row, default=str), flush=True)
+    hdr = ("| mesh | tets / target | drop stable (inverted) | press passes | squeeze | press min tet vol | "
+           "dt ms | ms/step | fTetWild tets | fTetWild ms/step |")
+    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
+    for r in rows:
+        if "drop_ok" not in r:
+            lines.append(f"| {r['mesh']} | {r.get('tets', '-')} | no: {r.get('error', '')[:50]} | | | | | | | |")
+            continue
+        press = (f"{'yes' if r['press_ok'] else 'no'} | {r['squeeze']:.3f} | {r['press_min_vr']:.2f}"
+                 if "press_ok" in r else "- | - | -")
+        peer = (f"{r['peer_tets']} | {r['peer_ms']:.1f}{'' if r['peer_drop_ok'] else ' (unstable)'}"
+                if "peer_ms" in r else "- | -")
+        lines.append(f"| {r['mesh']} | {r['tets']} / {r['target']} ({r['tets_err']:+.0%}) | "
+                     f"{'yes' if r['drop_ok'] else 'no'} ({r['drop_inverted']}) | {press} | "
+                     f"{r['dt_ms'] if r['dt_ms'] is not None else '-'} | {r['ms']:.1f} | {peer} |")
+    ok_drop = sum(bool(r.get("drop_ok")) for r in rows)
+    ok_press = sum(bool(r.get("press_ok")) for r in rows)
+    within = sum(abs(r.get("tets_err", 9)) <= 0.1 for r in rows)
+    lines.append(f"\n{len(rows)} meshes: tets within 10 % {within}, drop stable {ok_drop}, press passes {ok_press}; "
+                 f"target {args.target_tets}, size {args.size} m, {args.steps} drop steps, dof {args.dof}.")
+    table = "\n".join(lines)
+    print(table)
+    if args.markdown:
+        Path(args.markdown).write_text(table + "\n")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
