@@ -20,6 +20,8 @@ from .errors import CheckpointError, InvalidVoxelError
 
 #: The shipped weights (trained by scripts/train_closest_device.py).
 DEFAULT_WEIGHTS = Path(__file__).parent / "assets" / "closest_fp16.pt"
+#: Default ``reuse_tolerance`` of :class:`NeuralClosestPoint` [voxels] (chosen in benchmarks/closest_predictor.py).
+DEFAULT_REUSE_TOLERANCE = 0.1
 
 
 def default_closest_weights() -> Path:
@@ -61,6 +63,12 @@ class NeuralClosestPoint:
             the network was trained in (the shape families are y-up); ``None``: the same frame. E.g.
             a z-up grid made from a y-up one by ``(x, y, z) -> (x, -z, y)`` passes
             ``[[1, 0, 0], [0, 0, 1], [0, -1, 0]]``.
+        reuse_tolerance: [voxels] When called again with the same number of points (the
+            deformation asks for the targets of its surface vertices once a step), a point that
+            moved less than this since it was last predicted keeps that prediction, moved along
+            with the point's motion parallel to the surface (exact on flat parts), and only the
+            others go through the network; 0 predicts every point on every call. Default
+            :data:`DEFAULT_REUSE_TOLERANCE`.
 
     Raises:
         InvalidVoxelError: Bad grid shape or placement, or a grid larger than the model's.
@@ -68,7 +76,7 @@ class NeuralClosestPoint:
     """
 
     def __init__(self, model, occupancy, origin, pitch: float, *, device: str | None = None,
-                 batch_size: int = 65536, rotation=None):
+                 batch_size: int = 65536, rotation=None, reuse_tolerance: float | None = None):
         import torch
 
         from .networks.closest_net import ClosestPointNet, load_closest_net, occupancy_to_input
@@ -102,6 +110,15 @@ class NeuralClosestPoint:
         self.scale = 0.5 * r * pitch
         self.center = self.origin + self.scale
         self.batch_size = int(batch_size)
+        tol = DEFAULT_REUSE_TOLERANCE if reuse_tolerance is None else float(reuse_tolerance)
+        if not (np.isfinite(tol) and tol >= 0):
+            raise ValueError(f"reuse_tolerance must be a finite number >= 0 [voxels], got {reuse_tolerance!r}")
+        self.reuse_tolerance = tol * pitch  # world units
+        self._last_points: np.ndarray | None = None
+        self._last_targets: np.ndarray | None = None
+        #: points sent through the network / asked for, over this object's life
+        self.queries = 0
+        self.requests = 0
         with torch.no_grad(), _deterministic_threads(self.device):
             x = occupancy_to_input(torch.from_numpy(full)[None].to(self.device))
             self._feats = self.model.encode(x)
@@ -135,10 +152,40 @@ class NeuralClosestPoint:
         return (out @ self.rotation) * self.scale  # back to this grid's frame
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
-        """Predicted closest points of ``points`` [world units], (S, 3) float64 -> (S, 3) float64."""
+        """Predicted closest points of ``points`` [world units], (S, 3) float64 -> (S, 3) float64.
+
+        Points within ``reuse_tolerance`` of where they were on the previous call (same count) get
+        their previous prediction back (see the class docstring).
+        """
         p = np.asarray(points, dtype=np.float64)
-        # the offset is added in float64 so far-from-origin frames keep their precision
-        return p + self.offsets(p)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"expected (S, 3) points, got {p.shape}")
+        self.requests += len(p)
+        last = self._last_points
+        if self.reuse_tolerance > 0 and last is not None and last.shape == p.shape:
+            delta = p - last
+            moved = np.flatnonzero((delta ** 2).sum(1) > self.reuse_tolerance ** 2)
+            # a kept prediction follows the point's tangential motion: the closest-point map of a plane
+            # is I - n n^T, n the unit offset direction (exact for flat parts, first order elsewhere)
+            n = last - self._last_targets
+            norm = np.linalg.norm(n, axis=1, keepdims=True)
+            n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 1e-12 * self.scale)
+            out = self._last_targets + delta - n * (n * delta).sum(1, keepdims=True)
+            if len(moved):
+                # the offset is added in float64 so far-from-origin frames keep their precision
+                out[moved] = p[moved] + self.offsets(p[moved])
+                last = last.copy()
+                last[moved] = p[moved]
+                base = self._last_targets.copy()
+                base[moved] = out[moved]
+                self._last_targets = base
+            self.queries += len(moved)
+            self._last_points = last  # the points last predicted, with their predictions
+            return out
+        out = p + self.offsets(p)
+        self.queries += len(p)
+        self._last_points, self._last_targets = p.copy(), out.copy()
+        return out
 
 
 @contextlib.contextmanager

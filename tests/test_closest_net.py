@@ -242,6 +242,41 @@ def test_adapter_world_frame_constant_offset_model():
                                    atol=1e-9 * (1 + abs(origin).max()))
 
 
+def test_adapter_reuses_predictions_of_points_that_barely_moved():
+    """reuse_tolerance: points that moved less than it skip the network, their targets follow tangential motion."""
+    from nvmg_warp.neural_closest import NeuralClosestPoint
+
+    m = _tiny()
+    c_vox = np.array([1.0, -2.0, 0.5])
+    with torch.no_grad():
+        m.head.bias.copy_(torch.tensor(c_vox, dtype=torch.float32))  # a plane-like field: target = p + c
+    occ = np.zeros((32, 32, 32), dtype=bool)
+    occ[10:20, 8:24, 12:16] = True
+    pitch = 0.05
+    rng = np.random.default_rng(1)
+    p0 = rng.uniform(0.2, 1.4, (50, 3))
+    c = c_vox * pitch
+    exact = NeuralClosestPoint(m, occ, np.zeros(3), pitch, device="cpu", reuse_tolerance=0.0)
+    ncp = NeuralClosestPoint(m, occ, np.zeros(3), pitch, device="cpu", reuse_tolerance=0.5)
+    np.testing.assert_allclose(ncp(p0), exact(p0), rtol=0, atol=1e-12)
+    assert ncp.queries == 50
+    # tangential moves (perpendicular to the offset), a third of the tolerance: no query, exact targets
+    t = np.cross(c, rng.normal(size=(50, 3)))
+    p1 = p0 + t / np.linalg.norm(t, axis=1, keepdims=True) * (pitch / 6)
+    np.testing.assert_allclose(ncp(p1), p1 + c, rtol=0, atol=1e-6 * pitch)
+    assert ncp.queries == 50 and ncp.requests == 100
+    # ten points jump two voxels: only they go through the network
+    p2 = p1.copy()
+    p2[:10] += 2 * pitch
+    np.testing.assert_allclose(ncp(p2), p2 + c, rtol=0, atol=1e-6 * pitch)
+    assert ncp.queries == 60
+    # tolerance 0 queries everything every time
+    exact(p1)
+    assert exact.queries == exact.requests == 100
+    with pytest.raises(ValueError, match="reuse_tolerance"):
+        NeuralClosestPoint(m, occ, np.zeros(3), pitch, device="cpu", reuse_tolerance=-1.0)
+
+
 def test_adapter_rotation_matches_predicting_in_the_training_frame():
     """A z-up grid made from a y-up one, with ``rotation``, predicts the rotated closest points of the y-up grid."""
     from nvmg_warp.neural_closest import NeuralClosestPoint
