@@ -177,7 +177,8 @@ if __name__ == "__main__":
     strip = ex.render()
     print(f"{ex.body.tet_count} tets, {ex.body.mass * 1e3:.1f} g, {ex.frame * ex.substeps} steps of "
           f"{ex.model.opt.timestep * 1e3:g} ms, {ex.ms_per_step():.2f} ms per step "
-          f"(CPU {ex.ms_per_step(cpu=True):.2f}); "
+          f"(CPU {ex.ms_per_step(cpu=True):.2f}), min tet volume ratio {ex.watch.min_ratio:.3f}, "
+          f"contact radius {ex.radius * 1e3:.2f} mm; "
           f"strip: {strip} ({ex.recorder.backend})")
     print("   t [s]  lift [mm]  bottom [mm]  centroid-lift [mm]  pad penetration [mm]")
     for r in ex.log[:: max(len(ex.log) // 16, 1)] + ex.log[-1:]:
