@@ -217,7 +217,7 @@ def contact_for_body(points: np.ndarray, tets: np.ndarray, material: FlexMateria
        0.05-0.12; the contact becomes nearly hard, the CG solver resolves it exactly;
     2. ``timeconst = 2 dt`` (the stiffest stable), critically damped;
     3. the time step: the largest of :data:`TIMESTEPS` whose predicted penetration ``r`` stays under
-       the budget ``radius + 1 % of the height`` for the design load ``F = max(3 body weights, 5 N)``
+       the budget ``(radius + 2 % of the height) / 2`` for the design load ``F = max(3 body weights, 5 N)``
        on :data:`CONTACT_VERTICES_MIN` vertices (small, light bodies under the 5 N floor need the
        smaller steps);
     4. ``solmix`` 1000: when a user's geom (a gripper finger, the floor) touches the flex, MuJoCo mixes
@@ -251,7 +251,9 @@ def contact_for_body(points: np.ndarray, tets: np.ndarray, material: FlexMateria
     imp = solimp[1]
     force = max(PRESS_WEIGHTS * mass * gravity, PRESS_MIN_N)
     a0 = force * n_vert / (min(CONTACT_VERTICES_MIN, n_vert) * max(mass, 1e-12))
-    budget = radius + 0.01 * height
+    # half of what the press check tolerates (radius + 2 % of the height): the estimate assumes a
+    # steady load; impact and a body that bulges under the plate add to it
+    budget = 0.5 * (radius + 0.02 * height)
 
     def predicted(dt: float) -> float:
         if mat.solref is not None and mat.solref[0] < 0:
@@ -386,7 +388,10 @@ def body_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | No
 
 def _rotate(points: np.ndarray, quat) -> np.ndarray:
     """Points rotated by the unit quaternion ``quat = (w, x, y, z)``, (V,3) float64."""
-    w, x, y, z = np.asarray(quat, dtype=np.float64) / np.linalg.norm(quat)
+    q = np.asarray(quat, dtype=np.float64).ravel()
+    if q.shape != (4,) or not np.isfinite(q).all() or not np.linalg.norm(q) > 0:
+        raise ExportError(f"quat must be 4 finite numbers (w x y z), not all 0; got {quat}")
+    w, x, y, z = q / np.linalg.norm(q)
     r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
                   [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
                   [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])

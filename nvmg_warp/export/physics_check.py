@@ -38,6 +38,21 @@ def _elements(model, flex_id: int = 0) -> np.ndarray:
     return model.flex_elem[adr: adr + 4 * n].reshape(n, 4).astype(np.int64) + int(model.flex_vertadr[flex_id])
 
 
+def _compile(xml: str, elastic3d: int = 0):
+    """Compile MJCF text into a model.
+
+    ``elastic3d=1`` switches every 3D flex to MuJoCo's experimental Stable Neo-Hookean model
+    (``mjsFlex.elastic3d``, reachable through mjSpec only, not MJCF).
+    """
+    mujoco = _mujoco()
+    if not elastic3d:
+        return mujoco.MjModel.from_xml_string(xml)
+    spec = mujoco.MjSpec.from_string(xml)
+    for flex in spec.flexes:
+        flex.elastic3d = int(elastic3d)
+    return spec.compile()
+
+
 def _mass(points, tets, mat: FlexMaterial) -> float:
     return float(mat.mass if mat.mass is not None else mat.density * signed_volumes(points, tets).sum())
 
@@ -115,7 +130,7 @@ def press_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, material: Fle
 
 def run_press(points: np.ndarray, tets: np.ndarray, *, material: FlexMaterial | None = None,
               options: SceneOptions | None = None, duration: float = 0.5, name: str = "body",
-              sample_every: int = 5, **press_kwargs) -> dict:
+              sample_every: int = 5, elastic3d: int = 0, **press_kwargs) -> dict:
     """Press the body with the plate of :func:`press_mjcf` for ``duration`` s and report.
 
     Returns:
@@ -129,7 +144,7 @@ def run_press(points: np.ndarray, tets: np.ndarray, *, material: FlexMaterial | 
     """
     mujoco = _mujoco()
     xml, info = press_mjcf(name, points, tets, material=material, options=options, **press_kwargs)
-    model = mujoco.MjModel.from_xml_string(xml)
+    model = _compile(xml, elastic3d)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     elems = _elements(model)
