@@ -19,7 +19,10 @@ from .errors import CheckpointError, ConfigError
 
 #: The shipped default checkpoint.
 DEFAULT_WEIGHTS = Path(__file__).parent / "assets" / "diffusion_voxels32_fp16.pt"
-SAMPLERS = ("ddim", "ddpm")
+SAMPLERS = ("dpm", "ddim", "ddpm")
+#: Default sampler and its network calls (see ``assets/TRAINING.md``, "Samplers").
+DEFAULT_SAMPLER = "dpm"
+DEFAULT_STEPS = 15
 #: Grid size returned by :func:`generate_voxels` (models trained coarser are upsampled to it).
 OUTPUT_RESOLUTION = 32
 
@@ -33,9 +36,48 @@ def default_weights_path() -> Path:
 
 @functools.lru_cache(maxsize=4)
 def _load(path: str, device: str):
-    from .networks.checkpoint import load_denoiser
+    """``(model, diffusion, config)`` of a checkpoint, cached per path and device."""
+    model, diffusion, config, _ = _load_full(path, device)
+    return model, diffusion, config
 
-    return load_denoiser(path, device=device)
+
+@functools.lru_cache(maxsize=4)
+def _load_full(path: str, device: str):
+    """``(model, diffusion, config, prior_mean (C, R, R, R) float32 or None)`` of a checkpoint."""
+    from .networks.checkpoint import build_from_checkpoint, load_checkpoint
+
+    ckpt = load_checkpoint(path)
+    model, diffusion = build_from_checkpoint(ckpt, where=path)
+    prior = (ckpt.get("extra") or {}).get("prior_mean")
+    if prior is not None:
+        import torch
+
+        r = int(ckpt["config"]["resolution"])
+        want = (len(ckpt["config"]["classes"]), r, r, r)
+        if not torch.is_tensor(prior) or tuple(prior.shape) != want:
+            raise CheckpointError(f"{path}: prior_mean must be a tensor of shape {want}, got "
+                                  f"{getattr(prior, 'shape', type(prior).__name__)}")
+        prior = prior.float()
+    return model.to(device), diffusion, ckpt["config"], prior
+
+
+def class_prior_mean(occupancy: np.ndarray, labels: np.ndarray, class_count: int) -> np.ndarray:
+    """Per-class mean of the ±1-encoded training grids, (C, R, R, R) float32 (the ``prior_mean`` of a checkpoint).
+
+    Args:
+        occupancy: Training grids, (N, R, R, R) bool.
+        labels: Their classes, (N,) int in [0, C).
+        class_count: C.
+    """
+    occ = np.asarray(occupancy, bool)
+    lab = np.asarray(labels)
+    out = np.zeros((class_count, *occ.shape[1:]), np.float32)
+    for k in range(class_count):
+        sel = occ[lab == k]
+        if len(sel) == 0:
+            raise ConfigError(f"class {k} has no training grids: cannot form its prior mean")
+        out[k] = 2.0 * sel.mean(0) - 1.0
+    return out
 
 
 def available_categories(weights: str | os.PathLike | None = None) -> list[str]:
@@ -94,8 +136,8 @@ def generate_voxels(
     category: str,
     n: int,
     *,
-    steps: int = 50,
-    sampler: str = "ddim",
+    steps: int = DEFAULT_STEPS,
+    sampler: str = DEFAULT_SAMPLER,
     seed: int = 0,
     device: str = "cpu",
     weights: str | os.PathLike | None = None,
@@ -104,6 +146,8 @@ def generate_voxels(
     clean: bool = True,
     eta: float = 1.0,
     redraw: bool = True,
+    prior: bool = True,
+    amp: bool | None = None,
     callback: Callable[[int, int], None] | None = None,
 ) -> np.ndarray:
     """Sample occupancy grids of one category from the diffusion model.
@@ -113,8 +157,9 @@ def generate_voxels(
     Args:
         category: A class of the model (see :func:`available_categories`).
         n: Number of grids, >= 1.
-        steps: Denoising steps for "ddim" (ignored by "ddpm", which runs all T=1000).
-        sampler: "ddim" (deterministic, fast) or "ddpm" (ancestral, the paper's).
+        steps: Network calls of "dpm" and "ddim" (ignored by "ddpm", which runs all T=1000).
+        sampler: "dpm" (DPM-Solver++(2M), deterministic, made for 10-20 steps; the default),
+            "ddim" (``eta`` sets its noise) or "ddpm" (ancestral, 1000 steps, the paper's).
         seed: Random seed.
         device: Torch device ("cpu", "cuda", "cuda:0").
         weights: Checkpoint path; default the shipped weights.
@@ -124,9 +169,13 @@ def generate_voxels(
         eta: DDIM stochasticity: 1 (default) re-injects noise like DDPM, 0 is deterministic DDIM.
             The shipped model gives 3 plausible grids in 4 at eta=1 and 1 in 4 at eta=0 (DDIM-20, CPU).
         redraw: Redraw (new noise, up to :data:`MAX_TRIES` times) each sample that
-            :func:`is_plausible` rejects: the shipped model turns a share of its starting noises into
-            noise cubes (about 4 in 10 with DDIM-50, 2 in 10 with DDPM-1000, on GPU and CPU alike; see
-            ``assets/TRAINING.md``). Try ``k`` of sample ``i`` depends only on ``(seed, i, k)``.
+            :func:`is_plausible` rejects (see ``assets/TRAINING.md`` for how rarely that happens with
+            each sampler). Try ``k`` of sample ``i`` depends only on ``(seed, i, k)``.
+        prior: Start from the data's marginal at ``t = T`` (``sqrt(abar_T)`` times the class mean
+            grid stored in the checkpoint, plus noise; see :mod:`nvmg_warp.networks.diffusion`) rather
+            than from pure noise, whose mean the model reads as "filled" (near-solid blocks). No
+            effect for a checkpoint without ``extra["prior_mean"]``.
+        amp: bfloat16 autocast of the network (default: on CUDA devices, off on the CPU).
         callback: Called as ``callback(grids_done, n)``.
 
     Returns:
@@ -144,15 +193,21 @@ def generate_voxels(
     if n < 1:
         raise ConfigError(f"n must be >= 1, got {n}")
     path = str(weights or default_weights_path())
-    model, diffusion, config = _load(path, str(device))
+    model, diffusion, config, prior_mean = _load_full(path, str(device))
     classes = list(config["classes"])
     if category not in classes:
         raise ConfigError(f"unknown category {category!r}; this model knows {', '.join(classes)}")
-    if sampler == "ddim" and not 1 <= steps <= diffusion.timesteps:
+    if sampler != "ddpm" and not 1 <= steps <= diffusion.timesteps:
         raise ConfigError(f"steps must be in [1, {diffusion.timesteps}], got {steps}")
     r = int(config["resolution"])
     label = classes.index(category)
     class_count = int(config["model"].get("class_count", 0))
+    use_amp = str(device).startswith("cuda") if amp is None else bool(amp)
+    dev_type = "cuda" if str(device).startswith("cuda") else "cpu"
+
+    def net(x, t, y):
+        with torch.autocast(dev_type, dtype=torch.bfloat16, enabled=use_amp):
+            return model(x, t, y)
 
     def draw(index: list[int], tries: list[int]) -> np.ndarray:
         count = len(index)
@@ -160,11 +215,15 @@ def generate_voxels(
                 for i, k in zip(index, tries)]
         y = torch.full((count,), label, dtype=torch.long) if class_count else None
         shape = (count, 1, r, r, r)
-        kw = {"y": y, "generator": gens, "device": device, "guidance": guidance, "class_count": class_count}
-        if sampler == "ddim":
-            x = diffusion.ddim_sample(model, shape, steps=steps, eta=eta, **kw)
+        mean = prior_mean[label].expand(count, 1, r, r, r) if prior and prior_mean is not None else None
+        kw = {"y": y, "generator": gens, "device": device, "guidance": guidance, "class_count": class_count,
+              "prior_mean": mean}
+        if sampler == "dpm":
+            x = diffusion.dpm_sample(net, shape, steps=steps, **kw)
+        elif sampler == "ddim":
+            x = diffusion.ddim_sample(net, shape, steps=steps, eta=eta, **kw)
         else:
-            x = diffusion.ddpm_sample(model, shape, **kw)
+            x = diffusion.ddpm_sample(net, shape, **kw)
         return (x[:, 0] > 0).cpu().numpy()
 
     grids = np.zeros((n, r, r, r), bool)

@@ -83,11 +83,16 @@ def main():
                          "EMA if present; fresh optimizer) and train it for the whole deadline")
     ap.add_argument("--eval-per-class", type=int, default=100,
                     help="grids per class sampled by nvmg_warp.generate.generate_voxels -> samples_eval.npz")
+    ap.add_argument("--study-per-class", type=int, default=0,
+                    help="--continue-from: instead of the old evaluation, the sampler study (DPM-Solver++ / DDIM / "
+                         "DDPM, with and without the prior start) on this many grids per class -> study.json, "
+                         "study_grids.npz")
+    ap.add_argument("--ddpm-per-class", type=int, default=10, help="--study-per-class: grids per class for DDPM-1000")
     a = ap.parse_args()
     global UNET, PAPER
     n_ddim, n_ddpm = (1, 1) if a.tiny else (16, 8)
     if a.tiny:
-        UNET = dict(UNET, base_channels=4, channel_mult=[1, 2])
+        UNET = dict(UNET, base_channels=4, channel_mult=[1, 1, 1, 2])
         PAPER = dict(PAPER, widths=[4, 4, 4, 4, 4, 4, 4, 4], emb_dim=8)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -192,6 +197,10 @@ def fp16_exporter(ckpt: Path, dst: Path, log_cb):
 
 def continue_main(a, cfg, tp, channels_last, train, val, vsub, classes, work, out, summary, n_ddim, n_ddpm):
     """Longer main run from an earlier export (the comparison phases were run once already)."""
+    from nvmg_warp.generate import class_prior_mean
+
+    # the class means of the data go into the checkpoint: generate_voxels starts sampling from them
+    prior = torch.from_numpy(class_prior_mean(train.occupancy, train.labels, len(classes))).half()
     budget = a.deadline - (time.perf_counter() - T0) - a.sample_reserve_s
     c = cfg(budget)
     c.ckpt_every = max(200, int(tp[channels_last] * 60 / a.batch))
@@ -202,15 +211,20 @@ def continue_main(a, cfg, tp, channels_last, train, val, vsub, classes, work, ou
     r = train_diffusion(train.occupancy, train.labels, classes, model_config=UNET, train_config=c,
                         out_dir=work / "main", val_occupancy=val.occupancy[vsub], val_labels=val.labels[vsub],
                         init_weights=a.continue_from, callback=cb,
-                        extra={"command": "scripts/train_diffusion_device.py " + json.dumps(vars(a))})
+                        extra={"command": "scripts/train_diffusion_device.py " + json.dumps(vars(a)),
+                               "prior_mean": prior})
     shutil.copy(work / "main" / "loss.csv", out / "loss_continued.csv")
     export_fp16(work / "main" / "last.pt", out / "diffusion_fp16.pt")
     summary["continued"] = {"from": a.continue_from, "steps": r.step, "seconds": budget, "batch": a.batch,
                             "lr": a.lr}
     log("main done", r.step)
     try:
-        evaluate(work, val, channels_last, n_ddim, n_ddpm, summary, out, names=("main",))
-        sample_eval(out, classes, a.eval_per_class, summary)
+        if a.study_per_class:
+            val_loss(work, val, summary)
+            sampler_study(out, classes, a.study_per_class, a.ddpm_per_class, summary)
+        else:
+            evaluate(work, val, channels_last, n_ddim, n_ddpm, summary, out, names=("main",))
+            sample_eval(out, classes, a.eval_per_class, summary)
     except Exception:  # noqa: BLE001 - report and keep what was trained
         import traceback
 
@@ -218,6 +232,103 @@ def continue_main(a, cfg, tp, channels_last, train, val, vsub, classes, work, ou
     summary["wall_s"] = time.perf_counter() - T0
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     log("done", json.dumps(summary))
+
+
+def val_loss(work, val, summary):
+    """EMA validation L_ddpm of the main run on the whole validation set (all classes, chairs)."""
+    amp = _amp_dtype("bf16", torch.device(DEV))
+    m, diff = build_from_checkpoint(load_checkpoint(work / "main" / "last.pt"))
+    m = m.to(DEV)
+    occ = torch.from_numpy(val.occupancy.astype(np.uint8)).to(DEV)
+    lab = torch.from_numpy(val.labels).to(DEV)
+    summary["val_loss_ema_full_val"] = {"main": {
+        "all": validation_loss(m, diff, occ, lab, amp_dtype=amp),
+        "chair": validation_loss(m, diff, occ[lab == 0], lab[lab == 0], amp_dtype=amp)}}
+    log("val", summary["val_loss_ema_full_val"])
+
+
+#: The sampler study: name -> generate_voxels keywords (every one without redraws, without the clean-up).
+STUDY = {
+    "ddim50_eta1": {"sampler": "ddim", "steps": 50, "eta": 1.0, "prior": False},  # the old default
+    "ddim50_eta1_prior": {"sampler": "ddim", "steps": 50, "eta": 1.0, "prior": True},
+    "ddim50_eta0_prior": {"sampler": "ddim", "steps": 50, "eta": 0.0, "prior": True},
+    "dpm10": {"sampler": "dpm", "steps": 10, "prior": False},
+    "dpm10_prior": {"sampler": "dpm", "steps": 10, "prior": True},
+    "dpm15_prior": {"sampler": "dpm", "steps": 15, "prior": True},
+    "dpm20_prior": {"sampler": "dpm", "steps": 20, "prior": True},
+    "dpm15_prior_g2": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 2.0},
+}
+DDPM_STUDY = {"ddpm1000": {"sampler": "ddpm", "prior": False}, "ddpm1000_prior": {"sampler": "ddpm", "prior": True}}
+
+
+def _plausible_many(grids):
+    from nvmg_warp.generate import grid_plausibility, is_plausible
+
+    return [(bool(is_plausible(g)), grid_plausibility(g)) for g in grids]
+
+
+def sampler_study(out, classes, per_class, ddpm_per_class, summary):
+    """Plausibility without redraws and GPU time per shape of each sampler, through generate_voxels."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from nvmg_warp.generate import generate_voxels
+
+    weights = out / "diffusion_fp16.pt"
+    try:  # the plausibility check needs scipy; without it the grids come back and are checked at home
+        import scipy.ndimage  # noqa: F401
+        check = True
+    except ImportError:
+        check = False
+
+    def sync():
+        if DEV == "cuda":
+            torch.cuda.synchronize()
+
+    generate_voxels(classes[0], 2, sampler="dpm", steps=3, device=DEV, weights=weights, redraw=False)  # warm-up
+    study, packed = {}, {}
+    pool = ProcessPoolExecutor(max(1, min(16, os.cpu_count() or 1)))
+    try:
+        for name, kw in list(STUDY.items()) + list(DDPM_STUDY.items()):
+            n = ddpm_per_class if name in DDPM_STUDY else per_class
+            if n < 1:
+                continue
+            grids, t_total = [], 0.0
+            for cat in classes:
+                sync()
+                t0 = time.perf_counter()
+                g = generate_voxels(cat, n, device=DEV, weights=weights, redraw=False, clean=False, batch_size=n,
+                                    seed=0, **kw)
+                sync()
+                t_total += time.perf_counter() - t0
+                grids.append(g)
+            grids = np.concatenate(grids)
+            study[name] = {"settings": kw, "per_class": n, "gpu_s_per_shape": t_total / len(grids)}
+            if check:
+                chunks = [grids[i:i + 25] for i in range(0, len(grids), 25)]
+                res = [r for part in pool.map(_plausible_many, chunks) for r in part]
+                ok = np.array([r[0] for r in res]).reshape(len(classes), n)
+                fill = np.array([r[1]["occupancy"] for r in res]).reshape(len(classes), n)
+                study[name].update(plausible={c: int(ok[k].sum()) for k, c in enumerate(classes)},
+                                   plausible_share=float(ok.mean()),
+                                   fill_median={c: float(np.median(fill[k])) for k, c in enumerate(classes)},
+                                   fill_over_035=int((fill > 0.35).sum()))
+            packed[name] = np.packbits(grids.reshape(len(grids), -1), axis=1)
+            log("study", name, json.dumps(study[name]))
+    finally:
+        pool.shutdown()
+    summary["study"] = study
+    np.savez_compressed(out / "study_grids.npz", classes=np.array(classes), resolution=np.array(32), **packed)
+    # GPU time per shape at batch 1 and 16 (the issue's "16 shapes <= 5 s on an H100")
+    times = {}
+    for name, kw in (("dpm15_prior", STUDY["dpm15_prior"]), ("ddim50_eta1", STUDY["ddim50_eta1"])):
+        for b in (1, 16):
+            sync()
+            t0 = time.perf_counter()
+            generate_voxels(classes[0], b, device=DEV, weights=weights, redraw=False, batch_size=b, seed=7, **kw)
+            sync()
+            times[f"{name}_batch{b}_s"] = time.perf_counter() - t0
+    summary["study_times"] = times
+    log("study times", times)
 
 
 def sample_eval(out, classes, per_class, summary):

@@ -165,3 +165,87 @@ def test_ema_tracks_weights():
     for (n, p), (_, q) in zip(m.named_parameters(), ema.model.named_parameters()):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-5)
     assert ema.updates == 40
+
+
+def _point_mass_denoiser(d: GaussianDiffusion, c: torch.Tensor):
+    """The exact noise predictor for data that is the single grid ``c``: eps = (x_t - sqrt(abar) c) / sqrt(1-abar)."""
+
+    def model(x, t, y=None):
+        ab = d.alphas_cumprod[t].float().reshape(-1, *([1] * (x.dim() - 1)))
+        return (x - ab.sqrt() * c) / (1 - ab).sqrt()
+
+    return model
+
+
+@pytest.mark.parametrize("steps", [1, 2, 10])
+def test_dpm_solver_recovers_a_point_mass_and_is_deterministic(steps):
+    """With the exact denoiser of one-grid data, DPM-Solver++(2M) lands on that grid at any step count."""
+    d = GaussianDiffusion()
+    c = torch.full((1, 1, 4, 4, 4), 0.5)
+    c[0, 0, 0] = -0.7
+    model = _point_mass_denoiser(d, c)
+    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    x = d.dpm_sample(model, (2, 1, 4, 4, 4), steps=steps, generator=g())
+    torch.testing.assert_close(x, c.expand(2, -1, -1, -1, -1), atol=1e-3, rtol=0)
+    torch.testing.assert_close(x, d.dpm_sample(model, (2, 1, 4, 4, 4), steps=steps, generator=g()), atol=0, rtol=0)
+
+
+def test_dpm_solver_second_order_beats_first_order_on_gaussian_data():
+    """On N(mu, s²) data (closed-form denoiser) the 2M update reaches the ODE's end point closer than DDIM."""
+    d = GaussianDiffusion()
+    mu, s2 = 0.3, 0.25
+
+    def model(x, t, y=None):  # E[eps | x_t] for x0 ~ N(mu, s2): eps = sqrt(1-ab) (x - sqrt(ab) mu) / (ab s2 + 1 - ab)
+        ab = d.alphas_cumprod[t].float().reshape(-1, 1, 1, 1, 1)
+        return (1 - ab).sqrt() * (x - ab.sqrt() * mu) / (ab * s2 + 1 - ab)
+
+    kw = {"generator": torch.Generator().manual_seed(0), "clip": False}
+    ref = d.ddim_sample(model, (1, 1, 8, 8, 8), steps=1000, eta=0.0, **kw)
+    kw["generator"] = torch.Generator().manual_seed(0)
+    dpm = d.dpm_sample(model, (1, 1, 8, 8, 8), steps=8, **kw)
+    kw["generator"] = torch.Generator().manual_seed(0)
+    ddim = d.ddim_sample(model, (1, 1, 8, 8, 8), steps=8, eta=0.0, **kw)
+    err_dpm, err_ddim = (dpm - ref).abs().max().item(), (ddim - ref).abs().max().item()
+    assert err_dpm < 0.5 * err_ddim, (err_dpm, err_ddim)
+
+
+def test_prior_start_has_the_data_marginal_mean():
+    """start_noise with a prior mean is sqrt(abar_T) * mean + sqrt(1 - abar_T) * the plain draw."""
+    d = GaussianDiffusion()
+    mean = torch.full((2, 1, 4, 4, 4), -0.9)
+    plain = d.start_noise((2, 1, 4, 4, 4), torch.Generator().manual_seed(1), "cpu")
+    shifted = d.start_noise((2, 1, 4, 4, 4), torch.Generator().manual_seed(1), "cpu", mean)
+    ab = float(d.alphas_cumprod[-1])
+    torch.testing.assert_close(shifted, (1 - ab) ** 0.5 * plain + ab**0.5 * mean)
+    assert (shifted - plain).mean().item() < -0.005  # the offset the model saw in training
+
+
+def test_generate_voxels_uses_the_checkpoint_prior_and_rejects_a_bad_one(tmp_path):
+    """A checkpoint's prior_mean shifts the start noise (other grids than pure noise); a wrong shape is refused."""
+    from nvmg_warp.errors import CheckpointError
+    from nvmg_warp.generate import class_prior_mean, generate_voxels
+    from nvmg_warp.networks.checkpoint import save_checkpoint
+
+    cfg = dict(TINY_UNET, channel_mult=[1, 2])
+    full = {"model": cfg, "diffusion": GaussianDiffusion().config(), "classes": ["a", "b"], "resolution": 8}
+    m = _tiny(cfg)
+    occ = np.zeros((4, 8, 8, 8), bool)
+    occ[:2, 2:6, 2:6, 2:6] = True  # class a: a cube; class b: empty
+    prior = torch.from_numpy(class_prior_mean(occ, np.array([0, 0, 1, 1]), 2))
+    assert float(prior[0, 3, 3, 3]) == 1.0 and float(prior[1].max()) == -1.0
+    with torch.no_grad():  # a model whose sample follows its start noise closely shows the shift
+        m.out.bias.fill_(0.0)
+    plain, with_prior = tmp_path / "plain.pt", tmp_path / "prior.pt"
+    for path, extra in ((plain, {}), (with_prior, {"prior_mean": (prior * 60.0).half()})):
+        save_checkpoint(path, config=full, model_state=m.state_dict(), step=1, extra=extra)
+    kw = {"steps": 3, "sampler": "dpm", "redraw": False, "clean": False, "seed": 1}
+    a = generate_voxels("a", 2, weights=plain, **kw)
+    b = generate_voxels("a", 2, weights=with_prior, **kw)
+    c = generate_voxels("a", 2, weights=with_prior, prior=False, **kw)
+    assert a.shape == (2, 32, 32, 32)  # 8^3 model, repeated up to 32^3
+    np.testing.assert_array_equal(a, c)  # prior=False ignores it
+    assert b[:, 8:24, 8:24, 8:24].mean() > a[:, 8:24, 8:24, 8:24].mean()  # the cube's prior pulls voxels in
+    bad = tmp_path / "bad.pt"
+    save_checkpoint(bad, config=full, model_state=m.state_dict(), step=1, extra={"prior_mean": torch.zeros(2, 4, 4, 4)})
+    with pytest.raises(CheckpointError, match="prior_mean"):
+        generate_voxels("a", 1, weights=bad, **kw)

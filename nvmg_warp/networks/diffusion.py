@@ -10,7 +10,17 @@ Samplers:
 * :meth:`GaussianDiffusion.ddpm_sample`: ancestral sampling over all ``T`` steps, variance ``beta_t``
   (the paper's choice) or the posterior variance;
 * :meth:`GaussianDiffusion.ddim_sample`: DDIM (Song et al. 2021) on an evenly spaced sub-sequence of
-  ``steps`` timesteps; ``eta=0`` is deterministic given the initial noise.
+  ``steps`` timesteps; ``eta=0`` is deterministic given the initial noise;
+* :meth:`GaussianDiffusion.dpm_sample`: DPM-Solver++(2M) (Lu et al. 2022), the second-order multistep
+  solver of the probability-flow ODE in its data-prediction form (clipped ``x0``), deterministic,
+  made for 10-20 network calls.
+
+Every sampler takes an optional ``x_T``: the start noise (default a standard normal draw). With
+``prior_mean`` (a per-class mean of the ±1 training grids) the start is ``sqrt(abar_T) prior_mean +
+sqrt(1 - abar_T) noise``, the moment-matched marginal ``q(x_T)`` of the data: the linear schedule
+keeps ``sqrt(abar_T) = 0.0064`` of the signal, and over 32³ voxels that is the size of the noise's
+own mean, so a model trained on the data's ``x_T`` reads the mean of a pure-noise start as "filled"
+or "half filled" (Lin et al. 2024, "Common diffusion noise schedules and sample steps are flawed").
 
 All random draws come from a CPU ``torch.Generator`` and are moved to the model's device, so a seed
 gives the same noise on every device. This module imports torch only.
@@ -18,6 +28,7 @@ gives the same noise on every device. This module imports torch only.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
@@ -119,6 +130,25 @@ class GaussianDiffusion:
             x = torch.randn(shape, generator=generator, dtype=torch.float32)
         return x.to(device)
 
+    def start_noise(self, shape, generator, device, prior_mean: torch.Tensor | None = None) -> torch.Tensor:
+        """``x_T``: a standard normal draw, or ``sqrt(abar_T) prior_mean + sqrt(1-abar_T) noise``.
+
+        Args:
+            shape: (n, 1, R, R, R).
+            generator: CPU generator, or one per sample.
+            device: Device of the result.
+            prior_mean: Mean of the ±1 data, broadcastable to ``shape`` (e.g. (n, 1, R, R, R) per
+                sample's class), or None.
+
+        Returns:
+            float32 tensor of ``shape`` on ``device``.
+        """
+        x = self._randn(shape, generator, device)
+        if prior_mean is None:
+            return x
+        abar = float(self.alphas_cumprod[-1])
+        return (1.0 - abar) ** 0.5 * x + abar**0.5 * prior_mean.to(device=x.device, dtype=x.dtype)
+
     @staticmethod
     def _eps(model, x, t_scalar: int, y, guidance: float, class_count: int) -> torch.Tensor:
         """Model noise prediction, with classifier-free guidance when ``guidance != 1``."""
@@ -149,6 +179,7 @@ class GaussianDiffusion:
         guidance: float = 1.0,
         class_count: int = 0,
         callback: Callable[[int, int], None] | None = None,
+        prior_mean: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Ancestral sampling ``x_T -> x_0`` over all ``T`` steps.
 
@@ -167,6 +198,7 @@ class GaussianDiffusion:
             guidance: Classifier-free guidance scale (1 = plain conditional).
             class_count: Number of classes (the "no class" label), for guidance.
             callback: Called as ``callback(step_done, step_total)``.
+            prior_mean: Data mean for the start noise (see :meth:`start_noise`), or None.
 
         Returns:
             Samples, shape ``shape``, float32 on ``device``, roughly in [-1, 1].
@@ -175,7 +207,7 @@ class GaussianDiffusion:
             raise ValueError(f"variance must be 'beta' or 'posterior', got {variance!r}")
         if y is not None:
             y = y.to(device)
-        x = self._randn(shape, generator, device)
+        x = self.start_noise(shape, generator, device, prior_mean)
         total = self.timesteps
         for i, t in enumerate(reversed(range(total))):
             eps = self._eps(model, x, t, y, guidance, class_count)
@@ -219,6 +251,7 @@ class GaussianDiffusion:
         guidance: float = 1.0,
         class_count: int = 0,
         callback: Callable[[int, int], None] | None = None,
+        prior_mean: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """DDIM sampling on ``steps`` timesteps; deterministic given the initial noise when ``eta=0``.
 
@@ -234,6 +267,7 @@ class GaussianDiffusion:
             guidance: Classifier-free guidance scale (1 = plain conditional).
             class_count: Number of classes, for guidance.
             callback: Called as ``callback(step_done, step_total)``.
+            prior_mean: Data mean for the start noise (see :meth:`start_noise`), or None.
 
         Returns:
             Samples, shape ``shape``, float32 on ``device``, in [-1, 1] when ``clip``.
@@ -241,7 +275,7 @@ class GaussianDiffusion:
         if y is not None:
             y = y.to(device)
         ts = self.ddim_timesteps(steps)
-        x = self._randn(shape, generator, device)
+        x = self.start_noise(shape, generator, device, prior_mean)
         for i, t in enumerate(ts):
             t_prev = ts[i + 1] if i + 1 < len(ts) else -1
             eps = self._eps(model, x, t, y, guidance, class_count)
@@ -255,6 +289,93 @@ class GaussianDiffusion:
             x = abar_prev**0.5 * x0 + max(1 - abar_prev - sigma**2, 0.0) ** 0.5 * eps
             if sigma > 0 and t_prev >= 0:
                 x = x + sigma * self._randn(shape, generator, device)
+            if callback is not None:
+                callback(i + 1, len(ts))
+        return x
+
+    def dpm_timesteps(self, steps: int) -> list[int]:
+        """Decreasing timesteps from ``T-1`` to 0, evenly spaced in ``lambda = log(alpha/sigma)``.
+
+        Even spacing in t (DDIM's) makes the last ``lambda`` steps many times the first ones, and the
+        second-order multistep update, whose step ratio ``r`` is then far from 1, lost to first order
+        (measured on Gaussian data with its exact denoiser: max error 0.66 vs 0.38 for DDIM at 15 steps;
+        0.048 even in log-SNR).
+        """
+        if not 1 <= steps <= self.timesteps:
+            raise ValueError(f"steps must be in [1, {self.timesteps}], got {steps}")
+        abar = self.alphas_cumprod
+        lam = 0.5 * (torch.log(abar) - torch.log1p(-abar))  # increasing as t decreases
+        want = torch.linspace(float(lam[-1]), float(lam[0]), steps, dtype=torch.float64)
+        ts = [int(torch.argmin((lam - w).abs())) for w in want]
+        return sorted(set(ts), reverse=True)
+
+    @torch.no_grad()
+    def dpm_sample(
+        self,
+        model: nn.Module | Denoiser,
+        shape: tuple[int, ...],
+        *,
+        steps: int = 15,
+        y: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        device: str | torch.device = "cpu",
+        clip: bool = True,
+        guidance: float = 1.0,
+        class_count: int = 0,
+        callback: Callable[[int, int], None] | None = None,
+        prior_mean: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """DPM-Solver++(2M): ``steps`` network calls from ``t = T-1`` to the clean data, deterministic.
+
+        With ``alpha_t = sqrt(abar_t)``, ``sigma_t = sqrt(1 - abar_t)``, ``lambda_t = log(alpha_t /
+        sigma_t)``, ``h_i = lambda_{i+1} - lambda_i`` and ``D_i`` the (clipped) data prediction at
+        step ``i``, each step is ``x_{i+1} = (sigma_{i+1}/sigma_i) x_i - alpha_{i+1} (e^{-h_i} - 1) D``
+        with ``D = D_0`` on the first step (first order) and ``D = (1 + 1/(2 r_i)) D_i - D_{i-1} / (2
+        r_i)``, ``r_i = h_{i-1}/h_i``, after it (second order, multistep: one call per step). The last
+        call is at ``t = 0`` and returns its data prediction (the step to ``sigma = 0``).
+
+        Args:
+            model: Denoiser ``(x_t, t, y) -> eps``.
+            shape: Output shape, e.g. (n, 1, 32, 32, 32).
+            steps: Network calls (1..T); the timesteps are :meth:`dpm_timesteps` (even in log-SNR).
+            y: Class labels, shape (n,), int64, or None.
+            generator: CPU generator for the start noise, or one per sample.
+            device: Device of the model.
+            clip: Clip the data prediction to [-1, 1] (thresholding).
+            guidance: Classifier-free guidance scale.
+            class_count: Number of classes, for guidance.
+            callback: Called as ``callback(step_done, step_total)``.
+            prior_mean: Data mean for the start noise (see :meth:`start_noise`), or None.
+
+        Returns:
+            Samples, shape ``shape``, float32 on ``device``, in [-1, 1] when ``clip``.
+        """
+        if not 1 <= steps <= self.timesteps:
+            raise ValueError(f"steps must be in [1, {self.timesteps}], got {steps}")
+        if y is not None:
+            y = y.to(device)
+        ts = self.dpm_timesteps(steps)  # T-1 ... 0, the last call at t = 0
+        abar = self.alphas_cumprod
+        alpha = [float(abar[t]) ** 0.5 for t in ts]
+        sigma = [(1.0 - float(abar[t])) ** 0.5 for t in ts]
+        lam = [math.log(a / s_) for a, s_ in zip(alpha, sigma)]
+        x = self.start_noise(shape, generator, device, prior_mean)
+        prev = None
+        for i in range(len(ts)):
+            eps = self._eps(model, x, ts[i], y, guidance, class_count)
+            d = (x - sigma[i] * eps) / alpha[i]
+            if clip:
+                d = d.clamp(-1.0, 1.0)
+            if i == len(ts) - 1:  # to the clean data: sigma = 0, h = inf, the first-order step is x = D
+                x = d
+            else:
+                h = lam[i + 1] - lam[i]
+                dd = d
+                if prev is not None:
+                    r = (lam[i] - lam[i - 1]) / h
+                    dd = (1.0 + 0.5 / r) * d - (0.5 / r) * prev
+                x = (sigma[i + 1] / sigma[i]) * x - alpha[i + 1] * math.expm1(-h) * dd
+            prev = d
             if callback is not None:
                 callback(i + 1, len(ts))
         return x
