@@ -66,12 +66,26 @@ class FlexMaterial:
         mass: Total mass [kg], overrides ``density``. MuJoCo spreads it uniformly per vertex.
         friction: Sliding friction coefficient [-] against other geoms.
         condim: Contact dimensionality (3: sliding friction).
-        solref: Contact solver reference ``(timeconst [s], dampratio)``; timeconst must be >= 2x the
-            timestep. Smaller: stiffer contact, less floor penetration.
+        solref: Contact solver reference ``(timeconst [s], dampratio)`` or direct ``(-stiffness,
+            -damping)``; ``None``: ``(2 dt, 1)`` for the step ``dt`` of :func:`contact_for_body` (the
+            stiffest MuJoCo keeps stable). The old fixed ``(0.01, 1)`` let a plate through small bodies.
         radius: Collision radius of the flex vertices/elements [m]; ``None``: 2 % of the body's
-            bounding-box diagonal, capped at 5 mm. The body rests ``radius`` above the floor.
+            bounding-box diagonal, capped at 5 mm. The body rests ``radius`` above the floor, and a
+            pressing body is stopped ``radius`` before the mesh surface.
         selfcollide: Flex self-collision mode; ``"none"`` (fast; a solid tet body does not need it).
         rgba: Colour.
+        solimp: Contact impedance ``(dmin, dmax, width [m], midpoint, power)``; ``None``: 0.9999
+            throughout (MuJoCo's maximum): the penetration under a steady load scales with
+            ``(1 - imp) / imp^2``, 1e-4 here vs 0.05-0.12 with MuJoCo's default (0.9, 0.95, ...).
+        margin: Contact margin [m]; ``None``: 0 (a margin makes the body hover above the floor).
+        solmix: Weight of the flex's solref/solimp against another geom's (MuJoCo mixes them with
+            weights ``solmix``); 1000 makes the flex's contact win against a user's gripper or floor
+            while friction stays the larger of the two.
+        dof: MuJoCo flex parametrisation: ``"full"`` (3 dofs per vertex), ``"trilinear"`` (24 dofs: the
+            bounding box's corners, vertices interpolated) or ``"quadratic"`` (81 dofs). The reduced
+            ones are 10-100x faster per step and invert a tet only when the whole smooth map of the box
+            folds (thin parts cannot collapse on their own), at the cost of local detail; collisions
+            still use the full mesh.
     """
 
     young: float = 1e6
