@@ -155,6 +155,7 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
     from nvmg_warp.voxelize import voxelize_mesh
 
     t0 = time.perf_counter()
+    c0 = time.process_time()  # CPU time: the code is single-threaded, so this is the quiet-machine wall time
     v, f = validate_surface(v, f)
     grid = voxelize_mesh(v, f, resolution, device=device)
     if thin:
@@ -177,6 +178,7 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
         res, runs = deform(tpl, closest, config=config, device=device, seed=seed), 1
     wp.synchronize()
     t2 = time.perf_counter()
+    c2 = time.process_time()
     p, tets, sf = res.points, tpl.mesh.tets, tpl.surface_faces
     extent = float(np.ptp(v[np.unique(f)], axis=0).max())
     cell = tpl.cell_size / extent
@@ -189,7 +191,7 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
                self_int=int(len(q.self_intersections(p, sf))),
                chamfer=q.chamfer_distance((p, sf), (v, f)),
                hausdorff=hausdorff((p, sf), (v, f)) / extent,
-               cell=cell, deform_s=t2 - t1, mesh_s=t2 - t0, runs=runs)
+               cell=cell, deform_s=t2 - t1, mesh_s=t2 - t0, mesh_cpu_s=c2 - c0, runs=runs)
     row["hausdorff_cells"] = row["hausdorff"] / cell
     return row, (p, tets, sf, tpl)
 
@@ -257,7 +259,7 @@ def main(argv=None) -> int:
               f"CD {row['chamfer']:.2e} HD {row['hausdorff_cells']:.2f} cells"
               + (f" feat {row['feature_cells']:.2f} cells" if "feature_cells" in row else "")
               + (f" 2-thick {row['two_thick']:.2f}" if "two_thick" in row else "")
-              + f" deform {row['deform_s']:.2f}s mesh {row['mesh_s']:.2f}s", flush=True)
+              + f" deform {row['deform_s']:.2f}s mesh {row['mesh_s']:.2f}s (cpu {row['mesh_cpu_s']:.2f}s)", flush=True)
     print(f"\nresolution {args.resolution}, targets {args.targets}, thin {args.thin}, peel {args.peel}, "
           f"overrides {args.set or {}}; "
           f"{os.cpu_count()} cores (shared, under load)")
@@ -268,7 +270,8 @@ def main(argv=None) -> int:
             ("Hausdorff [cells]", "hausdorff_cells", max, "{:.2f}"),
             ("sharp-feature error [cells]", "feature_cells", max, "{:.2f}"),
             ("two-tets-thick fraction", "two_thick", min, "{:.2f}"),
-            ("deform [s]", "deform_s", max, "{:.2f}"), ("voxelize..deform [s]", "mesh_s", max, "{:.2f}")]
+            ("deform [s]", "deform_s", max, "{:.2f}"), ("voxelize..deform [s]", "mesh_s", max, "{:.2f}"),
+            ("voxelize..deform CPU time [s]", "mesh_cpu_s", max, "{:.2f}")]
     for label, key, worst, fmt in spec:
         vals = [r[key] for r in rows if key in r]
         if vals:

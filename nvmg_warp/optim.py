@@ -348,22 +348,45 @@ class DeformProblem:
 
 
 def _tet_quality(x: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    from .quality import dihedral_angles, tet_aspect_ratio
+    """Aspect ratio ``h_max / (2 sqrt(6) r_in)`` and smallest dihedral angle [deg] of each tet, float64.
 
-    return tet_aspect_ratio(x, tets), dihedral_angles(x, tets).min(axis=1)
+    The same measures as :func:`nvmg_warp.quality.tet_aspect_ratio` / ``dihedral_angles`` (positive tets),
+    sharing the face normals: the quality-kept snap evaluates them every round.
+    """
+    from .mesh import TET_EDGES, TET_FACES
+
+    fv = x[tets[:, TET_FACES]]  # (T, 4, 3, 3)
+    n = np.cross(fv[:, :, 1] - fv[:, :, 0], fv[:, :, 2] - fv[:, :, 0])  # outward, |n| = 2 area
+    nn = np.linalg.norm(n, axis=2)
+    a = x[tets[:, 0]]
+    vol = np.abs(np.einsum("ij,ij->i", x[tets[:, 1]] - a, np.cross(x[tets[:, 2]] - a, x[tets[:, 3]] - a))) / 6.0
+    e = x[tets[:, TET_EDGES[:, 1]]] - x[tets[:, TET_EDGES[:, 0]]]
+    hmax = np.sqrt(np.einsum("tij,tij->ti", e, e).max(axis=1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rin = 3.0 * vol / (0.5 * nn.sum(axis=1))
+        ar = np.where(rin > 0, hmax / (2.0 * np.sqrt(6.0) * rin), np.inf)
+        u = n / nn[:, :, None]
+    # the dihedral at the edge shared by faces k and m is acos(-u_k . u_m); the smallest angle is the largest cos
+    cmax = np.full(len(tets), -1.0)
+    for k in range(4):
+        for m in range(k + 1, 4):
+            cmax = np.maximum(cmax, -np.einsum("ij,ij->i", u[:, k], u[:, m]))
+    return ar, np.degrees(np.arccos(np.clip(cmax, -1.0, 1.0)))
 
 
-def _quality_snap(prob: DeformProblem, dloc: np.ndarray, tets: np.ndarray, faces: np.ndarray, cfg: DeformConfig) -> None:
+def _quality_snap(prob: DeformProblem, dloc: np.ndarray, tets: np.ndarray, faces: np.ndarray,
+                  cfg: DeformConfig) -> None:
     """Final snap that keeps the tet quality: vertices of tets it would spoil move less.
 
     Every round restarts from the pre-snap state and runs the guarded snap (:meth:`DeformProblem.snap`,
     exactly flip-free) with each vertex's move scaled by its factor; the factors of the vertices of
     tets above ``snap_max_aspect`` / below ``snap_min_dihedral`` (unless already so before the snap)
     are halved for the next round; after ``snap_iterations`` rounds the vertices of the tets around the
-    remaining ones are held back entirely, a ring more per round (4 rounds).  Then the vertices of surface triangles it
-    made self-intersect are held back the same way.  If the result is still worse than the pre-snap
-    state by those measures, the pre-snap state is kept.  Only surface vertices move, so only the
-    tets touching the surface are measured.
+    remaining ones are held back entirely, a ring more per round.  Once every tet passes, the vertices
+    of surface triangles the snap made self-intersect are held back too, and the checks repeat.  If
+    after ``snap_iterations + 6`` rounds some check still fails, the pre-snap state is kept: no tet
+    ends above ``max(snap_max_aspect, its pre-snap ratio)`` nor below ``min(snap_min_dihedral, its
+    pre-snap angle)``.  Only surface vertices move, so only the tets touching the surface are measured.
     """
     from .quality import self_intersections
 
@@ -381,30 +404,30 @@ def _quality_snap(prob: DeformProblem, dloc: np.ndarray, tets: np.ndarray, faces
         prob.snap(prob.direction, rounds=cfg.snap_rounds)
         return prob.x.numpy().astype(np.float64)
 
-    for it in range(rounds + 4):
+    si0 = None  # self-intersections before the snap, counted only if the snap leaves some
+    ok = False
+    for it in range(rounds + 6):
         x = run(scale)
         ar, dh = _tet_quality(x, t)
         bad = ((ar > cfg.snap_max_aspect) & (ar > ar0)) | ((dh < cfg.snap_min_dihedral) & (dh < dh0))
-        if not bad.any():
-            break
-        verts = np.unique(t[bad])
-        if it < rounds:
-            scale[verts] *= 0.5
-        else:  # then hold back whole tets around what is still spoiled, growing by a ring per round
-            scale[np.unique(t[np.isin(t, verts).any(axis=1)])] = 0.0
-    worse = bool(bad.any()) and (ar.max() > max(cfg.snap_max_aspect, ar0.max())
-                                 or dh.min() < min(cfg.snap_min_dihedral, dh0.min()))
-    if not worse and cfg.snap_self_intersections:
-        si0 = len(self_intersections(x_pre.astype(np.float64), faces))
-        for _ in range(2):
+        if bad.any():
+            verts = np.unique(t[bad])
+            if it < rounds:
+                scale[verts] *= 0.5
+            else:  # then hold back whole tets around what is still spoiled, growing by a ring per round
+                scale[np.unique(t[np.isin(t, verts).any(axis=1)])] = 0.0
+            continue
+        if cfg.snap_self_intersections:
             si = self_intersections(x, faces)
-            if len(si) <= si0:
-                break
-            scale[np.unique(faces[si.ravel()])] = 0.0
-            x = run(scale)
-        else:
-            worse = len(self_intersections(x, faces)) > si0
-    if worse:  # never worse than not snapping
+            if len(si):
+                if si0 is None:
+                    si0 = len(self_intersections(x_pre.astype(np.float64), faces))
+                if len(si) > si0:
+                    scale[np.unique(faces[si.ravel()])] = 0.0
+                    continue
+        ok = True
+        break
+    if not ok:  # never worse than not snapping: keep the pre-snap state unless every check passed
         prob.x.assign(x_pre)
 
 
@@ -486,7 +509,8 @@ def gradient_check(problem: DeformProblem, *, eps: float = 1e-3, seed: int = 0,
 
 def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, config: DeformConfig | None = None,
            device=None, seed: int = 0, callback: Callable[[IterLog], None] | None = None,
-           check_gradients: bool = False) -> DeformResult:
+           check_gradients: bool = False, start_points: np.ndarray | None = None,
+           first_step: int = 0) -> DeformResult:
     """Deform a voxel template so its surface vertices reach the target surface without any flip.
 
     Args:
@@ -502,6 +526,11 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         callback: Called with an :class:`IterLog` after every step.
         check_gradients: Run a finite-difference check of every term's gradient at the first step and
             raise ``RuntimeError`` if a relative error exceeds 5e-2 (float32 energies).
+        start_points: Start from these positions [input frame], (V, 3), instead of the template's (e.g. an
+            earlier result, to continue with other targets); every tet must be positive there.  The
+            distortion's rest shape stays the template.
+        first_step: Run only steps ``first_step .. steps - 1`` of the schedule (with ``start_points``:
+            continue late in the schedule); Adam restarts.
 
     Returns:
         :class:`DeformResult` with the deformed points [input frame], float64, every tet det > 0.
@@ -513,6 +542,12 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
     t_start = time.perf_counter()
     points, tets, sfaces, svert, cell = _template_arrays(template)
     prob = DeformProblem(points, tets, sfaces, svert, cell, cfg, device)
+    if start_points is not None:
+        xs0 = prob.to_local(np.asarray(start_points, dtype=np.float64))
+        if xs0.shape != (prob.vertex_count, 3) or not (_dets64(xs0, np.asarray(tets, dtype=np.int64)) > 0).all():
+            raise InvertedTetError("start_points: expected (V, 3) positions with every tet positive")
+        prob.x.assign(xs0.astype(np.float32))
+    first_step = min(max(int(first_step), 0), cfg.steps)
     S = len(prob.surface_vertices_np)
     # A BVH target on the optimiser's device answers there: no host round trip per step (what a GPU needs).
     on_device = hasattr(closest_point, "device_targets") and getattr(closest_point, "device", None) == prob.device
@@ -523,7 +558,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
     grad_report = None
     wp.synchronize_device(prob.device)
     t_loop = time.perf_counter()
-    for step in range(cfg.steps):
+    for step in range(first_step, cfg.steps):
         if cfg.relaxation > 0 and S:  # targets = closest points of the tangentially relaxed positions
             projection.launch_relaxed_queries(prob.x, prob.surface_vertices, prob.off_s, prob.nb_s, cfg.relaxation,
                                               prob.relaxation_weights, prob.queries)
@@ -531,14 +566,14 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         else:
             q_points, q_ids = prob.x, prob.surface_vertices
         if on_device:
-            closest_point.device_targets(q_points, q_ids, prob.cell_size, prob.center, prob.targets, hinted=step > 0)
+            closest_point.device_targets(q_points, q_ids, prob.cell_size, prob.center, prob.targets, hinted=step > first_step)
         elif cfg.relaxation > 0 and S:
             prob.set_targets(np.asarray(closest_point(prob.to_world(prob.queries.numpy())), dtype=np.float64))
         else:
             prob.set_targets(np.asarray(closest_point(prob.surface_points_world()), dtype=np.float64))
         k_cells = cfg.noise_scale(step) * prob.extent
         prob.draw_noise(_step_seed(seed, step), k_cells)
-        if check_gradients and step == 0:
+        if check_gradients and step == first_step:
             grad_report = gradient_check(prob, eps=cfg.check_gradient_eps, seed=seed)
             bad = {k: v for k, v in grad_report.items() if v > 5e-2}
             if bad:
@@ -547,7 +582,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         prob.weight_projection = cfg.weight_projection_at(step)
         terms = prob.evaluate(prob.x, grad=True, energy=callback is not None)
         lr = cfg.learning_rate_at(step)
-        update.launch_adam_direction(prob.grad, step + 1, lr, prob.m, prob.v, prob.direction)
+        update.launch_adam_direction(prob.grad, step - first_step + 1, lr, prob.m, prob.v, prob.direction)
         if callback is not None:
             min_det = prob.min_det(prob.x)
             xs = prob.surface_points_world()

@@ -204,7 +204,8 @@ class FeatureTargets:
         dist, owner = tree.query(pts)
         # a feature claims only a vertex facing the same way (not one across a thin wall or gap)
         vn = _template_normals(template)
-        near = (dist < self.claim_radius * self.cell) & (np.einsum("ij,ij->i", vn[owner], self.segment_normals[sid]) > 0)
+        facing = np.einsum("ij,ij->i", vn[owner], self.segment_normals[sid]) > 0
+        near = (dist < self.claim_radius * self.cell) & facing
         pts, sid, owner = pts[near], sid[near], owner[near]
         if len(owner):
             # each claimed vertex goes to its nearest point of the segments that claimed it
@@ -319,24 +320,32 @@ def fit_template(grid: VoxelGrid, vertices, faces, *, device=None, features: boo
 
 
 def deform_fitted(template: Template, targets, *, config=None, device=None, seed: int = 0, callback=None,
-                  retries: int = 2):
+                  retries: int = 2, continue_steps: int = 0):
     """``nvmg_warp.optim.deform`` with feature targets, re-run without the pins that folded the surface.
 
     A vertex pinned to a feature point can be pulled past its neighbours, so that triangles of its fan
     overlap (the tets stay positive: the step bound guarantees that, not a fold-free surface).  When
     the deformed surface self-intersects, the pins of the vertices of the intersecting triangles and
-    of their surface neighbours are released and the deformation re-runs from the template, at most
+    of their surface neighbours are released and the deformation continues from the folded result
+    for the last ``continue_steps`` steps of the schedule (0: re-runs from the template), at most
     ``retries`` times.
 
     Returns:
         ``(DeformResult, self_intersecting_pairs (k, 2) int64 of the returned surface, runs)``.
     """
+    from .config import DeformConfig
     from .optim import deform
     from .quality import self_intersections
 
     runs = 0
+    res = None
     while True:
-        res = deform(template, targets, config=config, device=device, seed=seed, callback=callback)
+        if res is None or continue_steps <= 0:
+            res = deform(template, targets, config=config, device=device, seed=seed, callback=callback)
+        else:  # continue late in the schedule from the folded result (flip-free, so a valid start)
+            steps = (config.steps if config is not None else DeformConfig().steps)
+            res = deform(template, targets, config=config, device=device, seed=seed, callback=callback,
+                         start_points=res.points, first_step=max(steps - continue_steps, 0))
         runs += 1
         si = self_intersections(res.points, template.surface_faces)
         if len(si) == 0 or runs > retries or not isinstance(targets, FeatureTargets) or not targets.fixed.any():
@@ -349,3 +358,16 @@ def deform_fitted(template: Template, targets, *, config=None, device=None, seed
         if not targets.fixed[release].any():
             return res, si, runs
         targets.fixed[release] = False
+
+
+def fit_config(base=None, **changes):
+    """The ``DeformConfig`` the feature-aware fit was measured with (``benchmarks/fidelity.py``).
+
+    ``base`` (default ``DeformConfig()``) with tangential relaxation 1, data weight 5 -> 20 and the
+    quality-kept final snap (aspect ratio 4.5, dihedral 12 deg), then ``changes``.
+    """
+    from .config import DeformConfig
+
+    cfg = (base if base is not None else DeformConfig()).replace(
+        relaxation=1.0, weight_projection_final=20.0, snap_final=True, snap_max_aspect=4.5, snap_min_dihedral=12.0)
+    return cfg.replace(**changes) if changes else cfg

@@ -113,3 +113,12 @@ def test_deform_fitted_reports_a_clean_surface_and_releases_pins(fitted_box):
     assert 1 <= runs <= 3 and int(tg.fixed.sum()) <= pinned
     np.testing.assert_array_equal(si, self_intersections(res.points, tpl.surface_faces))
     assert res.min_det_ratio > 0
+
+
+def test_fit_config_sets_the_measured_levers():
+    from nvmg_warp.targets import fit_config
+
+    c = fit_config()
+    assert c.relaxation == 1.0 and c.snap_final and c.snap_max_aspect == 4.5 and c.snap_min_dihedral == 12.0
+    assert fit_config(DeformConfig(steps=7), weight_projection_final=9.0).steps == 7
+    assert fit_config(weight_projection_final=9.0).weight_projection_final == 9.0

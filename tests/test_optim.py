@@ -141,3 +141,20 @@ def test_quality_kept_snap_fits_closer_and_keeps_the_tets(ball):
     assert dh1 >= min(12.0, dh0) - 1e-9
     assert len(self_intersections(r1.points, tpl.surface_faces)) <= len(self_intersections(r0.points,
                                                                                             tpl.surface_faces))
+
+
+def test_continue_from_start_points_late_in_the_schedule(ball):
+    """start_points + first_step run only the last steps from a given flip-free state; an inverted start raises."""
+    tpl, cp, _ = ball
+    cfg = DeformConfig(steps=20)
+    r0 = deform(tpl, cp, config=cfg, device="cpu")
+    logs: list[IterLog] = []
+    r1 = deform(tpl, cp, config=cfg, device="cpu", start_points=r0.points, first_step=15, callback=logs.append)
+    assert [log.step for log in logs] == [15, 16, 17, 18, 19]
+    assert logs[0].learning_rate == pytest.approx(cfg.learning_rate_at(15))
+    assert (_dets(r1.points, tpl.mesh.tets) > 0).all()
+    bad = r0.points.copy()
+    t0 = tpl.mesh.tets[0]
+    bad[t0[0]], bad[t0[1]] = r0.points[t0[1]], r0.points[t0[0]]
+    with pytest.raises(InvertedTetError):
+        deform(tpl, cp, config=cfg, device="cpu", start_points=bad, first_step=15)
