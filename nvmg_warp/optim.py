@@ -75,6 +75,8 @@ class DeformResult:
         seconds: Wall time [s].
         setup_seconds: Of which building the problem (topology on the host, upload) [s].
         loop_seconds: Of which the ``steps`` optimisation steps, device synchronised [s].
+        self_intersections: Self-intersecting surface triangle pairs of ``points``, (k, 2) int64, when the
+            quality-kept snap already counted them (else None).
     """
 
     points: np.ndarray
@@ -84,6 +86,7 @@ class DeformResult:
     seconds: float = 0.0
     setup_seconds: float = 0.0
     loop_seconds: float = 0.0
+    self_intersections: np.ndarray | None = None
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -390,6 +393,7 @@ def _quality_snap(prob: DeformProblem, dloc: np.ndarray, tets: np.ndarray, faces
     """
     from .quality import self_intersections
 
+    prob.final_self_intersections = None
     x_pre = prob.x.numpy().copy()
     moving = np.zeros(len(x_pre), dtype=bool)
     moving[prob.surface_vertices_np] = True
@@ -425,6 +429,7 @@ def _quality_snap(prob: DeformProblem, dloc: np.ndarray, tets: np.ndarray, faces
                 if len(si) > si0:
                     scale[np.unique(faces[si.ravel()])] = 0.0
                     continue
+            prob.final_self_intersections = si
         ok = True
         break
     if not ok:  # never worse than not snapping: keep the pre-snap state unless every check passed
@@ -599,6 +604,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
             callback(log)
     wp.synchronize_device(prob.device)
     loop_s = time.perf_counter() - t_loop
+    prob.final_self_intersections = None
     if cfg.snap_final and S:
         xs = prob.surface_points_world()
         h = np.asarray(closest_point(xs), dtype=np.float64)  # host path: the snap runs once
@@ -615,4 +621,5 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         bad = np.flatnonzero(~(d > 0))
         raise InvertedTetError(f"{bad.size} tets inverted after deformation", indices=bad)
     return DeformResult(points=out, history=history, min_det_ratio=float(d.min()), gradient_check=grad_report,
-                        seconds=time.perf_counter() - t_start, setup_seconds=t_loop - t_start, loop_seconds=loop_s)
+                        seconds=time.perf_counter() - t_start, setup_seconds=t_loop - t_start, loop_seconds=loop_s,
+                        self_intersections=prob.final_self_intersections)

@@ -347,7 +347,9 @@ def deform_fitted(template: Template, targets, *, config=None, device=None, seed
             res = deform(template, targets, config=config, device=device, seed=seed, callback=callback,
                          start_points=res.points, first_step=max(steps - continue_steps, 0))
         runs += 1
-        si = self_intersections(res.points, template.surface_faces)
+        si = res.self_intersections  # counted by the quality-kept snap, or count them here
+        if si is None:
+            si = self_intersections(res.points, template.surface_faces)
         if len(si) == 0 or runs > retries or not isinstance(targets, FeatureTargets) or not targets.fixed.any():
             return res, si, runs
         row = np.full(len(template.mesh.points), -1, dtype=np.int64)
@@ -363,11 +365,11 @@ def deform_fitted(template: Template, targets, *, config=None, device=None, seed
 def fit_config(base=None, **changes):
     """The ``DeformConfig`` the feature-aware fit was measured with (``benchmarks/fidelity.py``).
 
-    ``base`` (default ``DeformConfig()``) with tangential relaxation 1, data weight 5 -> 20 and the
+    ``base`` (default ``DeformConfig()``) with tangential relaxation 1, data weight 5 -> 30 and the
     quality-kept final snap (aspect ratio 4.5, dihedral 12 deg), then ``changes``.
     """
     from .config import DeformConfig
 
     cfg = (base if base is not None else DeformConfig()).replace(
-        relaxation=1.0, weight_projection_final=20.0, snap_final=True, snap_max_aspect=4.5, snap_min_dihedral=12.0)
+        relaxation=1.0, weight_projection_final=30.0, snap_final=True, snap_max_aspect=4.5, snap_min_dihedral=12.0)
     return cfg.replace(**changes) if changes else cfg
