@@ -213,6 +213,7 @@ def main(argv=None) -> int:
     ap.add_argument("--meshes", nargs="*", default=None, help="folders or .obj files (default: the dev meshes)")
     ap.add_argument("--no-dev", action="store_true", help="do not add the dev meshes by default")
     ap.add_argument("--cad", action="store_true", help="add the manifold3d CAD/thin parts")
+    ap.add_argument("--corpus", action="store_true", help="add helper E's corpus (benchmarks/corpus.py, 56 meshes)")
     ap.add_argument("--only", nargs="*", default=None, help="keep meshes whose name contains one of these")
     ap.add_argument("--resolution", type=int, default=32)
     ap.add_argument("--targets", choices=("closest", "flat", "feature"), default="closest")
@@ -241,6 +242,13 @@ def main(argv=None) -> int:
         items.append((p.stem.replace("pybullet__", ""), v, f))
     if args.cad:
         items += [(k, *vf) for k, vf in cad_shapes().items()]
+    if args.corpus:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from corpus import load_corpus
+
+        for name, path in load_corpus():
+            v, f = load_surface(path)
+            items.append((name, v, f))
     if args.only:
         items = [it for it in items if any(s in it[0] for s in args.only)]
     rows = []
@@ -248,10 +256,11 @@ def main(argv=None) -> int:
         row, (p, tets, sf, tpl) = mesh_one(v, f, resolution=args.resolution, config=cfg, targets=args.targets,
                                            thin=args.thin, device=args.device, seed=args.seed, peel=args.peel)
         row["mesh"] = name
-        edges = sharp_edges(v, f) if name in ("cube_rot", "gear", "brick") else np.zeros((0, 2, 3))
+        sharp = name in ("cube_rot", "gear", "brick") or (name.startswith("cad_") and "thin" not in name)
+        edges = sharp_edges(v, f) if sharp else np.zeros((0, 2, 3))
         if len(edges):
             row["feature_cells"] = feature_error(edges, p, sf, 0.05 * tpl.cell_size) / tpl.cell_size
-        if name.startswith("thin_"):
+        if name.startswith("thin_") or name.startswith("cad_thin"):
             row["two_thick"] = two_thick_fraction(p, tets, tpl.surface_vertices)
         rows.append(row)
         print(f"{name:28s} tets {row['tets']:6d} inv {row['inverted']} AR {row['tet_ar_max']:.2f} "
