@@ -4,7 +4,7 @@
 # and put in one scene with a floor and a gripper (nvmg_warp.export.scene): a palm on a position-
 # actuated vertical slide and two position-actuated finger slides, force-limited like a light
 # gripper (fingers max(3 body weights, 5 N) each, lift 20 N), its own weight carried by gravity
-# compensation as a robot arm would. The bunny is a soft rubber (Young's modulus 2e5 Pa). The
+# compensation as a robot arm would. The bunny is a soft rubber (2e5 Pa, damping 1e-2 s). The
 # fingers close (squeezing at their force limit), the gripper lifts the bunny 5 cm and holds it
 # for 2 s. Contact settings are the flex's own (nvmg_warp.export.mjcf.contact_for_body); the pads
 # only add friction 1.0 and condim 4.
@@ -45,6 +45,9 @@ class Example:
     # 400 tets the 5 N grip touches 6 elements per pad and the bunny swings 30 mm down; at 2e5 Pa
     # the patch is wide enough (slip 0.4 mm)
     young = 2e5  # [Pa]
+    # elastic damping [s]: at the default 1e-3 a tet under a pad edge flutters step to step (its
+    # volume swings between 10 % and 80 % of rest at 1600 tets); 1e-2 damps it (stays above 59 %)
+    damping = 1e-2
     phases = (0.125, 0.094, 0.156)  # close, settle, lift; the rest is the hold
 
     def __init__(self, *, device=None, output_dir="example_output", iters=160, target_tets=1500):
@@ -56,7 +59,7 @@ class Example:
         self.output_dir = Path(output_dir)
         self.iters = max(int(iters), 8)
         self.body = generate_sim_body(str(BUNNY), target_tets=target_tets, size=self.size, device=device,
-                                      name="bunny", young=self.young)
+                                      name="bunny", young=self.young, damping=self.damping)
         ext = np.ptp(self.body.points, axis=0)
         self.height = float(ext[2])
         weight = self.body.mass * 9.81
@@ -144,9 +147,12 @@ class Example:
         return 1e3 * t / max(self.frame * self.substeps, 1)
 
     def summary(self) -> dict:
+        """Hold figures [m]: duration [s], lowest vertex, slip (largest drop of the centroid relative to
+        the gripper below its highest point so far), centroid offset from the pads' midpoint, deepest
+        vertex inside a pad over the whole run."""
         h = np.array(self.hold)
         return {"hold_s": float(h[-1, 0] - h[0, 0]) if len(h) > 1 else 0.0,
-                "min_bottom_m": float(h[:, 2].min()), "slip_m": float(h[0, 3] - h[:, 3].min()),
+                "min_bottom_m": float(h[:, 2].min()), "slip_m": float((np.maximum.accumulate(h[:, 3]) - h[:, 3]).max()),
                 "max_offset_m": float(h[:, 4].max()), "max_penetration_m": float(np.array(self.log)[:, 6].max())}
 
     def test_final(self):
