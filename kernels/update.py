@@ -85,3 +85,23 @@ def launch_axpy(x: wp.array, direction: wp.array, alpha: wp.array, y_out: wp.arr
     """Launch :func:`eval_axpy`: ``y_out = x + alpha[0] * direction`` (all (vertex_count,) vec3)."""
     wp.launch(eval_axpy, dim=x.shape[0], inputs=[x, direction, alpha], outputs=[y_out],
               device=device or x.device)
+
+
+@wp.kernel
+def eval_scatter_rows(
+    # inputs:
+    rows: wp.array[wp.int32],
+    values: wp.array[wp.vec3],
+    # outputs:
+    out: wp.array[wp.vec3],
+):
+    """Write ``out[rows[i]] = values[i]`` (rows distinct)."""
+    i = wp.tid()
+    out[rows[i]] = values[i]
+
+
+def launch_scatter_rows(rows: wp.array, values: wp.array, out: wp.array, *, device=None) -> None:
+    """Launch :func:`eval_scatter_rows`: ``rows`` (n,) int32, ``values`` (n,) vec3 into ``out`` (m,) vec3."""
+    if rows.shape[0]:
+        wp.launch(eval_scatter_rows, dim=rows.shape[0], inputs=[rows, values], outputs=[out],
+                  device=device or out.device)

@@ -145,8 +145,8 @@ def _closest_on_segments(p: np.ndarray, seg: np.ndarray) -> np.ndarray:
 class FeatureTargets:
     """Targets ``(S, 3) -> (S, 3)`` of a template's surface vertices that keep the input's sharp edges.
 
-    Call :meth:`bind` with the template before use (``fit_template`` does).  Not device-side: ``deform``
-    calls it on the host every step (``SurfaceClosestPoint`` does the queries).
+    Call :meth:`bind` with the template before use (``fit_template`` does).  ``deform`` asks it on the
+    device (:meth:`device_targets`) when both share one, else calls it on the host every step.
 
     Args:
         vertices: Input surface vertices [m], (n, 3).
@@ -194,6 +194,7 @@ class FeatureTargets:
 
         xs = template.mesh.points[template.surface_vertices]
         S = len(xs)
+        self._pinned_key = None  # device copy of the pins, rebuilt on the next device call
         self.fixed = np.zeros(S, dtype=bool)
         self.fixed_points = np.zeros((S, 3))
         self.relaxation_weights = np.ones(S, dtype=np.float32)
@@ -256,6 +257,39 @@ class FeatureTargets:
                 return
             self.fixed[worst] = False
             claim[worst] = -np.inf
+
+    @property
+    def device(self):
+        """Warp device of the BVH (``deform`` asks the targets on it when it runs there too)."""
+        return self.closest.device
+
+    def device_targets(self, points, surface_vertices, scale: float, origin, targets_out, *, hinted: bool) -> None:
+        """Targets on the device (``SurfaceClosestPoint.device_targets``, then the pinned rows overwritten).
+
+        Same contract as :meth:`nvmg_warp.closest.SurfaceClosestPoint.device_targets`: ``targets_out``
+        (S,) vec3 in the caller's frame ``world = scale * x + origin``.
+        """
+        import warp as wp
+
+        from .kernels.update import launch_scatter_rows
+
+        self.closest.device_targets(points, surface_vertices, scale, origin, targets_out, hinted=hinted)
+        if self.fixed is None or not self.fixed.any() or targets_out.shape[0] != len(self.fixed):
+            return
+        if self.pin_blend != 1.0:  # a blend needs the closest points: host path for the pinned rows
+            host = targets_out.numpy().astype(np.float64) * scale + np.asarray(origin, dtype=np.float64)
+            fx = self.fixed
+            host[fx] += self.pin_blend * (self.fixed_points[fx] - host[fx])
+            targets_out.assign(((host - np.asarray(origin)) / scale).astype(np.float32))
+            return
+        key = (float(scale), tuple(np.asarray(origin, dtype=np.float64).tolist()), targets_out.device)
+        if getattr(self, "_pinned_key", None) != key:
+            rows = np.flatnonzero(self.fixed).astype(np.int32)
+            local = (self.fixed_points[rows] - np.asarray(origin, dtype=np.float64)) / float(scale)
+            self._pinned_rows = wp.array(rows, dtype=wp.int32, device=targets_out.device)
+            self._pinned_local = wp.array(local.astype(np.float32), dtype=wp.vec3, device=targets_out.device)
+            self._pinned_key = key
+        launch_scatter_rows(self._pinned_rows, self._pinned_local, targets_out)
 
     def __call__(self, points) -> np.ndarray:
         """Targets of the surface vertices at ``points`` (S, 3) [m] -> (S, 3) float64."""
@@ -360,6 +394,7 @@ def deform_fitted(template: Template, targets, *, config=None, device=None, seed
         if not targets.fixed[release].any():
             return res, si, runs
         targets.fixed[release] = False
+        targets._pinned_key = None
 
 
 def fit_config(base=None, **changes):

@@ -122,3 +122,21 @@ def test_fit_config_sets_the_measured_levers():
     assert c.relaxation == 1.0 and c.snap_final and c.snap_max_aspect == 4.5 and c.snap_min_dihedral == 12.0
     assert fit_config(DeformConfig(steps=7), weight_projection_final=9.0).steps == 7
     assert fit_config(weight_projection_final=9.0).weight_projection_final == 9.0
+
+
+def test_device_targets_match_the_host_path(fitted_box):
+    """FeatureTargets on the device (BVH query + pinned rows scattered by a kernel) = the host call."""
+    import warp as wp
+
+    v, f, grid = fitted_box
+    tpl, tg = fit_template(grid, v, f, device="cpu")
+    xs = tpl.mesh.points[tpl.surface_vertices] + 0.1 * grid.pitch
+    scale, origin = grid.pitch, xs.mean(axis=0)
+    local = wp.array(((xs - origin) / scale).astype(np.float32), dtype=wp.vec3, device="cpu")
+    ids = wp.array(np.arange(len(xs), dtype=np.int32), dtype=wp.int32, device="cpu")
+    out = wp.zeros(len(xs), dtype=wp.vec3, device="cpu")
+    tg.device_targets(local, ids, scale, origin, out, hinted=False)
+    dev = out.numpy().astype(np.float64) * scale + origin
+    host = tg(local.numpy().astype(np.float64) * scale + origin)
+    np.testing.assert_allclose(dev, host, atol=1e-5 * grid.pitch * 30)
+    assert tg.fixed.any() and np.allclose(dev[tg.fixed], tg.fixed_points[tg.fixed], atol=1e-5)
