@@ -408,7 +408,10 @@ def fit_tet_budget(source: Source, target_tets: int, *, tolerance: float = BUDGE
         # a small or symmetric shape fills whole shells of voxels at one pitch step: shift the grid
         # against the shape at the pitches nearest the target until a count lands
         shifted: dict[tuple[float, float], int] = {}
-        for p in sorted(tried, key=lambda k: abs(tried[k] - target_tets))[:3]:
+        near = sorted(tried, key=lambda k: abs(tried[k] - target_tets))[:3]
+        # the jump may sit at any pitch near the nearest ones: scan across it, each pitch with each shift
+        span = np.geomspace(0.85 * min(near), 1.2 * max(near), 7)
+        for p in list(near) + [float(x) for x in span]:
             for ph in PHASES:
                 shifted[(p, ph)] = count(p, ph)
                 if abs(shifted[(p, ph)] - target_tets) <= tolerance * target_tets:

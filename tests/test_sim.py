@@ -153,6 +153,11 @@ def test_fit_tet_budget_within_10_percent():
     for target in (300, 1000, 3000):
         fit = fit_tet_budget(load_source((s.vertices, s.faces)), target, device="cpu")
         assert abs(fit["tet_count"] - target) <= 0.1 * target, (target, fit["tried"])
+    # a cube's count jumps in whole layers (162 -> 384 at 300): the grid shift lands between them
+    c = trimesh.creation.box(extents=(0.05, 0.05, 0.05))
+    for target in (100, 300):
+        fit = fit_tet_budget(load_source((c.vertices, c.faces)), target, device="cpu")
+        assert abs(fit["tet_count"] - target) <= 0.1 * target, (target, fit["tried"])
     for target in (700, 1500):
         fit = fit_tet_budget(load_source(np.ones((10, 10, 10), bool)), target)
         assert abs(fit["tet_count"] - target) <= 0.1 * target, (target, fit["tried"])
