@@ -391,6 +391,8 @@ def main(argv=None) -> int:
                     help="only print the tables of earlier --out JSON files (comma list: merged)")
     ap.add_argument("--reverse", action="store_true",
                     help="meshes in reverse order (a second process from the other end, merged with --report)")
+    ap.add_argument("--start", type=int, default=0,
+                    help="begin at the K-th mesh of the list (wrapping round): a second process from the middle")
     ap.add_argument("--resume", default=None,
                     help="earlier --out JSON: keep its runs, run only what is missing")
     ap.add_argument("--redo", default="", help="with --resume: peers to run again (all their runs)")
@@ -416,6 +418,7 @@ def main(argv=None) -> int:
     meshes = [(Path(p).stem, p) for p in args.meshes_paths] or default_meshes(None if args.all else args.meshes)
     if args.reverse:
         meshes = meshes[::-1]
+    meshes = meshes[args.start:] + meshes[:args.start]
     meta = dict(budgets=budgets, peers=peers, tolerance=args.tolerance, machine=_machine(),
                 meshes=[m[0] for m in meshes], timeout_s=args.timeout)
     runs: list[dict] = []
