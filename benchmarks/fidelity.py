@@ -82,7 +82,11 @@ def sharp_edges(v: np.ndarray, f: np.ndarray, angle_deg: float = 60.0) -> np.nda
     """Edges whose two faces' normals turn by more than ``angle_deg``, shape (k, 2, 3) endpoints, f64."""
     from nvmg_warp.optim import adjacent_face_pairs
     from nvmg_warp.quality import face_normals
+    from nvmg_warp.surface import orient_consistently
+    from nvmg_warp.targets import weld
 
+    v, f = weld(v, f)  # STL parts have no shared vertices
+    f = orient_consistently(v, f)
     n = face_normals(v, f)
     pairs = adjacent_face_pairs(f)
     if len(pairs) == 0:
@@ -97,8 +101,11 @@ def sharp_edges(v: np.ndarray, f: np.ndarray, angle_deg: float = 60.0) -> np.nda
     return np.asarray(out).reshape(-1, 2, 3)
 
 
-def feature_error(edges: np.ndarray, out_v, out_f, spacing: float) -> float:
-    """Largest distance from points on ``edges`` (every ``spacing``) to the surface ``(out_v, out_f)``."""
+def feature_error(edges: np.ndarray, out_v, out_f, spacing: float, *, within: float | None = None):
+    """Largest distance from points on ``edges`` (every ``spacing``) to the surface ``(out_v, out_f)``.
+
+    With ``within`` also the fraction of those points closer than ``within``: ``(max, fraction)``.
+    """
     from nvmg_warp.closest import SurfaceClosestPoint
 
     if len(edges) == 0:
@@ -110,7 +117,8 @@ def feature_error(edges: np.ndarray, out_v, out_f, spacing: float) -> float:
         pts.append(a + t * (b - a))
     p = np.concatenate(pts)
     c = SurfaceClosestPoint(out_v, out_f, device="cpu")(p)
-    return float(np.linalg.norm(c - p, axis=1).max())
+    d = np.linalg.norm(c - p, axis=1)
+    return float(d.max()) if within is None else (float(d.max()), float((d <= within).mean()))
 
 
 def hausdorff(a, b, *, samples=20000, seed=0) -> float:
@@ -259,14 +267,16 @@ def main(argv=None) -> int:
         sharp = name in ("cube_rot", "gear", "brick") or (name.startswith("cad_") and "thin" not in name)
         edges = sharp_edges(v, f) if sharp else np.zeros((0, 2, 3))
         if len(edges):
-            row["feature_cells"] = feature_error(edges, p, sf, 0.05 * tpl.cell_size) / tpl.cell_size
+            fe, frac = feature_error(edges, p, sf, 0.05 * tpl.cell_size, within=0.1 * tpl.cell_size)
+            row["feature_cells"], row["feature_within"] = fe / tpl.cell_size, frac
         if name.startswith("thin_") or name.startswith("cad_thin"):
             row["two_thick"] = two_thick_fraction(p, tets, tpl.surface_vertices)
         rows.append(row)
         print(f"{name:28s} tets {row['tets']:6d} inv {row['inverted']} AR {row['tet_ar_max']:.2f} "
               f"dih {row['dih_min']:.1f} triAR {row['tri_ar_mean']:.3f} SI {row['self_int']} "
               f"CD {row['chamfer']:.2e} HD {row['hausdorff_cells']:.2f} cells"
-              + (f" feat {row['feature_cells']:.2f} cells" if "feature_cells" in row else "")
+              + (f" feat {row['feature_cells']:.2f} cells ({100 * row['feature_within']:.0f}% <= 0.1)"
+                 if "feature_cells" in row else "")
               + (f" 2-thick {row['two_thick']:.2f}" if "two_thick" in row else "")
               + f" deform {row['deform_s']:.2f}s mesh {row['mesh_s']:.2f}s (cpu {row['mesh_cpu_s']:.2f}s)", flush=True)
     print(f"\nresolution {args.resolution}, targets {args.targets}, thin {args.thin}, peel {args.peel}, "
@@ -278,6 +288,7 @@ def main(argv=None) -> int:
             ("self-int. pairs", "self_int", max, "{:.0f}"), ("Chamfer [unit box]", "chamfer", max, "{:.2e}"),
             ("Hausdorff [cells]", "hausdorff_cells", max, "{:.2f}"),
             ("sharp-feature error [cells]", "feature_cells", max, "{:.2f}"),
+            ("sharp-edge points within 0.1 cell", "feature_within", min, "{:.2f}"),
             ("two-tets-thick fraction", "two_thick", min, "{:.2f}"),
             ("deform [s]", "deform_s", max, "{:.2f}"), ("voxelize..deform [s]", "mesh_s", max, "{:.2f}"),
             ("voxelize..deform CPU time [s]", "mesh_cpu_s", max, "{:.2f}")]

@@ -422,10 +422,12 @@ def _quality_snap(prob: DeformProblem, dloc: np.ndarray, tets: np.ndarray, faces
                 scale[np.unique(t[np.isin(t, verts).any(axis=1)])] = 0.0
             continue
         if cfg.snap_self_intersections:
-            si = self_intersections(x, faces)
+            # counted in the input frame, as the mesh is reported: touching triangles (exactly coplanar after
+            # the snap) are decided by round-off, which differs between frames
+            si = self_intersections(prob.to_world(x), faces)
             if len(si):
                 if si0 is None:
-                    si0 = len(self_intersections(x_pre.astype(np.float64), faces))
+                    si0 = len(self_intersections(prob.to_world(x_pre), faces))
                 if len(si) > si0:
                     scale[np.unique(faces[si.ravel()])] = 0.0
                     continue
