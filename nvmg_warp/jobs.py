@@ -9,7 +9,10 @@ options (``force`` redoes it anyway).
 from __future__ import annotations
 
 import hashlib
+import importlib
 import os
+import sys
+import threading
 import time
 from pathlib import Path
 
@@ -19,7 +22,36 @@ from . import __version__
 from .errors import InvalidMeshError, NvmgError
 from .options import MeshOptions, options_to_toml
 
-__all__ = ["list_inputs", "job_record", "is_done", "mesh_job", "run_batch"]
+__all__ = ["list_inputs", "job_record", "is_done", "mesh_job", "run_batch", "prefetch_imports"]
+
+#: Modules the end of a job needs (quality report: scipy; export: meshio) whose import takes
+#: ~0.3 s of CPU: imported in a background thread while the main thread runs the Warp kernels of
+#: voxelization and deformation (a Warp CPU launch releases the GIL), so on two cores their import
+#: time is hidden. ``NVMG_PREFETCH=0`` turns it off.
+LATE_IMPORTS = ("scipy.sparse.csgraph", "scipy.spatial", "meshio")
+#: ... and those of a ``--for-sim`` set (MuJoCo check, preview figure).
+LATE_IMPORTS_SIM = ("mujoco", "matplotlib")
+
+
+def prefetch_imports(names) -> threading.Thread | None:
+    """Import ``names`` in a daemon thread (errors ignored: the real import raises them later).
+
+    Returns the thread, or ``None`` when there is nothing to import or prefetching is off.
+    """
+    todo = [n for n in names if n not in sys.modules]
+    if not todo or os.environ.get("NVMG_PREFETCH", "1") == "0":
+        return None
+
+    def work():
+        for n in todo:
+            try:
+                importlib.import_module(n)
+            except Exception:  # noqa: BLE001, S112 - the import in the main thread reports it
+                continue
+
+    t = threading.Thread(target=work, name="nvmg-prefetch-imports", daemon=True)
+    t.start()
+    return t
 
 
 def list_inputs(path: str | os.PathLike) -> list[Path]:
@@ -80,6 +112,7 @@ def mesh_job(path: str | os.PathLike, outdir: str | os.PathLike, opts: MeshOptio
 
     path, outdir = Path(path), Path(outdir)
     t0 = time.perf_counter()
+    prefetch_imports(LATE_IMPORTS + (LATE_IMPORTS_SIM if opts.for_sim else ()))
     job = job_record(path, opts)
     name = path.stem
     src = load_source(path, seed=opts.seed, device=opts.device)

@@ -1,4 +1,4 @@
-"""FEM file formats through meshio (gmsh 4.1 / 2.2, VTU, Abaqus, MEDIT) and surfaces through trimesh.
+"""FEM file formats through meshio (gmsh 4.1 / 2.2, VTU, Abaqus, MEDIT) and surfaces (OBJ/STL/PLY) with numpy.
 
 Physical groups: tag 1 / ``volume`` marks the tets and tag 2 / ``surface`` the boundary triangles
 where the format has groups. The gmsh 4.1 file keeps exactly one node block and one ``tetra`` element
@@ -12,6 +12,7 @@ Elements"): ``binary=True`` is refused for ``gmsh22`` unless ``allow_binary=True
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
@@ -154,13 +155,41 @@ def surface_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_surface(mesh: TetMesh, path: Path) -> None:
-    """The boundary surface as OBJ/STL/PLY (format from the suffix of ``path``), via trimesh."""
-    import trimesh
+    """The boundary surface as OBJ/STL/PLY (format from the suffix of ``path``), written with numpy.
 
+    OBJ: ``v`` lines with 17 significant digits (float64 round trip), 1-based ``f`` lines; STL: binary
+    (float32, unit face normals); PLY: binary little-endian, double coordinates, int32 indices.
+    """
     v, f = surface_arrays(mesh)
     ftype = Path(path).suffix.lower().lstrip(".").replace("tmp", "")
-    data = trimesh.Trimesh(v, f, process=False).export(file_type=ftype)
-    Path(path).write_bytes(data if isinstance(data, bytes) else data.encode("utf-8"))
+    Path(path).write_bytes(surface_bytes(v, f, ftype))
+
+
+def surface_bytes(v: np.ndarray, f: np.ndarray, ftype: str) -> bytes:
+    """A triangle surface ``(v (V,3) float, f (F,3) int)`` encoded as ``ftype`` (obj, stl or ply)."""
+    v = np.asarray(v, dtype=np.float64)
+    f = np.asarray(f, dtype=np.int64)
+    if ftype == "obj":
+        lines = ["# nvmg-warp boundary surface"]
+        lines += ["v %.17g %.17g %.17g" % tuple(row) for row in v.tolist()]
+        lines += ["f %d %d %d" % tuple(row) for row in (f + 1).tolist()]
+        return ("\n".join(lines) + "\n").encode()
+    if ftype == "stl":
+        tri = v[f]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        norm = np.linalg.norm(n, axis=1, keepdims=True)
+        n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+        rec = np.zeros(len(f), dtype=[("normal", "<f4", (3,)), ("tri", "<f4", (3, 3)), ("attr", "<u2")])
+        rec["normal"], rec["tri"] = n, tri
+        return b"\0" * 80 + np.array([len(f)], dtype="<u4").tobytes() + rec.tobytes()
+    if ftype == "ply":
+        head = (f"ply\nformat binary_little_endian 1.0\ncomment nvmg-warp boundary surface\n"
+                f"element vertex {len(v)}\nproperty double x\nproperty double y\nproperty double z\n"
+                f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n").encode()
+        rec = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        rec["n"], rec["i"] = 3, f
+        return head + v.astype("<f8").tobytes() + rec.tobytes()
+    raise ExportError(f"surface format {ftype!r} is not one of obj, stl, ply")
 
 
 # --------------------------------------------------------------------------------------------- checks
@@ -214,14 +243,19 @@ def _check_meshio(mesh, path, **_):
 
 
 def _check_surface(mesh, path, **_):
-    import trimesh
+    from nvmg_warp.surface import read_surface_arrays
 
     v, f = surface_arrays(mesh)
-    ftype = [s for s in Path(path).suffixes if s != ".tmp"][-1].lstrip(".")
-    with open(path, "rb") as fh:
-        loaded = trimesh.load(fh, file_type=ftype, process=False, force="mesh")
+    suffix = [s for s in Path(path).suffixes if s != ".tmp"][-1].lower()
+    data = Path(path).read_bytes()
+    loaded = read_surface_arrays(suffix, data)
+    if loaded is None:  # not what write_surface writes: read it as any surface file
+        import trimesh
+
+        m = trimesh.load(io.BytesIO(data), file_type=suffix.lstrip("."), process=False, force="mesh")
+        loaded = np.asarray(m.vertices), np.asarray(m.faces)
     tri_expected = v[f]
-    tri_loaded = np.asarray(loaded.vertices)[np.asarray(loaded.faces)]
+    tri_loaded = np.asarray(loaded[0])[np.asarray(loaded[1])]
     scale = max(float(np.abs(v).max()), 1e-12)
     if tri_loaded.shape != tri_expected.shape or not np.allclose(tri_loaded, tri_expected, rtol=0,
                                                                   atol=1e-6 * scale):
@@ -241,4 +275,4 @@ def register_builtin() -> None:
     register_exporter("medit", ".mesh", write_medit, check=_check_meshio, description="MEDIT .mesh")
     for fmt in ("obj", "stl", "ply"):
         register_exporter(fmt, "." + fmt, write_surface, check=_check_surface,
-                          description=f"boundary surface as {fmt.upper()} (trimesh)")
+                          description=f"boundary surface as {fmt.upper()}")
