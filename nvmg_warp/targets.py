@@ -354,47 +354,48 @@ def fit_template(grid: VoxelGrid, vertices, faces, *, device=None, features: boo
 
 
 def deform_fitted(template: Template, targets, *, config=None, device=None, seed: int = 0, callback=None,
-                  retries: int = 2, continue_steps: int = 0):
-    """``nvmg_warp.optim.deform`` with feature targets, re-run without the pins that folded the surface.
+                  retries: int = 2):
+    """``nvmg_warp.optim.deform``, re-run while the deformed surface self-intersects.
 
     A vertex pinned to a feature point can be pulled past its neighbours, so that triangles of its fan
     overlap (the tets stay positive: the step bound guarantees that, not a fold-free surface).  When
-    the deformed surface self-intersects, the pins of the vertices of the intersecting triangles and
-    of their surface neighbours are released and the deformation continues from the folded result
-    for the last ``continue_steps`` steps of the schedule (0: re-runs from the template), at most
-    ``retries`` times.
+    the surface self-intersects, the pins of the vertices of the intersecting triangles and of their
+    surface neighbours are released, or, with none to release, the next run draws another noise
+    stream (``seed + run``); at most ``retries`` re-runs from the template.  The run with the fewest
+    self-intersecting pairs is returned (the first of them on a tie).
 
     Returns:
         ``(DeformResult, self_intersecting_pairs (k, 2) int64 of the returned surface, runs)``.
     """
-    from .config import DeformConfig
     from .optim import deform
     from .quality import self_intersections
 
+    best = None
+    run_seed = int(seed)
     runs = 0
-    res = None
     while True:
-        if res is None or continue_steps <= 0:
-            res = deform(template, targets, config=config, device=device, seed=seed, callback=callback)
-        else:  # continue late in the schedule from the folded result (flip-free, so a valid start)
-            steps = (config.steps if config is not None else DeformConfig().steps)
-            res = deform(template, targets, config=config, device=device, seed=seed, callback=callback,
-                         start_points=res.points, first_step=max(steps - continue_steps, 0))
+        res = deform(template, targets, config=config, device=device, seed=run_seed, callback=callback)
         runs += 1
         si = res.self_intersections  # counted by the quality-kept snap, or count them here
         if si is None:
             si = self_intersections(res.points, template.surface_faces)
-        if len(si) == 0 or runs > retries or not isinstance(targets, FeatureTargets) or not targets.fixed.any():
-            return res, si, runs
-        row = np.full(len(template.mesh.points), -1, dtype=np.int64)
-        row[template.surface_vertices] = np.arange(len(template.surface_vertices))
-        bad = np.unique(template.surface_faces[si.ravel()])
-        ring = np.isin(template.surface_faces, bad).any(axis=1)
-        release = row[np.unique(template.surface_faces[ring])]
-        if not targets.fixed[release].any():
-            return res, si, runs
-        targets.fixed[release] = False
-        targets._pinned_key = None
+        if best is None or len(si) < len(best[1]):
+            best = (res, si)
+        if len(si) == 0 or runs > retries:
+            return best[0], best[1], runs
+        released = False
+        if isinstance(targets, FeatureTargets) and targets.fixed is not None and targets.fixed.any():
+            row = np.full(len(template.mesh.points), -1, dtype=np.int64)
+            row[template.surface_vertices] = np.arange(len(template.surface_vertices))
+            bad = np.unique(template.surface_faces[si.ravel()])
+            ring = np.isin(template.surface_faces, bad).any(axis=1)
+            release = row[np.unique(template.surface_faces[ring])]
+            if targets.fixed[release].any():
+                targets.fixed[release] = False
+                targets._pinned_key = None
+                released = True
+        if not released:
+            run_seed = int(seed) + runs
 
 
 def fit_config(base=None, **changes):
