@@ -393,6 +393,7 @@ def main(argv=None) -> int:
                     help="meshes in reverse order (a second process from the other end, merged with --report)")
     ap.add_argument("--start", type=int, default=0,
                     help="begin at the K-th mesh of the list (wrapping round): a second process from the middle")
+    ap.add_argument("--count", type=int, default=0, help="only this many meshes from --start")
     ap.add_argument("--resume", default=None,
                     help="earlier --out JSON: keep its runs, run only what is missing")
     ap.add_argument("--redo", default="", help="with --resume: peers to run again (all their runs)")
@@ -419,6 +420,8 @@ def main(argv=None) -> int:
     if args.reverse:
         meshes = meshes[::-1]
     meshes = meshes[args.start:] + meshes[:args.start]
+    if args.count:
+        meshes = meshes[:args.count]
     meta = dict(budgets=budgets, peers=peers, tolerance=args.tolerance, machine=_machine(),
                 meshes=[m[0] for m in meshes], timeout_s=args.timeout)
     runs: list[dict] = []
