@@ -99,9 +99,11 @@ def eval_tet_step_bound(
     # outputs:
     alpha_out: wp.array[float],
 ):
-    """Lower the scalar ``alpha_out[0]`` to a step that keeps every tet's det above ``max(keep_fraction * det0,
-    min(det_floor, det0))``: a det never falls below ``det_floor`` (it may only grow once there), which
-    keeps it far above float32 round-off of the det (~1e-6 x edge^3).
+    """Lower the scalar ``alpha_out[0]`` to a step that keeps every tet's det above a safe fraction.
+
+    The bound is ``max(keep_fraction * det0, min(det_floor, det0))``: a det never falls below
+    ``det_floor`` (it may only grow once there), which keeps it far above float32 round-off of the det
+    (~1e-6 x edge^3).
 
     The det along ``points + s * direction`` is a cubic ``c0 + c1 s + c2 s^2 + c3 s^3``; the concave
     lower bound ``c0 + c1 s - |c2| s^2 - |c3| s^3`` is solved by bisection, so for every ``s`` in
@@ -141,10 +143,11 @@ def eval_tet_step_bound_vertex(
     # outputs:
     vertex_alpha_out: wp.array[float],
 ):
-    """Per-vertex version of :func:`eval_tet_step_bound`: each tet lowers ``vertex_alpha_out`` of its 4 vertices
-    to its own bound.  Not a guarantee by itself (vertices then move by different fractions): the scaled
-    direction must go through :func:`eval_tet_step_bound` again; it only keeps one bad tet from
-    stopping every other vertex.
+    """Per-vertex version of :func:`eval_tet_step_bound`.
+
+    Each tet lowers ``vertex_alpha_out`` of its 4 vertices to its own bound.  Not a guarantee by itself
+    (vertices then move by different fractions): the scaled direction must go through
+    :func:`eval_tet_step_bound` again; it only keeps one bad tet from stopping every other vertex.
     """
     t = wp.tid()
     i0 = tets[t, 0]
@@ -174,7 +177,7 @@ def eval_tet_step_bound_vertex(
 def launch_tet_step_bound_vertex(points: wp.array, direction: wp.array, tets: wp.array, keep_fraction: float,
                                  alpha_max: float, vertex_alpha_out: wp.array, *, det_floor: float = 0.0,
                                  device=None) -> None:
-    """Per-vertex step bounds into ``vertex_alpha_out`` (shape (vertex_count,), float32; filled with ``alpha_max`` first)."""
+    """Per-vertex step bounds into ``vertex_alpha_out`` ((vertex_count,) float32, filled with ``alpha_max`` first)."""
     vertex_alpha_out.fill_(float(alpha_max))
     wp.launch(eval_tet_step_bound_vertex, dim=tets.shape[0],
               inputs=[points, direction, tets, float(keep_fraction), float(det_floor), float(alpha_max)],

@@ -162,8 +162,10 @@ def eval_tet_barrier_distortion_energy_grad(
     distortion_energy_out: wp.array[float],
     grad_out: wp.array[wp.vec3],
 ):
-    """Both per-tet terms in one pass (one load of the tet): the orientation barrier ``weight_barrier * l(det)``
-    of :mod:`nvmg_warp.kernels.barrier` and ``weight_distortion * amips(J)``; gradients added to ``grad_out``.
+    """Both per-tet terms in one pass (one load of the tet).
+
+    The orientation barrier ``weight_barrier * l(det)`` of :mod:`nvmg_warp.kernels.barrier` and
+    ``weight_distortion * amips(J)``; gradients added to ``grad_out``.
     """
     t = wp.tid()
     i0 = tets[t, 0]

@@ -47,6 +47,11 @@ def launch_point_occupancy(mesh: wp.Mesh, points: wp.array, max_dist: float, ins
         mesh: A ``wp.Mesh`` built with ``support_winding_number=True``.
         points: Query points, (N,) vec3.
         max_dist: Search radius; points farther from every triangle report ``max_dist`` and outside.
+        inside_out: 1 where the generalized winding number exceeds ``threshold``, (N,) int32.
+        dist_out: Unsigned distance to the mesh, (N,) float32.
+        accuracy: Dipole-expansion accuracy (``beta``) of the winding number.
+        threshold: Winding-number threshold of ``inside_out``.
+        device: Warp device; defaults to ``points.device``.
     """
     wp.launch(eval_point_occupancy, dim=points.shape[0],
               inputs=[mesh.id, points, float(max_dist), float(accuracy), float(threshold)],

@@ -97,6 +97,7 @@ def make_manifold(occupancy: np.ndarray, *, max_rounds: int = 64) -> np.ndarray:
     Args:
         occupancy: (rx, ry, rz) bool. Blocks at the border may grow the grid by one voxel; to keep
             the shape, leave one empty voxel of padding.
+        max_rounds: Give up (``InvalidVoxelError``) after this many fill rounds.
 
     Returns:
         A new (rx, ry, rz) bool grid, a superset of the input, with no non-manifold vertex.

@@ -47,7 +47,8 @@ def test_reference_gradient_matches_finite_differences():
     for _ in range(5):
         u = rng.standard_normal(x.shape)
         u /= np.linalg.norm(u)
-        fd = (ref.distortion(x + h * u, t, dminv, 0.7)[0].sum() - ref.distortion(x - h * u, t, dminv, 0.7)[0].sum()) / (2 * h)
+        e_plus = ref.distortion(x + h * u, t, dminv, 0.7)[0].sum()
+        fd = (e_plus - ref.distortion(x - h * u, t, dminv, 0.7)[0].sum()) / (2 * h)
         np.testing.assert_allclose(np.sum(g * u), fd, rtol=1e-6)
 
 
