@@ -49,13 +49,9 @@ def main() -> int:
     ap.add_argument("--limit", type=int, default=None, help="stop before this shape index")
     args = ap.parse_args()
 
-    from nvmg_warp.errors import NvmgError
-    from nvmg_warp.sim import (
-        check_in_mujoco,
-        generate_sim_body,
-        resolution_for_target_tets,
-        write_sim_outputs,
-    )
+    from nvmg_warp.export.bundle import write_sim_outputs
+    from nvmg_warp.export.mujoco_check import check_in_mujoco
+    from nvmg_warp.pipeline import generate_sim_body
 
     out = Path(args.out)
     rows = []
@@ -67,33 +63,23 @@ def main() -> int:
         row = {"name": name, "target": args.target_tets}
         t0 = time.perf_counter()
         try:
-            try:
-                body = generate_sim_body(src, target_tets=args.target_tets, size=args.size, device=args.device,
-                                         name=name)
-            except NvmgError as exc:
-                if "no voxel resolution" not in str(exc):
-                    raise
-                # tet count steps between integer resolutions exceed +-20%: use the nearest one and record it
-                from nvmg_warp.sim import _load_source
-
-                kind, data, _ = _load_source(src)
-                r, _ = resolution_for_target_tets(data, args.target_tets, tolerance=10.0, device=args.device)
-                body = generate_sim_body(src, resolution=r, size=args.size, device=args.device, name=name)
-                row["note"] = "target missed: " + str(exc).split("(tried ")[-1].rstrip(")")
+            # the tet budget is met within +-10 % by a continuous cell size (pipeline.fit_tet_budget)
+            body = generate_sim_body(src, target_tets=args.target_tets, size=args.size, device=args.device,
+                                     name=name)
             row["gen_s"] = time.perf_counter() - t0
             paths = write_sim_outputs(body, out / name, name)
             rep = check_in_mujoco(body, steps=args.steps, xml_path=paths["xml"])
             q = body.quality
-            prep = q["preparation"]
+            prep = q.get("preparation") or q.get("sim", {}).get("preparation", {})
             row.update(tets=body.tet_count, err=(body.tet_count - args.target_tets) / args.target_tets,
-                       res=body.meta["resolution"], method=body.meta["method"], loaded=rep["loaded"],
+                       res=body.meta.get("resolution", "-"), method=body.meta["method"], loaded=rep["loaded"],
                        stable=rep["ok"], min_vr=rep["min_volume_ratio"], vol_ratio=rep["volume_ratio"],
                        ms=rep["time_per_step_ms"], rest_h=rep["rest_height_m"], speed=rep["final_speed_m_s"],
-                       warnings=sum(rep["warnings"].values()), ar_mean=q["tet_aspect_ratio_mean"],
-                       ar_max=q["tet_aspect_ratio_max"], flipped=q["flipped_tets"],
+                       warnings=sum(rep["warnings"].values()), ar_mean=float(q["tet_aspect_ratio"]["mean"]),
+                       ar_max=float(q["tet_aspect_ratio"]["max"]), flipped=q["inverted_tets"],
                        minvol_rel=prep["min_volume"] / prep["mean_volume"], parts=prep["components"],
                        dropped=prep["dropped_tets"])
-            row["success"] = bool(rep["ok"] and abs(row["err"]) <= 0.2)
+            row["success"] = bool(rep["ok"] and abs(row["err"]) <= 0.1)
         except Exception as exc:  # noqa: BLE001 - a benchmark row records the failure
             row.update(success=False, error=f"{type(exc).__name__}: {exc}")
             traceback.print_exc()
@@ -111,9 +97,11 @@ def main() -> int:
         lines.append(f"| {r['name']} | {'yes' if r['success'] else 'no'} | {r['tets']} / {r['target']} "
                      f"({r['err']:+.0%}) | {r['res']} | {'yes' if r['loaded'] else 'no'} | "
                      f"{'yes' if r['stable'] else 'no'} | {r['min_vr']:.3f} | {r['vol_ratio']:.4f} | {r['ms']:.1f} | "
-                     f"{r['ar_mean']:.2f} / {r['ar_max']:.1f} | {r['minvol_rel']:.3f} | {r['parts']} ({r['dropped']}) |")
+                     f"{r['ar_mean']:.2f} / {r['ar_max']:.1f} | {r['minvol_rel']:.3f} | "
+                     f"{r['parts']} ({r['dropped']}) |")
     ok = sum(bool(r.get("success")) for r in rows)
-    lines.append(f"\n{ok}/{len(rows)} succeeded; target {args.target_tets} tets, {args.steps} steps, size {args.size} m.")
+    lines.append(f"\n{ok}/{len(rows)} succeeded; target {args.target_tets} tets, {args.steps} steps, "
+                 f"size {args.size} m.")
     table = "\n".join(lines)
     print(table)
     if args.markdown:
