@@ -76,13 +76,13 @@ def _grids(cat: str, args, watch: Stopwatch) -> np.ndarray:
 
     weights = shapes.file_digest(default_weights_path())  # new weights, new samples
     cached = None if args.cache is None else (
-        Path(args.cache) / f"samples-{cat}-n{args.n}-seed{args.seed}-ddim{args.steps}-{weights}.npz")
+        Path(args.cache) / f"samples-{cat}-n{args.n}-seed{args.seed}-{args.sampler}{args.steps}-{weights}.npz")
     if cached is not None and cached.is_file():
         return shapes.load_sample_grids(cached, cat)
     t = time.perf_counter()
     g = shapes.sample_grids(cat, args.n, seed=args.seed, device=args.device, batch_size=args.batch_size,
-                            steps=args.steps)
-    watch.add(f"sample (diffusion, DDIM {args.steps}, {args.device})", time.perf_counter() - t, len(g))
+                            steps=args.steps, sampler=args.sampler)
+    watch.add(f"sample (diffusion, {args.sampler} {args.steps}, {args.device})", time.perf_counter() - t, len(g))
     if cached is not None:
         cached.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(cached, **{cat: g})
@@ -179,13 +179,18 @@ def _cpu_seconds() -> float:
 
 def eval_timing(args) -> int:
     """`eval generation` defaults (evaluate_generation) on 100 vs 100 clouds: wall, CPU, EMD error."""
-    from nvmg_warp.metrics import shapes
     from nvmg_warp.metrics.generation import evaluate_generation
 
     n = args.n
-    cache = args.cache or tempfile.mkdtemp(prefix="nvmg-eval-timing-")
-    a = shapes.reference_clouds("chair", n, points=args.points, workers=args.workers, cache_dir=cache)
-    b = shapes.reference_clouds("chair", n, start=n, points=args.points, workers=args.workers, cache_dir=cache)
+    if args.clouds:  # the same clouds made elsewhere (a machine without the procedural-shape libraries)
+        with np.load(args.clouds) as z:
+            a, b = z["a"][:n], z["b"][:n]
+    else:
+        from nvmg_warp.metrics import shapes
+
+        cache = args.cache or tempfile.mkdtemp(prefix="nvmg-eval-timing-")
+        a = shapes.reference_clouds("chair", n, points=args.points, workers=args.workers, cache_dir=cache)
+        b = shapes.reference_clouds("chair", n, start=n, points=args.points, workers=args.workers, cache_dir=cache)
     stages: dict = {}
 
     def progress(stage, done, total):
@@ -228,6 +233,8 @@ def main(argv=None) -> int:
     ap.add_argument("--eval-timing", action="store_true",
                     help="only time `eval generation`'s defaults on 100 vs 100 held-out chair clouds (2048 "
                          "points), wall and CPU seconds, and the subset EMD's error against the full EMD")
+    ap.add_argument("--clouds", default=None,
+                    help="--eval-timing: .npz with arrays a, b (K, N, 3) instead of the held-out chairs")
     ap.add_argument("--rows", default="vox,nvmg,ceiling",
                     help=f"rows per class, comma list of {','.join(ROWS)} (default vox,nvmg,ceiling)")
     ap.add_argument("--samples-npz", default=None,
@@ -238,7 +245,9 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu", help="torch device for sampling and approximate EMD")
     ap.add_argument("--mesh-device", default="cpu", help="Warp device of the NVMG mesher (default cpu)")
     ap.add_argument("--batch-size", type=int, default=16, help="grids denoised together")
-    ap.add_argument("--steps", type=int, default=50, help="DDIM steps (default 50)")
+    ap.add_argument("--sampler", choices=("dpm", "ddim", "ddpm"), default="dpm",
+                    help="sampler of generate_voxels (default dpm: DPM-Solver++ from the data prior)")
+    ap.add_argument("--steps", type=int, default=15, help="network calls of dpm/ddim (default 15)")
     ap.add_argument("--closest", choices=("smooth", "neural"), default="smooth",
                     help="closest-point targets of the NVMG mesher: smooth voxel surface (default) or neural")
     ap.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1),

@@ -1,20 +1,20 @@
-"""Distance matrices on many CPU processes, and the generation metrics from them.
+"""Distance matrices and generation metrics that finish on a CPU (``nvmg-warp eval generation``'s engine).
 
-:func:`nvmg_warp.metrics.distances.pairwise_distances` runs in one process (torch for CD, one scipy
-call after another for the exact EMD). For the benchmark tables, hundreds of clouds per set, this
-module spreads the pairs over ``workers`` spawned processes:
-
-* **CD** through scipy ``cKDTree`` nearest-neighbour queries (one tree per cloud, built once per
-  worker): the same value as :func:`~.distances.chamfer_distance` (exact nearest neighbours, float64;
-  they agree to round-off), about 8x faster than the torch path on a CPU (measured, 2048 points:
-  6 ms vs 49 ms per pair on one core).
-* **Exact EMD** through :func:`~.distances.emd_exact` (scipy Hungarian), pairs dealt out in blocks.
-  Measured on one core of a shared 2-CPU VM: 0.04 s at 512 points, 0.15 s at 1024, 0.9 s at 2048.
+* **CD**: exact, on all points, by scipy ``cKDTree`` (:func:`chamfer_matrix`): one tree per cloud answers
+  the queries of every cloud it is compared with in one threaded call; the same values as
+  :func:`~.distances.chamfer_distance` to round-off.
+* **Exact EMD** (:func:`pruned_emd_matrices`): the optimal assignment (scipy Hungarian) of seeded
+  ``emd_points``-point subsets (farthest-point by default, :func:`subsample`), and only for the matrix
+  entries that 1-NN, MMD and COV can depend on -- they read minima only, and an entry whose lower bound
+  (largest 1-D EMD over 27 projections, or the centroid distance, :func:`emd_lower_bounds`) is above
+  every minimum it takes part in can be neither a minimum nor tied with one. The metrics are exactly
+  those of the full matrices (tested). The subset's error against the EMD of the full clouds is
+  measured on a few pairs (``emd_check``) and reported with the results. Measured per pair on one core
+  of a shared 2-CPU VM: 0.01-0.03 s at 256 points, 2-12 s at 2048 points.
 * **Approximate EMD** is a torch batch job (meant for CUDA) and is handed to ``pairwise_distances``.
 
-Matrices are cached under the same name and key as ``pairwise_distances`` uses
-(``<metric>-<sha256[:20]>.npz`` of :func:`~.distances.cache_key`), so either function reuses the
-other's files.
+:func:`distance_matrix` computes one full matrix on ``workers`` spawned processes (the older path, used
+by the tests and cached under the same names as ``pairwise_distances``).
 """
 
 from __future__ import annotations

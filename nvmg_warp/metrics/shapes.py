@@ -87,19 +87,23 @@ def check_grids(grids, name: str = "grids") -> np.ndarray:
 
 
 def sample_grids(category: str, n: int, *, seed: int = 0, device: str | None = None,
-                 batch_size: int = 16, steps: int = 50,
+                 batch_size: int = 16, steps: int | None = None, sampler: str | None = None,
                  callback: Callable[[int, int], None] | None = None) -> np.ndarray:
     """``n`` occupancy grids of ``category`` from the shipped diffusion model (``generate_voxels`` defaults).
 
-    DDIM with ``steps`` steps, eta 1, implausible samples redrawn, largest component kept.
+    The default sampler (DPM-Solver++ from the data prior, see :func:`nvmg_warp.generate.generate_voxels`),
+    or ``sampler`` with ``steps``; implausible samples redrawn, largest component kept.
 
     Returns:
         Occupancy, shape (n, 32, 32, 32), bool, indexed [x, y, z], y up.
     """
     from nvmg_warp.generate import generate_voxels
 
+    kw = {} if steps is None else {"steps": int(steps)}
+    if sampler is not None:
+        kw["sampler"] = sampler
     return generate_voxels(category, int(n), seed=seed, device=device or "cpu", batch_size=batch_size,
-                           steps=steps, callback=callback)
+                           callback=callback, **kw)
 
 
 def model_categories() -> list[str]:
