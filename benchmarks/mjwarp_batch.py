@@ -1,0 +1,114 @@
+"""Batched soft bodies on the GPU (issue 11, item 7): our flexcomp scene in MuJoCo Warp, many worlds at once.
+
+Loads a scene MJCF (ours: ``NAME.xml`` of ``mesh --for-sim``, or ``--make`` writes the bunny's drop
+scene), steps it with MuJoCo C on one CPU thread and with MuJoCo Warp (``mujoco_warp``) for several
+world counts, the step captured in a CUDA graph, and prints worlds x steps per second, the speed-up
+over MuJoCo C, and whether every world stays finite and above the floor.
+
+Without a CUDA device or without ``mujoco_warp`` it says so and exits 0 (CI is CPU-only).
+
+Status: the MuJoCo C part runs here; the MuJoCo Warp part has not been run yet (the GPU machine lacks
+warp-lang, mujoco and mujoco-warp, and warp-lang's 150 MB wheel needs four device calls to carry).
+MuJoCo Warp 4.0 refuses ``dof="quadratic"`` flexes (``put_model``: NotImplementedError), hence no
+quadratic choice here.
+
+Run:
+    python benchmarks/mjwarp_batch.py --make out/bunny_scene.xml          # here: write the scene
+    python benchmarks/mjwarp_batch.py --xml out/bunny_scene.xml --worlds 1,64,512,2048 --steps 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def make_scene(path: Path, target_tets: int, size: float, dof: str) -> None:
+    """Write the bunny's stand-alone drop scene (inline mesh) to ``path``."""
+    from nvmg_warp.export.mjcf import FlexMaterial
+    from nvmg_warp.pipeline import generate_sim_body
+
+    mesh = Path(__file__).resolve().parents[1] / "nvmg_warp" / "assets" / "meshes" / "bunny.obj"
+    body = generate_sim_body(mesh, target_tets=target_tets, size=size, device="cpu", check=False,
+                             material=FlexMaterial(dof=dof), name="bunny")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(body.to_mjcf())
+    print(f"wrote {path}: {body.tet_count} tets, dof {dof}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--xml", default=None, help="scene MJCF to step")
+    ap.add_argument("--make", default=None, help="write the bunny scene here and exit")
+    ap.add_argument("--target-tets", type=int, default=3000)
+    ap.add_argument("--size", type=float, default=0.08)
+    ap.add_argument("--dof", default="full", choices=("full", "trilinear"))
+    ap.add_argument("--worlds", default="1,64,512,2048")
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--c-steps", type=int, default=200)
+    ap.add_argument("--nconmax", type=int, default=None, help="contacts per world (default: from the C run)")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    if args.make:
+        make_scene(Path(args.make), args.target_tets, args.size, args.dof)
+        return 0
+    import mujoco
+
+    mjm = mujoco.MjModel.from_xml_path(args.xml)
+    mjd = mujoco.MjData(mjm)
+    t0 = time.perf_counter()
+    ncon = 0
+    for _ in range(args.c_steps):
+        mujoco.mj_step(mjm, mjd)
+        ncon = max(ncon, int(mjd.ncon))
+    c_rate = args.c_steps / (time.perf_counter() - t0)
+    rows = [{"engine": "MuJoCo C (1 thread)", "worlds": 1, "steps_per_s": c_rate, "world_steps_per_s": c_rate,
+             "finite": bool(np.isfinite(mjd.qpos).all()), "max_contacts": ncon}]
+    print(json.dumps(rows[-1]), flush=True)
+    try:
+        import mujoco_warp as mjw
+        import warp as wp
+
+        wp.init()
+        if not wp.is_cuda_available():
+            raise RuntimeError("no CUDA device")
+    except Exception as exc:  # noqa: BLE001 - CPU-only machines skip the GPU part cleanly
+        print(f"MuJoCo Warp part skipped: {type(exc).__name__}: {exc}")
+        return 0
+    mjd = mujoco.MjData(mjm)
+    mujoco.mj_forward(mjm, mjd)
+    m = mjw.put_model(mjm)
+    nconmax = args.nconmax or max(2 * ncon, 64)
+    for n in (int(w) for w in args.worlds.split(",")):
+        try:
+            d = mjw.put_data(mjm, mjd, nworld=n, nconmax=nconmax, njmax=4 * nconmax * 3)
+            mjw.step(m, d)  # compile the kernels
+            with wp.ScopedCapture() as cap:
+                mjw.step(m, d)
+            wp.synchronize()
+            t0 = time.perf_counter()
+            for _ in range(args.steps):
+                wp.capture_launch(cap.graph)
+            wp.synchronize()
+            dt = time.perf_counter() - t0
+            q = d.qpos.numpy()
+            z = d.flexvert_xpos.numpy()[..., 2] if hasattr(d, "flexvert_xpos") else None
+            row = {"engine": "MuJoCo Warp", "worlds": n, "steps_per_s": args.steps / dt,
+                   "world_steps_per_s": n * args.steps / dt, "speedup_vs_c": n * args.steps / dt / c_rate,
+                   "finite": bool(np.isfinite(q).all()),
+                   "min_vertex_z": float(z.min()) if z is not None else None}
+        except Exception as exc:  # noqa: BLE001 - record the failure, try the next size
+            row = {"engine": "MuJoCo Warp", "worlds": n, "error": f"{type(exc).__name__}: {exc}"[:300]}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
