@@ -24,11 +24,12 @@ from .options import MeshOptions, options_to_toml
 
 __all__ = ["list_inputs", "job_record", "is_done", "mesh_job", "run_batch", "prefetch_imports"]
 
-#: Modules the end of a job needs (quality report: scipy; export: meshio) whose import takes
-#: ~0.3 s of CPU: imported in a background thread while the main thread runs the Warp kernels of
-#: voxelization and deformation (a Warp CPU launch releases the GIL), so on two cores their import
-#: time is hidden. ``NVMG_PREFETCH=0`` turns it off.
-LATE_IMPORTS = ("scipy.sparse.csgraph", "scipy.spatial", "meshio")
+#: Modules a job needs after voxelization (the deformation's kernels; the quality report's scipy;
+#: export's meshio) whose import takes ~0.35 s of CPU: imported in a background thread while the main
+#: thread runs the Warp kernels of voxelization and deformation (a Warp CPU launch releases the GIL),
+#: so on two cores their import time is hidden. In the order they are needed. ``NVMG_PREFETCH=0``
+#: turns it off.
+LATE_IMPORTS = ("nvmg_warp.closest", "nvmg_warp.optim", "scipy.sparse.csgraph", "scipy.spatial", "meshio")
 #: ... and those of a ``--for-sim`` set (MuJoCo check, preview figure).
 LATE_IMPORTS_SIM = ("mujoco", "matplotlib")
 
@@ -41,6 +42,9 @@ def prefetch_imports(names) -> threading.Thread | None:
     todo = [n for n in names if n not in sys.modules]
     if not todo or os.environ.get("NVMG_PREFETCH", "1") == "0":
         return None
+    # what the main thread imports next (voxelization) is imported here first, so the two threads
+    # never wait on each other's module locks in opposite orders
+    from .kernels import winding  # noqa: F401
 
     def work():
         for n in todo:

@@ -501,3 +501,72 @@ def _volume(tri: np.ndarray) -> float:
     t = tri - (sample.min(axis=0) + sample.max(axis=0)) / 2.0
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     return float((t.sum(axis=1)[:, 0] * cross[:, 0]).sum() / 6.0)
+
+
+def connected_components(n: int, a, b) -> tuple[int, np.ndarray]:
+    """Connected components of an undirected graph in numpy (no scipy import): ``(count, labels (n,))``.
+
+    Nodes ``0..n-1``, edges ``a[i] -- b[i]``. Labels are ``0..count-1`` numbered by each component's
+    smallest node (the same partition as ``scipy.sparse.csgraph.connected_components``; the label
+    numbers may differ from scipy's). Min-label hooking with pointer jumping: a few passes over the edges.
+    """
+    a = np.asarray(a, dtype=np.int64).ravel()
+    b = np.asarray(b, dtype=np.int64).ravel()
+    parent = np.arange(n, dtype=np.int64)
+    if n == 0:
+        return 0, parent
+    while True:
+        ra, rb = parent[a], parent[b]
+        lo, hi = np.minimum(ra, rb), np.maximum(ra, rb)
+        move = lo != hi
+        if not move.any():
+            break
+        np.minimum.at(parent, hi[move], lo[move])
+        while True:  # point every node at its root
+            nxt = parent[parent]
+            if np.array_equal(nxt, parent):
+                break
+            parent = nxt
+    roots, labels = np.unique(parent, return_inverse=True)
+    return int(len(roots)), labels.ravel().astype(np.int64)
+
+
+#: The 13 neighbour cells "after" a cell (half of the 26), so each pair of cells is visited once.
+_FORWARD = [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) > (0, 0, 0)]
+
+
+def close_pairs(points, r: float) -> np.ndarray:
+    """All pairs ``i < j`` of points at most ``r`` apart, (k, 2) int64 (``cKDTree.query_pairs`` in numpy).
+
+    A uniform grid of cell ``r``: each point is compared with the points of its own cell and of 13
+    of the 26 neighbour cells. Rows are ``(min, max)``; their order is not specified.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n = len(p)
+    if n < 2 or not r > 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    cell = np.floor((p - p.min(axis=0)) / r).astype(np.int64) + 1  # one empty layer each side
+    dims = cell.max(axis=0) + 2
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    order = np.argsort(key, kind="stable")
+    ks, ps = key[order], p[order]
+    out = []
+    for off in [(0, 0, 0)] + _FORWARD:
+        nk = ks + (off[0] * dims[1] + off[1]) * dims[2] + off[2]
+        lo = np.searchsorted(ks, nk, side="left")
+        hi = np.searchsorted(ks, nk, side="right")
+        if off == (0, 0, 0):
+            lo = np.maximum(lo, np.arange(1, n + 1))  # same cell: each pair once
+        cnt = np.maximum(hi - lo, 0)
+        total = int(cnt.sum())
+        if total == 0:
+            continue
+        i = np.repeat(np.arange(n), cnt)
+        j = np.repeat(lo, cnt) + (np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        d2 = ((ps[i] - ps[j]) ** 2).sum(axis=1)
+        keep = d2 <= r * r
+        a, b = order[i[keep]], order[j[keep]]
+        out.append(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1))
+    if not out:
+        return np.zeros((0, 2), dtype=np.int64)
+    return np.concatenate(out).astype(np.int64)

@@ -202,3 +202,37 @@ def test_surface_writer_reads_back_in_trimesh_and_numpy(tmp_path, fmt):
     np.testing.assert_array_equal(ov[of], tv[tf])
     if fmt != "stl":  # indexed formats keep the vertices as given
         np.testing.assert_array_equal(of, f)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_connected_components_partition_equals_scipy(seed):
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components as scipy_cc
+
+    from nvmg_warp.surface import connected_components
+
+    rng = np.random.default_rng(seed)
+    n = 500
+    m = [0, 200, 700][seed]
+    a, b = rng.integers(0, n, m), rng.integers(0, n, m)
+    count, labels = connected_components(n, a, b)
+    ref_count, ref = scipy_cc(coo_matrix((np.ones(m), (a, b)), shape=(n, n)), directed=False)
+    assert count == ref_count and labels.shape == (n,)
+    # the same partition: a one-to-one map between the two labelings
+    pairs = np.unique(np.stack([labels, ref], axis=1), axis=0)
+    assert len(pairs) == count
+
+
+@pytest.mark.parametrize(("n", "r"), [(1, 0.1), (400, 0.05), (2000, 0.02), (300, 0.3)])
+def test_close_pairs_equal_kdtree_query_pairs(n, r):
+    from scipy.spatial import cKDTree
+
+    from nvmg_warp.surface import close_pairs
+
+    rng = np.random.default_rng(n)
+    p = rng.random((n, 3)) * [1.0, 0.5, 0.2]
+    p[: n // 4] = np.round(p[: n // 4], 1)  # duplicates and points on cell boundaries
+    ours = close_pairs(p, r)
+    ref = cKDTree(p).query_pairs(r=r, output_type="ndarray") if n > 1 else np.zeros((0, 2), int)
+    assert len(ours) == len(ref)
+    assert {tuple(x) for x in ours.tolist()} == {tuple(sorted(x)) for x in ref.tolist()}
