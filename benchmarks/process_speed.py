@@ -70,12 +70,21 @@ def timed_process(cmd: list[str], timeout: float, env: dict | None = None) -> di
     return r
 
 
+#: ``nvmg-warp`` as its entry point runs it (``nvmg_warp.cli.main``), plus the CPU time of the main
+#: thread at exit written to ``$NVMG_BENCH_MAIN_CPU``: on a quiet machine with a free second core
+#: (imports prefetched in a thread, Warp kernels releasing the GIL) the process takes about that long.
+_ENTRY = ("import os, sys, time\nfrom nvmg_warp.cli import main\nrc = main(sys.argv[1:])\n"
+          "open(os.environ['NVMG_BENCH_MAIN_CPU'], 'w').write(repr(time.thread_time()))\nsys.exit(rc)\n")
+
+
 def ours_once(path: str, resolution: int, timeout: float, *, importtime: bool = False) -> dict:
-    with tempfile.TemporaryDirectory() as d:
+    with tempfile.TemporaryDirectory() as d, tempfile.TemporaryDirectory() as scratch:
+        main_cpu = os.path.join(scratch, "main_cpu")
         cmd = [sys.executable] + (["-X", "importtime"] if importtime else []) + \
-              ["-m", "nvmg_warp.cli", "mesh", path, "-o", d, "--resolution", str(resolution), "--quiet",
-               "--device", "cpu"]
-        r = timed_process(cmd, timeout)
+              ["-c", _ENTRY, "mesh", path, "-o", d, "--resolution", str(resolution), "--quiet", "--device", "cpu"]
+        r = timed_process(cmd, timeout, env={**os.environ, "NVMG_BENCH_MAIN_CPU": main_cpu})
+        if os.path.exists(main_cpu):
+            r["main_cpu_s"] = float(Path(main_cpu).read_text())
         if importtime:
             r["import_s"] = import_seconds(r["stderr"])
         if r["ok"]:
@@ -150,8 +159,8 @@ def summary_rows(run: dict) -> list[dict]:
 def stage_table(runs: dict[str, dict]) -> str:
     """Median / worst over the corpus of every column, one line per run (before, after, ...)."""
     out = ["| run | meshes | import [s] | start-up [s] | " + " | ".join(f"{s} [s]" for s in STAGES) +
-           " | export+rest [s] | process wall [s] | process CPU [s] | peak RSS [MB] |",
-           "|---|---|---|---|" + "---|" * len(STAGES) + "---|---|---|---|"]
+           " | export+rest [s] | process wall [s] | process CPU [s] | main-thread CPU [s] | peak RSS [MB] |",
+           "|---|---|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|"]
     for label, run in runs.items():
         rows = summary_rows(run)
         if not rows:
@@ -170,11 +179,13 @@ def stage_table(runs: dict[str, dict]) -> str:
         out.append(f"| {label} | {len(rows)} | {_fmt(imp)} | {col(lambda o: o.get('startup_s', np.nan))} | " +
                    " | ".join(col(lambda o, s=s: o.get("stages", {}).get(s, np.nan)) for s in STAGES) +
                    f" | {col(rest)} | {col(lambda o: o['wall_s'])} | {col(lambda o: o['cpu_s'])} | "
-                   f"{col(lambda o: o['rss_mb'])} |")
+                   f"{col(lambda o: o.get('main_cpu_s', np.nan))} | {col(lambda o: o['rss_mb'])} |")
     out.append("")
     out.append("Cells: median / worst over the meshes. Stage times are wall clock inside the process "
                "(quality.json timings); 'export+rest' = job wall time - stages (reading, hashing, frame, "
-               "writing the files); start-up = process wall - job wall.")
+               "writing the files); start-up = process wall - job wall; main-thread CPU = CPU time of the "
+               "main thread at exit (the quiet-machine wall time when the second core takes the prefetched "
+               "imports).")
     return "\n".join(out)
 
 
