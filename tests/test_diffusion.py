@@ -210,14 +210,16 @@ def test_dpm_solver_second_order_beats_first_order_on_gaussian_data():
 
 
 def test_prior_start_has_the_data_marginal_mean():
-    """start_noise with a prior mean is sqrt(abar_T) * mean + sqrt(1 - abar_T) * the plain draw."""
+    """start_noise with a prior: sqrt(abar_T) * mean + sqrt(1 - abar_T) * the centred plain draw."""
     d = GaussianDiffusion()
     mean = torch.full((2, 1, 4, 4, 4), -0.9)
     plain = d.start_noise((2, 1, 4, 4, 4), torch.Generator().manual_seed(1), "cpu")
     shifted = d.start_noise((2, 1, 4, 4, 4), torch.Generator().manual_seed(1), "cpu", mean)
     ab = float(d.alphas_cumprod[-1])
-    torch.testing.assert_close(shifted, (1 - ab) ** 0.5 * plain + ab**0.5 * mean)
-    assert (shifted - plain).mean().item() < -0.005  # the offset the model saw in training
+    centred = plain - plain.mean(dim=(1, 2, 3, 4), keepdim=True)
+    torch.testing.assert_close(shifted, (1 - ab) ** 0.5 * centred + ab**0.5 * mean)
+    # every start's mean is the prior's share exactly: the fill signal the model saw in training
+    torch.testing.assert_close(shifted.mean(dim=(1, 2, 3, 4)), torch.full((2,), -0.9 * ab**0.5), atol=1e-6, rtol=0)
 
 
 def test_generate_voxels_uses_the_checkpoint_prior_and_rejects_a_bad_one(tmp_path):

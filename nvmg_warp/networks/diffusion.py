@@ -131,7 +131,7 @@ class GaussianDiffusion:
         return x.to(device)
 
     def start_noise(self, shape, generator, device, prior_mean: torch.Tensor | None = None) -> torch.Tensor:
-        """``x_T``: a standard normal draw, or ``sqrt(abar_T) prior_mean + sqrt(1-abar_T) noise``.
+        """``x_T``: a standard normal draw, or ``sqrt(abar_T) prior_mean + sqrt(1-abar_T) (noise - mean(noise))``.
 
         Args:
             shape: (n, 1, R, R, R).
@@ -146,6 +146,10 @@ class GaussianDiffusion:
         x = self._randn(shape, generator, device)
         if prior_mean is None:
             return x
+        # the noise's own mean is as large as the data's share of x_T's mean (and read the same way):
+        # centred, the start's mean is the class's typical fill (measured: the one start noise in six that
+        # gave a noise cube in every class had a mean of +1.6 sigma)
+        x = x - x.mean(dim=tuple(range(1, x.dim())), keepdim=True)
         abar = float(self.alphas_cumprod[-1])
         return (1.0 - abar) ** 0.5 * x + abar**0.5 * prior_mean.to(device=x.device, dtype=x.dtype)
 
