@@ -40,3 +40,7 @@ class CheckpointError(NvmgError):
 
 class ConfigError(NvmgError, ValueError):
     """A configuration value or file is invalid."""
+
+
+class EvalInputError(NvmgError, ValueError):
+    """Bad input to an evaluation (missing folder, nothing to evaluate, unreadable report)."""

@@ -22,15 +22,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
-from nvmg_warp.errors import NvmgError
+from nvmg_warp.errors import EvalInputError
+from nvmg_warp.metrics.quality_table import QUALITY_COLUMNS, collect_quality, markdown_table
 
 from . import add_common_args
-
-
-class EvalInputError(NvmgError, ValueError):
-    """Bad input to ``nvmg-warp eval`` (missing folder, nothing to evaluate, unreadable report)."""
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -153,49 +149,6 @@ def _emd_choice(args) -> str | None:
     return None if emd == "none" else emd
 
 
-def category_clouds(args, progress=None) -> tuple:
-    """Sample (or load) the grids of ``--category``, mesh them, sample clouds; build the references.
-
-    Returns:
-        ``(samples (S, P, 3), references (R, P, 3), meta dict)``.
-    """
-    from nvmg_warp.metrics import shapes
-
-    cat = args.category
-    shapes.check_category(cat)
-    if args.n < 1:
-        raise EvalInputError(f"--n must be >= 1, got {args.n}")
-    meta = {"category": cat, "method": args.method if args.method == "vox" else f"nvmg ({args.closest} closest)",
-            "normalize": args.normalize}
-    if args.samples_npz:
-        grids = shapes.load_sample_grids(args.samples_npz, cat)
-        if len(grids) < args.n:
-            raise EvalInputError(f"{args.samples_npz}: {len(grids)} {cat} grids, fewer than --n {args.n}")
-        grids = grids[: args.n]
-        meta["grids"] = f"file {args.samples_npz}"
-    else:
-        def cb(done, total):
-            if progress is not None:
-                progress("sample", done, total)
-
-        grids = shapes.sample_grids(cat, args.n, seed=args.seed, device=args.device, steps=args.steps, callback=cb)
-        meta["grids"] = f"shipped model, DDIM {args.steps} (eta 1, redraw, largest component)"
-    count = args.references if args.references is not None else len(grids)
-    if count < 1:
-        raise EvalInputError(f"--references must be >= 1, got {count}")
-    mesher_device = args.device if args.method == "nvmg" else None
-    samples, failed = shapes.grid_clouds(
-        grids, args.method, points=args.points, seed=args.seed, normalize=args.normalize, device=mesher_device,
-        closest=args.closest, workers=args.workers, cache_dir=args.cache_dir,
-        progress=None if progress is None else (lambda d, t: progress(args.method, d, t)))
-    reference = shapes.reference_clouds(
-        cat, count, points=args.points, seed=args.seed, normalize=args.normalize, workers=args.workers,
-        cache_dir=args.cache_dir, progress=None if progress is None else (lambda d, t: progress("reference", d, t)))
-    meta["failed"] = {str(k): v for k, v in failed.items()}
-    meta["reference_seeds"] = [shapes.VAL_SEED, shapes.VAL_SEED + count - 1]
-    return samples, reference, meta
-
-
 def run_generation(args: argparse.Namespace) -> int:
     """``eval generation``: load (or generate) both sets, compute, print."""
     from nvmg_warp.metrics.generation import evaluate_generation
@@ -218,9 +171,13 @@ def run_generation(args: argparse.Namespace) -> int:
     extra = {}
     try:
         if args.category is not None:
+            from nvmg_warp.metrics.category import category_clouds
             from nvmg_warp.metrics.parallel import evaluate_clouds
 
-            samples, reference, extra = category_clouds(args, progress)
+            samples, reference, extra = category_clouds(
+                args.category, args.n, method=args.method, references=args.references, samples_npz=args.samples_npz,
+                steps=args.steps, closest=args.closest, normalize=args.normalize, points=args.points, seed=args.seed,
+                device=args.device, workers=args.workers, cache_dir=args.cache_dir, progress=progress)
             res = evaluate_clouds(samples, reference, emd=emd, emd_points=args.emd_points, seed=args.seed,
                                   workers=args.workers, cache_dir=args.cache_dir, device=args.device,
                                   ties=args.ties, progress=progress)
@@ -253,100 +210,6 @@ def run_generation(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------- quality
-
-QUALITY_COLUMNS = ("file", "V", "T", "inverted", "tetAR mean", "tetAR median", "tetAR max",
-                   "triAR mean", "triAR max", "dihedral min", "dihedral max", "self-int", "watertight",
-                   "manifold", "chamfer")
-
-TET_SUFFIXES = (".vtu", ".msh", ".mesh", ".vtk")
-
-
-def _get(d: dict, *keys):
-    for k in keys:
-        if not isinstance(d, dict) or k not in d:
-            return None
-        d = d[k]
-    return d
-
-
-def quality_row(name: str, r: dict) -> dict:
-    """One table row (flat dict keyed by :data:`QUALITY_COLUMNS`) from a quality-report dict."""
-    return {"file": name, "V": r.get("vertex_count"), "T": r.get("tet_count"),
-            "inverted": r.get("inverted_tets"),
-            "tetAR mean": _get(r, "tet_aspect_ratio", "mean"),
-            "tetAR median": _get(r, "tet_aspect_ratio", "median"),
-            "tetAR max": _get(r, "tet_aspect_ratio", "max"),
-            "triAR mean": _get(r, "tri_aspect_ratio", "mean"),
-            "triAR max": _get(r, "tri_aspect_ratio", "max"),
-            "dihedral min": _get(r, "dihedral_deg", "min"), "dihedral max": _get(r, "dihedral_deg", "max"),
-            "self-int": r.get("self_intersections"), "watertight": r.get("watertight"),
-            "manifold": r.get("manifold"), "chamfer": r.get("chamfer")}
-
-
-def _cell(x) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, bool):
-        return "yes" if x else "no"
-    if isinstance(x, float):
-        return f"{x:.4g}"
-    return str(x)
-
-
-def markdown_table(rows: list[dict], columns: tuple[str, ...]) -> str:
-    """Markdown table of ``rows`` (dicts) with the given column order."""
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(_cell(r.get(c)) for c in columns) + " |" for r in rows]
-    return "\n".join(lines)
-
-
-def _read_tet_file(path: Path):
-    import meshio
-    import numpy as np
-
-    from nvmg_warp.mesh import TetMesh
-
-    try:
-        m = meshio.read(path)
-    except Exception as exc:
-        raise EvalInputError(f"{path}: cannot read ({exc})") from None
-    tets = [c.data for c in m.cells if c.type == "tetra"]
-    if not tets:
-        raise EvalInputError(f"{path}: no tetra cells")
-    return TetMesh(np.asarray(m.points, np.float64)[:, :3], np.concatenate(tets).astype(np.int32))
-
-
-def collect_quality(folder: str | Path) -> list[dict]:
-    """Quality rows of a folder: its ``*.quality.json`` reports, else its tet mesh files measured.
-
-    A tet mesh with a report beside it (``name.quality.json`` for ``name.vtu``) is not measured again.
-    """
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise EvalInputError(f"{folder}: not a folder")
-    rows = []
-    reported = set()
-    for p in sorted(folder.glob("*.quality.json")):
-        try:
-            r = json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
-            raise EvalInputError(f"{p}: unreadable quality report ({exc})") from None
-        if not isinstance(r, dict):
-            raise EvalInputError(f"{p}: expected a JSON object")
-        stem = p.name[: -len(".quality.json")]
-        reported.add(stem)
-        rows.append(quality_row(stem, r))
-    meshes = [p for p in sorted(folder.iterdir())
-              if p.is_file() and p.suffix.lower() in TET_SUFFIXES and p.stem not in reported]
-    if meshes:
-        from nvmg_warp.quality import quality_report
-
-        for p in meshes:
-            rows.append(quality_row(p.name, quality_report(_read_tet_file(p)).to_dict()))
-    if not rows:
-        raise EvalInputError(f"{folder}: no *.quality.json reports or tet meshes ({', '.join(TET_SUFFIXES)})")
-    rows.sort(key=lambda r: r["file"])
-    return rows
 
 
 def run_quality(args: argparse.Namespace) -> int:
