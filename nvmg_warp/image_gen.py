@@ -1,8 +1,14 @@
 """One image -> voxel shape (paper §4.2): ``generate_image_voxels("photo.png")``.
 
-The shipped weights (``nvmg_warp/assets/image_diffusion_fp16.pt``, see ``assets/IMAGE_TRAINING.md``)
-are a ResNet-18 trained from scratch on MuJoCo renders of the procedural shapes
-(:mod:`nvmg_warp.data.renders`) whose features condition the 3D UNet of the voxel diffusion model.
+Two kinds of weights are read (see ``assets/IMAGE_TRAINING.md``), both with a ResNet-18 trained from
+scratch on MuJoCo renders of the procedural shapes (:mod:`nvmg_warp.data.renders`):
+
+* ``nvmg-warp/image-voxels`` (the shipped ``nvmg_warp/assets/image_decoder_fp16.pt``): the ResNet's
+  feature is decoded into a 32^3 occupancy and a class; the shipped class-conditional diffusion model
+  then refines that grid (SDEdit: noised to ``strength * T``, denoised with the predicted class);
+* ``nvmg-warp/image-diffusion``: the ResNet's features condition the diffusion UNet directly (FiLM, or
+  FiLM + cross-attention; :class:`~nvmg_warp.networks.image_cond.ImageConditionedUNet`), sampled by DDIM.
+
 The grid it returns is indexed ``[x, y, z]`` with y up, like :func:`nvmg_warp.generate.generate_voxels`,
 so it goes on through the same mesher (``pipeline.mesh_voxels`` / ``generate_sim_body``).
 
@@ -26,7 +32,7 @@ import numpy as np
 from .errors import CheckpointError, ConfigError, NvmgError
 
 #: The shipped image-conditional weights.
-DEFAULT_IMAGE_WEIGHTS = Path(__file__).parent / "assets" / "image_diffusion_fp16.pt"
+DEFAULT_IMAGE_WEIGHTS = Path(__file__).parent / "assets" / "image_decoder_fp16.pt"
 #: Longest side of the object's bounding box as a fraction of the image side: median of the training
 #: renders (``foreground_box`` over every 5th image of ``.train/img/train.npz``), and their 5th..100th
 #: percentile range. An image whose object already fills a share in the range is only padded to a
@@ -129,7 +135,7 @@ def prepare_image(image, size: int = 96) -> np.ndarray:
     sr0, sc0 = max(top, 0), max(left, 0)
     sr1, sc1 = min(top + side, rgb.shape[0]), min(left + side, rgb.shape[1])
     canvas[sr0 - top:sr1 - top, sc0 - left:sc1 - left] = clean[sr0:sr1, sc0:sc1]
-    return np.asarray(Image.fromarray(canvas).resize((size, size), Image.BILINEAR))
+    return np.array(Image.fromarray(canvas).resize((size, size), Image.BILINEAR))
 
 
 def default_image_weights() -> Path:
@@ -141,20 +147,38 @@ def default_image_weights() -> Path:
 
 @functools.lru_cache(maxsize=2)
 def _load(path: str, device: str):
-    from .networks.image_cond import load_image_model
+    """``(kind, model, diffusion, config)``; kind "decoder" (SDEdit) or "diffusion" (conditioned UNet)."""
+    import torch
 
-    return load_image_model(path, device=device)
+    from .networks.image_cond import DECODER_FORMAT, FORMAT, load_decoder, load_image_model
+
+    try:
+        fmt = torch.load(path, map_location="cpu", weights_only=True).get("format")
+    except Exception as exc:  # zip/pickle errors vary by torch version
+        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or truncated?): {exc}") from exc
+    if fmt == DECODER_FORMAT:
+        from .generate import _load as load_voxel_model
+        from .generate import default_weights_path
+
+        model, config = load_decoder(path, device=device)
+        unet, diffusion, _ = load_voxel_model(str(default_weights_path()), device)
+        return "decoder", (model, unet), diffusion, config
+    if fmt == FORMAT:
+        model, diffusion, config = load_image_model(path, device=device)
+        return "diffusion", model, diffusion, config
+    raise CheckpointError(f"{path}: format {fmt!r} is not {DECODER_FORMAT!r} or {FORMAT!r}")
 
 
 def generate_image_voxels(
     image,
     *,
-    steps: int = 50,
+    steps: int = 10,
+    strength: float | None = None,
     guidance: float = 1.0,
     seed: int = 0,
     device: str = "cpu",
     weights: str | os.PathLike | None = None,
-    eta: float = 1.0,
+    eta: float = 0.0,
     clean: bool = True,
     redraw: bool = True,
     return_info: bool = False,
@@ -163,12 +187,14 @@ def generate_image_voxels(
 
     Args:
         image: Image file path (PNG, JPEG, ...) or array (H, W[, 3|4]) uint8.
-        steps: DDIM denoising steps.
-        guidance: Classifier-free guidance on the image (1 = plain conditional).
+        steps: DDIM denoising steps (of the refinement for the decoder weights, from ``strength * T``).
+        strength: Decoder weights: share of the diffusion chain re-run on the decoded grid (0 = the
+            decoder's grid as it is); default the checkpoint's.
+        guidance: Conditioned-UNet weights: classifier-free guidance on the image (1 = plain).
         seed: Seed of the starting noise (try ``k`` of a redraw uses ``seed`` and ``k``).
         device: Torch device ("cpu", "cuda").
         weights: Checkpoint; default the shipped weights.
-        eta: DDIM stochasticity (1 = DDPM-like, as :func:`~nvmg_warp.generate.generate_voxels`).
+        eta: DDIM stochasticity (0 = deterministic given the seed; 1 = DDPM-like).
         clean: Keep the largest 26-connected component.
         redraw: Redraw (new noise, up to :data:`nvmg_warp.generate.MAX_TRIES` times) a grid that
             :func:`~nvmg_warp.generate.is_plausible` rejects.
@@ -186,22 +212,40 @@ def generate_image_voxels(
 
     from .generate import MAX_TRIES, is_plausible, keep_largest_component
 
-    model, diffusion, config = _load(str(weights or default_image_weights()), str(device))
+    path = weights or default_image_weights()
+    if not Path(path).is_file():
+        raise CheckpointError(f"image checkpoint not found: {path}")
+    kind, model, diffusion, config = _load(str(path), str(device))
     if not 1 <= int(steps) <= diffusion.timesteps:
         raise ConfigError(f"steps must be in [1, {diffusion.timesteps}], got {steps}")
     size = int(config["image_size"])
     img = prepare_image(image, size)
     x = torch.from_numpy(img).permute(2, 0, 1)[None].float().div(255.0).to(device)
     r = int(config["resolution"])
+    grid, tries = None, 0
     with torch.no_grad():
-        pooled, tokens = model.encode(x)
-        probs = torch.softmax(model.class_head(pooled), dim=1)[0].cpu().numpy()
-        denoise = model.denoiser((pooled, tokens), guidance=guidance)
-        grid, tries = None, 0
+        if kind == "decoder":
+            from .networks.image_cond import sdedit_refine
+
+            decoder, unet = model
+            logits, cls = decoder(x)
+            probs = torch.softmax(cls, dim=1)[0].cpu().numpy()
+            prob = torch.sigmoid(logits)
+            y = torch.tensor([int(np.argmax(probs))], device=device)
+            sd = config.get("sdedit", {})
+            strength = float(sd.get("strength", 0.5)) if strength is None else float(strength)
+        else:
+            pooled, tokens = model.encode(x)
+            probs = torch.softmax(model.class_head(pooled), dim=1)[0].cpu().numpy()
+            denoise = model.denoiser((pooled, tokens), guidance=guidance)
         for k in range(MAX_TRIES if redraw else 1):
             gen = torch.Generator().manual_seed(int(seed) * 1_000_003 + k * (1 << 40))
-            out = diffusion.ddim_sample(denoise, (1, 1, r, r, r), steps=int(steps), eta=eta, generator=[gen],
-                                        device=device)
+            if kind == "decoder":
+                out = sdedit_refine(unet, diffusion, prob, strength=strength, steps=int(steps), y=y,
+                                    generator=[gen], eta=eta)
+            else:
+                out = diffusion.ddim_sample(denoise, (1, 1, r, r, r), steps=int(steps), eta=eta, generator=[gen],
+                                            device=device)
             grid = (out[0, 0] > 0).cpu().numpy()
             tries = k + 1
             if is_plausible(grid):

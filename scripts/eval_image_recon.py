@@ -4,10 +4,12 @@ For each held-out render of ``--val`` (``build_render_dataset`` file, seeds unse
 grids go through the same mesher (``pipeline.mesh_voxels``, the shipped neural closest-point
 predictor, 0 inverted tets checked on every mesh):
 
-* ``image``: the image-conditional model's grid (``generate_image_voxels``, or the grids the device run
-  sampled, ``--samples``/``--key``);
+* ``image``: the image model's grid (``generate_image_voxels`` with ``--weights``, or the grids a device
+  run sampled, ``--samples``/``--key``); with ``--weights`` also ``decoder``: the same model's decoded
+  grid before the diffusion refinement (``strength=0``);
 * ``baseline``: the voxel-only baseline: one sample of the shipped class-conditional diffusion model,
-  told the true class but not shown the image (``--samples`` key ``baseline``, first of its k);
+  told the true class but not shown the image (``--samples`` key ``baseline``, first of its k; or
+  ``--baseline``: ``generate_voxels(category, n, steps=10, redraw=False)`` per class, one array each);
 * ``ceiling``: the true shape's own 32^3 grid (a perfect voxel predictor: what the 32^3 template and
   the mesher alone cost).
 
@@ -80,6 +82,8 @@ def main(argv=None) -> int:
     p.add_argument("--samples", default=None, help="samples.npz of scripts/train_image_device.py")
     p.add_argument("--key", default="film_g1", help="image-model key in --samples")
     p.add_argument("--weights", default=None, help="sample with generate_image_voxels instead of --samples")
+    p.add_argument("--baseline", default=None, help="npz of class-conditional samples, one array per class")
+    p.add_argument("--steps", type=int, default=10, help="refinement DDIM steps (with --weights)")
     p.add_argument("--per-class", type=int, default=20)
     p.add_argument("--points", type=int, default=10000)
     p.add_argument("--figure", default=None, help="PNG: input image, voxels, mesh for --figure-n shapes")
@@ -102,8 +106,21 @@ def main(argv=None) -> int:
     else:
         from nvmg_warp.image_gen import generate_image_voxels
 
-        grids["image"] = np.stack([generate_image_voxels(val["images"][i], weights=args.weights, seed=i, clean=False)
-                                   if i in set(sel) else np.zeros((r, r, r), bool) for i in range(n_all)])
+        t = time.perf_counter()
+        grids["image"] = np.zeros((n_all, r, r, r), bool)
+        grids["decoder"] = np.zeros((n_all, r, r, r), bool)
+        for i in sel:
+            grids["image"][i] = generate_image_voxels(val["images"][i], weights=args.weights, seed=i, clean=False,
+                                                      redraw=False, steps=args.steps)
+            grids["decoder"][i] = generate_image_voxels(val["images"][i], weights=args.weights, clean=False,
+                                                        redraw=False, strength=0.0)
+        print(f"image grids: {time.perf_counter() - t:.0f} s for {len(sel)} images", flush=True)
+        if args.baseline:
+            b = np.load(args.baseline)
+            grids["baseline"] = np.zeros((n_all, r, r, r), bool)
+            for c, cat in enumerate(classes):
+                for j, i in enumerate(np.flatnonzero(image_labels == c)[:args.per_class]):
+                    grids["baseline"][i] = b[cat][j]
     grids["ceiling"] = val["occupancy"][val["shape_index"]]
     rows = []
     figure_items = []
@@ -186,7 +203,7 @@ def _mesh_picture(pts, faces, size: int = 160) -> np.ndarray:
     """A MuJoCo render of a mesh surface (y up) from the default figure view."""
     from nvmg_warp.data.renders import ShapeRenderer, View
 
-    view = View(azimuth=215.0, elevation=25.0, distance=2.2, lookat=(0.0, 0.0, 0.0), light_azimuth=200.0,
+    view = View(azimuth=215.0, elevation=25.0, distance=2.8, lookat=(0.0, 0.0, 0.0), light_azimuth=200.0,
                 light_elevation=60.0, light_diffuse=0.7, headlight=0.25, ambient=0.3, color=(0.55, 0.68, 0.9),
                 specular=0.3)
     with ShapeRenderer((pts, faces), size=size) as r:

@@ -8,6 +8,9 @@ Then, on the held-out renders (``val.npz``): DDIM samples for each image (guidan
 conditional model (told the true class, not shown the image), ``--baseline-k`` samples per shape.
 
 Inputs (``--data``): ``train.npz`` and ``val.npz`` of :func:`nvmg_warp.data.renders.build_render_dataset`.
+Mode ``decoder`` alone instead trains the SDEdit model (:class:`ImageToVoxels`: ResNet-18 + 3D decoder,
+BCE + class cross-entropy; no diffusion training, so it fits a CPU) and reports its grid IoU.
+
 Outputs (``--out``): ``image_<mode>_fp16.pt`` (inference weights, ``+`` written as ``-``),
 ``loss_<mode>.csv``, ``samples.npz`` (every sampled grid, bit-packed), ``summary.json``.
 
@@ -39,7 +42,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from nvmg_warp.data.renders import load_render_dataset  # noqa: E402
 from nvmg_warp.networks.checkpoint import build_from_checkpoint, load_checkpoint  # noqa: E402
 from nvmg_warp.networks.ema import EMA  # noqa: E402
-from nvmg_warp.networks.image_cond import ImageConditionedUNet, load_unet_state, save_image_checkpoint  # noqa: E402
+from nvmg_warp.networks.image_cond import (  # noqa: E402
+    ImageConditionedUNet,
+    ImageToVoxels,
+    load_unet_state,
+    save_decoder_checkpoint,
+    save_image_checkpoint,
+)
 
 DEFAULT_INIT = Path(__file__).resolve().parents[1] / "nvmg_warp" / "assets" / "diffusion_voxels32_fp16.pt"
 
@@ -139,6 +148,77 @@ def train_mode(mode: str, args, train: dict, init_state: dict, unet_config: dict
     return {"model": ema.model.eval(), "steps": step, "train_s": train_s, "rows": rows}
 
 
+def train_decoder(args, train: dict, val: dict, device, amp, out: Path) -> dict:
+    """Mode ``decoder``: ResNet-18 + 3D decoder, BCE on the occupancy + CE on the class (SDEdit model)."""
+    torch.manual_seed(args.seed)
+    classes = train["classes"]
+    model = ImageToVoxels(encoder_width=args.width, class_count=len(classes)).to(device).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr_new, weight_decay=1e-4)
+    ema = EMA(model, args.ema)
+    imgs = torch.from_numpy(train["images"]).to(device)
+    grids = torch.from_numpy(train["occupancy"]).to(device)
+    shape_of = torch.from_numpy(train["shape_index"]).to(device)
+    labels = torch.from_numpy(train["labels"]).to(device)
+    pos_weight = torch.tensor(args.pos_weight, device=device)
+    gen = torch.Generator().manual_seed(args.seed)
+    rows = ["step,loss,bce,ce,acc,lr,elapsed_s"]
+    t0 = time.perf_counter()
+    step = 0
+    acc = np.zeros(4)
+    while True:
+        elapsed = time.perf_counter() - t0
+        if (args.steps and step >= args.steps) or (not args.steps and elapsed >= args.budget_s):
+            break
+        progress = step / args.steps if args.steps else elapsed / args.budget_s
+        cos = 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(progress, 1)))
+        lr = args.lr_new * min(1.0, (step + 1) / args.warmup) * cos
+        for g in opt.param_groups:
+            g["lr"] = lr
+        idx = torch.randint(0, len(imgs), (args.batch,), generator=gen).to(device)
+        sidx = shape_of[idx]
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+            logits, cls = model(augment(to_images(imgs[idx]), gen))
+        bce = F.binary_cross_entropy_with_logits(logits.float(), grids[sidx].float(), pos_weight=pos_weight)
+        ce = F.cross_entropy(cls.float(), labels[sidx])
+        loss = bce + args.ce_weight * ce
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        ema.update(model)
+        step += 1
+        acc += [float(loss), float(bce), float(ce), float((cls.argmax(1) == labels[sidx]).float().mean())]
+        if step % args.log_every == 0:
+            a = acc / args.log_every
+            rows.append(f"{step},{a[0]:.5f},{a[1]:.5f},{a[2]:.4f},{a[3]:.3f},{lr:.2e},{time.perf_counter() - t0:.1f}")
+            print("decoder", rows[-1], flush=True)
+            acc[:] = 0
+            (out / "loss_decoder.csv").write_text("\n".join(rows) + "\n")
+            save_decoder_checkpoint(out / "image_decoder_fp16.pt", ema.model, _decoder_config(args, train), step=step,
+                                    extra={"train_s": time.perf_counter() - t0, "command": " ".join(sys.argv)})
+    model = ema.model.eval()
+    save_decoder_checkpoint(out / "image_decoder_fp16.pt", model, _decoder_config(args, train), step=step,
+                            extra={"train_s": time.perf_counter() - t0, "command": " ".join(sys.argv)})
+    (out / "loss_decoder.csv").write_text("\n".join(rows) + "\n")
+    with torch.no_grad():
+        image = to_images(torch.from_numpy(val["images"]).to(device))
+        logits, cls = model(image)
+    truth = torch.from_numpy(val["occupancy"][val["shape_index"]]).to(device)
+    vlab = val["labels"][val["shape_index"]]
+    ious = iou(logits > 0, truth).cpu().numpy()
+    entry = {"steps": step, "train_s": round(time.perf_counter() - t0, 1),
+             "class_accuracy": float((cls.argmax(1).cpu().numpy() == vlab).mean()),
+             "iou_decoder": {c: float(ious[vlab == i].mean()) for i, c in enumerate(classes)}}
+    entry["iou_decoder"]["all"] = float(ious.mean())
+    return entry
+
+
+def _decoder_config(args, train) -> dict:
+    return {"encoder": {"width": args.width}, "classes": train["classes"], "resolution": 32,
+            "image_size": int(train["images"].shape[1]), "channels": [64, 48, 32, 16],
+            "sdedit": {"strength": args.sdedit_strength, "steps": args.sdedit_steps}}
+
+
 @torch.no_grad()
 def evaluate(model, diffusion, val: dict, args, device, amp) -> dict:
     n = args.eval_n or len(val["images"])
@@ -179,6 +259,9 @@ def main(argv=None) -> int:
     p.add_argument("--baseline-k", type=int, default=8, help="baseline samples per held-out shape")
     p.add_argument("--log-every", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--pos-weight", type=float, default=2.0, help="decoder: BCE weight of filled voxels")
+    p.add_argument("--sdedit-strength", type=float, default=0.5, help="decoder: share of the chain re-run")
+    p.add_argument("--sdedit-steps", type=int, default=10, help="decoder: DDIM steps of the refinement")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args(argv)
     device = torch.device(args.device)
@@ -204,7 +287,13 @@ def main(argv=None) -> int:
     samples = {}
     n = args.eval_n or len(val["images"])
     val_labels = val["labels"][val["shape_index"][:n]]
-    for mode in [m.strip() for m in args.modes.split(",") if m.strip()]:
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    if modes == ["decoder"]:  # the SDEdit model alone (cheap enough for a CPU): no diffusion training
+        summary["modes"]["decoder"] = train_decoder(args, train, val, device, amp, out)
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+        print("decoder", json.dumps(summary["modes"]["decoder"]), flush=True)
+        return 0
+    for mode in modes:
         res = train_mode(mode, args, train, init_state, unet_config, diffusion, device, amp)
         tag = mode.replace("+", "-")
         (out / f"loss_{tag}.csv").write_text("\n".join(res["rows"]) + "\n")

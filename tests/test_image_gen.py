@@ -129,3 +129,34 @@ def test_generate_image_voxels_from_a_held_out_render(tmp_path, single_thread_to
     assert set(info["class_probabilities"]) == {"chair", "table", "lamp", "bench", "airplane"}
     assert abs(sum(info["class_probabilities"].values()) - 1) < 1e-4
     assert info["image"].shape == (96, 96, 3)
+
+
+def test_sdedit_refine_arithmetic_and_decoder_checkpoint(tmp_path, single_thread_torch):
+    from nvmg_warp.errors import CheckpointError
+    from nvmg_warp.networks.diffusion import GaussianDiffusion
+    from nvmg_warp.networks.image_cond import ImageToVoxels, load_decoder, save_decoder_checkpoint, sdedit_refine
+
+    diffusion = GaussianDiffusion(timesteps=100)
+    target = torch.where(torch.rand(2, 1, 8, 8, 8) > 0.7, 1.0, -1.0)
+    abar = diffusion.alphas_cumprod.float()
+
+    def oracle(x, t, y):  # the noise that leads exactly back to ``target``
+        a = abar[t].view(-1, 1, 1, 1, 1)
+        return (x - a.sqrt() * target) / (1 - a).sqrt()
+
+    prob = torch.rand(2, 8, 8, 8)
+    assert torch.equal(sdedit_refine(oracle, diffusion, prob, strength=0.0), (2 * prob - 1).unsqueeze(1))
+    out = sdedit_refine(oracle, diffusion, prob, strength=0.6, steps=5, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(out, target, atol=1e-4)
+    model = ImageToVoxels(encoder_width=8, class_count=3, resolution=16, channels=(16, 8, 8))
+    logits, cls = model(torch.rand(2, 3, 64, 64))
+    assert logits.shape == (2, 16, 16, 16) and cls.shape == (2, 3)
+    cfg = {"encoder": {"width": 8}, "classes": ["a", "b", "c"], "resolution": 16, "image_size": 64,
+           "channels": [16, 8, 8], "sdedit": {"strength": 0.5, "steps": 4}}
+    path = save_decoder_checkpoint(tmp_path / "d.pt", model, cfg, step=3)
+    back, cfg2 = load_decoder(path)
+    assert cfg2 == cfg and sum(p.numel() for p in back.parameters()) == sum(p.numel() for p in model.parameters())
+    cfg["channels"] = [16, 8]
+    save_decoder_checkpoint(tmp_path / "bad.pt", model, cfg)
+    with pytest.raises(CheckpointError, match="do not fit"):
+        load_decoder(tmp_path / "bad.pt")

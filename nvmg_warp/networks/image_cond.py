@@ -28,6 +28,7 @@ This module imports torch only.
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -264,3 +265,125 @@ def load_image_model(path: str | os.PathLike, *, device: str | torch.device = "c
     except RuntimeError as exc:
         raise CheckpointError(f"{path}: weights do not match the config: {str(exc).splitlines()[0]}") from exc
     return model.eval().to(device), diffusion, config
+
+
+# ----------------------------------------------------------------------------------------------------
+# SDEdit conditioning: a ResNet-18 + 3D decoder predicts the grid, the diffusion model refines it.
+
+DECODER_FORMAT = "nvmg-warp/image-voxels"
+DECODER_VERSION = 1
+
+
+class ImageToVoxels(nn.Module):
+    """ResNet-18 features -> coarse occupancy logits (batch, R, R, R) and class logits.
+
+    The decoder maps the pooled feature to a 4^3 grid of ``channels[0]`` channels, then doubles the
+    resolution with transposed convolutions (GroupNorm, SiLU) up to ``resolution``.
+
+    Args:
+        encoder_width: First-stage width of the ResNet-18.
+        class_count: Classes of the class head.
+        resolution: Output grid side (4 * 2^k).
+        channels: Decoder channels at 4^3, 8^3, ...; one entry per resolution step plus one.
+    """
+
+    def __init__(self, *, encoder_width: int = 32, class_count: int = 5, resolution: int = 32,
+                 channels: tuple[int, ...] = (64, 48, 32, 16)):
+        super().__init__()
+        steps = int(round(math.log2(resolution / 4)))
+        if 4 * 2 ** steps != resolution or len(channels) != steps + 1:
+            raise ValueError(f"resolution {resolution} needs {steps + 1} decoder widths, got {channels}")
+        self.encoder = ResNet18(encoder_width)
+        fd = self.encoder.feature_dim
+        self.class_head = nn.Linear(fd, class_count)
+        self.fc = nn.Linear(fd, channels[0] * 64)
+        self.c0 = channels[0]
+        layers = []
+        for a, b in zip(channels[:-1], channels[1:]):
+            layers += [nn.GroupNorm(_groups(a), a), nn.SiLU(), nn.ConvTranspose3d(a, b, 4, stride=2, padding=1)]
+        last = channels[-1]
+        layers += [nn.GroupNorm(_groups(last), last), nn.SiLU(), nn.Conv3d(last, 1, 3, padding=1)]
+        self.decoder = nn.Sequential(*layers)
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(occupancy logits (b, R, R, R), class logits (b, classes))`` of images (b, 3, H, W) in [0, 1]."""
+        pooled, _ = self.encoder(images)
+        h = self.fc(pooled).view(-1, self.c0, 4, 4, 4)
+        return self.decoder(h)[:, 0], self.class_head(pooled)
+
+
+@torch.no_grad()
+def sdedit_refine(denoiser, diffusion: GaussianDiffusion, occupancy_prob: torch.Tensor, *, strength: float = 0.5,
+                  steps: int = 20, y: torch.Tensor | None = None, generator=None, eta: float = 0.0) -> torch.Tensor:
+    """Refine predicted grids with the diffusion model (SDEdit, Meng et al. 2022).
+
+    The ±1 encoding of ``occupancy_prob`` is noised to timestep ``strength * T`` in closed form and
+    denoised by DDIM on ``steps`` evenly spaced timesteps: the image decides the shape's layout, the
+    diffusion model its local structure. ``strength`` 0 returns the prediction unchanged.
+
+    Args:
+        denoiser: ``(x_t, t, y) -> eps`` (e.g. the shipped class-conditional UNet).
+        diffusion: Its schedule.
+        occupancy_prob: Predicted occupancy probabilities, shape (b, R, R, R), float in [0, 1].
+        strength: Share of the diffusion chain re-run, in [0, 1].
+        steps: DDIM steps from ``strength * T`` down to 0.
+        y: Class labels (b,), int64, or None.
+        generator: CPU generator, or one per sample (see ``GaussianDiffusion._randn``).
+        eta: DDIM stochasticity.
+
+    Returns:
+        Refined grids in ±1 (b, 1, R, R, R), float32 (occupied where > 0).
+    """
+    x0 = (2.0 * occupancy_prob - 1.0).unsqueeze(1).float()
+    if strength <= 0:
+        return x0
+    t0 = min(int(round(strength * (diffusion.timesteps - 1))), diffusion.timesteps - 1)
+    ts = sorted({int(v) for v in torch.linspace(0, t0, max(1, steps)).round().long().tolist()}, reverse=True)
+    noise = diffusion._randn(tuple(x0.shape), generator, x0.device)
+    x = diffusion.q_sample(x0, torch.full((x0.shape[0],), t0, dtype=torch.long, device=x0.device), noise)
+    for i, t in enumerate(ts):
+        t_prev = ts[i + 1] if i + 1 < len(ts) else -1
+        tt = torch.full((x.shape[0],), t, device=x.device, dtype=torch.long)
+        eps = denoiser(x, tt, y).float()
+        abar = float(diffusion.alphas_cumprod[t])
+        abar_prev = float(diffusion.alphas_cumprod[t_prev]) if t_prev >= 0 else 1.0
+        x0_hat = diffusion.predict_x0(x, t, eps).clamp(-1.0, 1.0)
+        eps = (x - abar ** 0.5 * x0_hat) / (1.0 - abar) ** 0.5
+        sigma = eta * ((1 - abar_prev) / (1 - abar) * (1 - abar / abar_prev)) ** 0.5
+        x = abar_prev ** 0.5 * x0_hat + max(1 - abar_prev - sigma ** 2, 0.0) ** 0.5 * eps
+        if sigma > 0 and t_prev >= 0:
+            x = x + sigma * diffusion._randn(tuple(x.shape), generator, x.device)
+    return x
+
+
+def save_decoder_checkpoint(path: str | os.PathLike, model: ImageToVoxels, config: dict, *, step: int = 0,
+                            extra: dict | None = None) -> Path:
+    """Write an :class:`ImageToVoxels` (float16 weights) and its config atomically.
+
+    ``config``: ``{"encoder": {"width"}, "classes", "resolution", "image_size", "channels",
+    "sdedit": {"strength", "steps"}}``.
+    """
+    from nvmg_warp._io import write_atomic
+
+    state = {k: (v.detach().half() if v.is_floating_point() else v.detach()).cpu()
+             for k, v in model.state_dict().items()}
+    payload = {"format": DECODER_FORMAT, "version": DECODER_VERSION, "dtype": "float16", "step": int(step),
+               "config": config, "model": state, "extra": extra or {}}
+    return write_atomic(path, lambda p: torch.save(payload, p))
+
+
+def load_decoder(path: str | os.PathLike, *, device: str | torch.device = "cpu") -> tuple[ImageToVoxels, dict]:
+    """Load an :class:`ImageToVoxels` checkpoint (eval mode, float32). Raises :class:`CheckpointError`."""
+    from .checkpoint import read_checkpoint_header
+
+    path = Path(path)
+    ckpt = read_checkpoint_header(path, fmt=DECODER_FORMAT, version=DECODER_VERSION, required=REQUIRED_KEYS,
+                                  kind="image-voxels checkpoint")
+    cfg = ckpt["config"]
+    try:
+        model = ImageToVoxels(encoder_width=int(cfg["encoder"]["width"]), class_count=len(cfg["classes"]),
+                              resolution=int(cfg["resolution"]), channels=tuple(cfg["channels"]))
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()})
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: config or weights do not fit: {str(exc).splitlines()[0]}") from exc
+    return model.eval().to(device), cfg
