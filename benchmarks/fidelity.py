@@ -170,19 +170,23 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
         from nvmg_warp.thin import thicken_thin_parts
 
         grid = thicken_thin_parts(grid, v, f, device=device)
-    if targets in ("feature", "flat"):  # the levers of nvmg_warp.targets (peel by flat targets, features)
-        from nvmg_warp.targets import fit_template
+    t1 = time.perf_counter()
+    if targets == "fit":  # the whole close-fit stage, with its fallback (targets.fit_surface)
+        from nvmg_warp.targets import fit_surface
+
+        tpl, res, _, info = fit_surface(grid, v, f, config=config, device=device, seed=seed)
+        runs = info["runs"] + 100 * info["fallback"]
+    elif targets in ("feature", "flat"):  # the levers of nvmg_warp.targets (peel by flat targets, features)
+        from nvmg_warp.targets import deform_fitted, fit_template
 
         tpl, closest = fit_template(grid, v, f, device=device, features=targets == "feature")
+        if targets == "feature":  # re-run without the pins that folded the surface
+            res, _, runs = deform_fitted(tpl, closest, config=config, device=device, seed=seed)
+        else:
+            res, runs = deform(tpl, closest, config=config, device=device, seed=seed), 1
     else:
         tpl = voxels_to_tets(grid, peel=peel)
         closest = SurfaceClosestPoint(v, f, device=device)
-    t1 = time.perf_counter()
-    if targets == "feature":  # re-run without the pins that folded the surface (targets.deform_fitted)
-        from nvmg_warp.targets import deform_fitted
-
-        res, _, runs = deform_fitted(tpl, closest, config=config, device=device, seed=seed)
-    else:
         res, runs = deform(tpl, closest, config=config, device=device, seed=seed), 1
     wp.synchronize()
     t2 = time.perf_counter()
@@ -224,7 +228,7 @@ def main(argv=None) -> int:
     ap.add_argument("--corpus", action="store_true", help="add helper E's corpus (benchmarks/corpus.py, 56 meshes)")
     ap.add_argument("--only", nargs="*", default=None, help="keep meshes whose name contains one of these")
     ap.add_argument("--resolution", type=int, default=32)
-    ap.add_argument("--targets", choices=("closest", "flat", "feature"), default="closest")
+    ap.add_argument("--targets", choices=("closest", "flat", "feature", "fit"), default="closest")
     ap.add_argument("--thin", action="store_true", help="thicken thin parts (nvmg_warp.thin)")
     ap.add_argument("--peel", action="store_true", help="voxels_to_tets(peel=True)")
     ap.add_argument("--set", nargs="*", default=None, help="DeformConfig overrides key=value")
@@ -239,7 +243,12 @@ def main(argv=None) -> int:
     from nvmg_warp.config import DeformConfig
     from nvmg_warp.surface import load_surface
 
-    cfg = DeformConfig().replace(**_parse_set(args.set))
+    if args.targets == "fit":  # fit_surface's own settings (targets.fit_config), overrides on top
+        from nvmg_warp.targets import fit_config
+
+        cfg = fit_config(**_parse_set(args.set))
+    else:
+        cfg = DeformConfig().replace(**_parse_set(args.set))
     items: list[tuple[str, np.ndarray, np.ndarray]] = []
     paths = []
     for m in (args.meshes if args.meshes is not None else ([] if args.no_dev else [DEV])):

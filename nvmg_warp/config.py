@@ -102,7 +102,7 @@ class DeformConfig:
     and self-intersections back.
 
     Fitting a given surface closely (issue 13) uses :func:`nvmg_warp.targets.fit_config`: these defaults
-    plus ``relaxation = 1``, ``weight_projection_final = 30`` and the quality-kept snap
+    plus ``relaxation = 1``, ``weight_projection_final = 20`` and the quality-kept snap
     (``snap_final``, ``snap_max_aspect = 4.5``, ``snap_min_dihedral = 12``), with the peeled template
     and feature targets of :func:`nvmg_warp.targets.fit_template` (``benchmarks/fidelity.py``).  With the
     plain template and closest points those settings do not pay (Chamfer 2.0e-3 vs 2.3e-3 on dev+CAD,

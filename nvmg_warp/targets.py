@@ -401,11 +401,42 @@ def deform_fitted(template: Template, targets, *, config=None, device=None, seed
 def fit_config(base=None, **changes):
     """The ``DeformConfig`` the feature-aware fit was measured with (``benchmarks/fidelity.py``).
 
-    ``base`` (default ``DeformConfig()``) with tangential relaxation 1, data weight 5 -> 30 and the
+    ``base`` (default ``DeformConfig()``) with tangential relaxation 1, data weight 5 -> 20 and the
     quality-kept final snap (aspect ratio 4.5, dihedral 12 deg), then ``changes``.
     """
     from .config import DeformConfig
 
     cfg = (base if base is not None else DeformConfig()).replace(
-        relaxation=1.0, weight_projection_final=30.0, snap_final=True, snap_max_aspect=4.5, snap_min_dihedral=12.0)
+        relaxation=1.0, weight_projection_final=20.0, snap_final=True, snap_max_aspect=4.5, snap_min_dihedral=12.0)
     return cfg.replace(**changes) if changes else cfg
+
+
+def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, seed: int = 0, callback=None,
+                retries: int = 1, fallback: bool = True):
+    """Fit a flip-free tet mesh of ``grid`` to ``(vertices, faces)`` closely: the whole close-fit stage.
+
+    :func:`fit_template` (peeled template, feature targets), then :func:`deform_fitted` with ``config``
+    (default :func:`fit_config`).  If the surface still self-intersects and ``fallback`` is set, the
+    plain stage (``voxels_to_tets`` + closest points + ``DeformConfig()``, the mesher before issue 13)
+    runs too and the one with fewer self-intersecting pairs is kept (the fit on a tie).
+
+    Returns:
+        ``(template, DeformResult, self_intersecting_pairs (k, 2) int64, info)``; ``info`` has ``runs``
+        (deformations run) and ``fallback`` (True when the plain result was kept).
+    """
+    from .config import DeformConfig
+    from .optim import deform
+    from .quality import self_intersections
+
+    template, targets = fit_template(grid, vertices, faces, device=device)
+    res, si, runs = deform_fitted(template, targets, config=config if config is not None else fit_config(),
+                                  device=device, seed=seed, callback=callback, retries=retries)
+    if len(si) and fallback:
+        plain = voxels_to_tets(grid)
+        r0 = deform(plain, SurfaceClosestPoint(vertices, faces, device=device), config=DeformConfig(), device=device,
+                    seed=seed, callback=callback)
+        si0 = self_intersections(r0.points, plain.surface_faces)
+        if len(si0) < len(si):
+            return plain, r0, si0, {"runs": runs + 1, "fallback": True}
+        runs += 1
+    return template, res, si, {"runs": runs, "fallback": False}

@@ -140,3 +140,21 @@ def test_device_targets_match_the_host_path(fitted_box):
     host = tg(local.numpy().astype(np.float64) * scale + origin)
     np.testing.assert_allclose(dev, host, atol=1e-5 * grid.pitch * 30)
     assert tg.fixed.any() and np.allclose(dev[tg.fixed], tg.fixed_points[tg.fixed], atol=1e-5)
+
+
+def test_fit_surface_composes_the_stage(fitted_box):
+    """fit_surface: peeled template + feature targets + deform_fitted (fit_config); a flip-free result whose
+    reported self-intersections are those of its surface, and a closer fit than the plain stage."""
+    from nvmg_warp.quality import chamfer_distance, self_intersections
+    from nvmg_warp.targets import fit_config, fit_surface
+
+    v, f, grid = fitted_box
+    tpl, res, si, info = fit_surface(grid, v, f, config=fit_config(steps=40), device="cpu")
+    assert info["runs"] >= 1 and isinstance(info["fallback"], bool)
+    assert res.min_det_ratio > 0 and len(res.points) == len(tpl.mesh.points)
+    np.testing.assert_array_equal(si, self_intersections(res.points, tpl.surface_faces))
+    plain = voxels_to_tets(grid)
+    r0 = deform(plain, SurfaceClosestPoint(v, f, device="cpu"), config=DeformConfig(steps=40), device="cpu")
+    c_fit = chamfer_distance((res.points, tpl.surface_faces), (v, f), samples=4000)
+    c_plain = chamfer_distance((r0.points, plain.surface_faces), (v, f), samples=4000)
+    assert c_fit < 0.7 * c_plain, (c_fit, c_plain)
