@@ -160,14 +160,14 @@ class DeformConfig:
             raise ConfigError(f"deform.snap_rounds must be >= 1, got {self.snap_rounds}")
         if self.noise_free_steps < 0:
             raise ConfigError(f"deform.noise_free_steps must be >= 0, got {self.noise_free_steps}")
-        for name in ("learning_rate", "learning_rate_final", "barrier_v0_ratio", "barrier_v0_ratio_final", "min_det_ratio",
-                     "projection_eps",
-                     "check_gradient_eps"):
+        for name in ("learning_rate", "learning_rate_final", "barrier_v0_ratio", "barrier_v0_ratio_final",
+                     "min_det_ratio", "projection_eps", "check_gradient_eps"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"deform.{name} must be finite and > 0, got {v}")
-        for name in ("weight_projection", "weight_projection_final", "weight_edge", "weight_laplacian", "laplacian_alpha", "laplacian_beta",
-                     "weight_normal", "weight_orientation", "weight_distortion", "noise_k0"):
+        for name in ("weight_projection", "weight_projection_final", "weight_edge", "weight_laplacian",
+                     "laplacian_alpha", "laplacian_beta", "weight_normal", "weight_orientation", "weight_distortion",
+                     "noise_k0"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"deform.{name} must be finite and >= 0, got {v}")
