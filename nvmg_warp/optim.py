@@ -180,8 +180,9 @@ class DeformProblem:
         pairs = adjacent_face_pairs(f)
         dev = self.device
         i32 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=wp.int32, device=dev)  # noqa: E731
-        i32_2d = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.int32).reshape(-1, a.shape[1] if a.ndim == 2 else 1),  # noqa: E731
-                                    dtype=wp.int32, device=dev)
+        i32_2d = lambda a: wp.array(  # noqa: E731
+            np.ascontiguousarray(a, dtype=np.int32).reshape(-1, a.shape[1] if a.ndim == 2 else 1),
+            dtype=wp.int32, device=dev)
         self.tets = i32_2d(t)
         self.edges = i32_2d(edges)
         self.faces = i32_2d(f.reshape(-1, 3))
@@ -277,7 +278,8 @@ class DeformProblem:
         projection.launch_projection_energy_grad(x, self.surface_vertices, self.targets, self.noise, self.noise_k,
                                                  c.projection_eps, self.weight_projection, self.e["projection"], g)
         if grad:  # volume Laplacian + edge term in one pass over the vertex CSR
-            smoothness.launch_laplacian_edge_energy_grad(x, self.off_v, self.nb_v, c.weight_laplacian * c.laplacian_alpha,
+            smoothness.launch_laplacian_edge_energy_grad(x, self.off_v, self.nb_v,
+                                                         c.weight_laplacian * c.laplacian_alpha,
                                                          c.weight_edge, self.e["laplacian_volume"],
                                                          self.e["edge_rows"], g)
         else:
@@ -573,7 +575,8 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         else:
             q_points, q_ids = prob.x, prob.surface_vertices
         if on_device:
-            closest_point.device_targets(q_points, q_ids, prob.cell_size, prob.center, prob.targets, hinted=step > first_step)
+            closest_point.device_targets(q_points, q_ids, prob.cell_size, prob.center, prob.targets,
+                                         hinted=step > first_step)
         elif cfg.relaxation > 0 and S:
             prob.set_targets(np.asarray(closest_point(prob.to_world(prob.queries.numpy())), dtype=np.float64))
         else:
@@ -619,7 +622,8 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
             prob.snap(prob.direction, rounds=cfg.snap_rounds)
     out = prob.points_world()
     d = _dets64(prob.to_local(out), np.asarray(tets, dtype=np.int64))
-    if cfg.flip_guard and not (d > 0).all():  # pragma: no cover - guarded by the step bound; float32 -> float64 round-off only
+    # pragma: no cover below - guarded by the step bound; only float32 -> float64 round-off could trip it
+    if cfg.flip_guard and not (d > 0).all():  # pragma: no cover
         bad = np.flatnonzero(~(d > 0))
         raise InvertedTetError(f"{bad.size} tets inverted after deformation", indices=bad)
     return DeformResult(points=out, history=history, min_det_ratio=float(d.min()), gradient_check=grad_report,
