@@ -131,3 +131,18 @@ def test_cli_edit_errors(tmp_path):
         mod.run(parser.parse_args(["edit", str(tmp_path / "a.npy"), "--take", "legs", "nope.vox",
                                    "-o", str(tmp_path / "o.npy")]))
     assert not (tmp_path / "o.npy").exists()
+
+
+def test_registered_subcommand_info_and_bad_file_exit_codes(tmp_path, capsys):
+    from nvmg_warp.cli import main
+    from nvmg_warp.vox import write_vox
+
+    occ = np.zeros((6, 6, 6), bool)
+    occ[1:5, 1:3, 1:5] = True
+    write_vox(tmp_path / "s.vox", occ)
+    assert main(["voxels", "info", str(tmp_path / "s.vox"), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["filled_voxels"] == 32 and info["parts_6_connected"] == 1 and info["shape"] == [6, 6, 6]
+    (tmp_path / "bad.vox").write_bytes(b"VOX \x96\x00\x00\x00MAIN")
+    assert main(["voxels", "info", str(tmp_path / "bad.vox")]) == 2
+    assert "bad.vox" in capsys.readouterr().err
