@@ -8,6 +8,13 @@ tets, and wall time.  This is the mesher's view of the paper's §3.2 predictor (
 
     python benchmarks/closest_predictor.py [--per-class 4] [--weights nvmg_warp/assets/closest_fp16.pt]
         [--extra NAME=PATH ...]   # e.g. the sampling-strategy ablation models
+        [--reuse 0,0.05,0.1,0.3]  # NeuralClosestPoint reuse_tolerance [voxels]: network queries and Chamfer
+
+Measured (``--classes chair,table --per-class 1``, load ~15 on 2 cores; queries = points sent to the
+network over the 60 deformation steps, of all points asked for; the tangential carry-over on):
+chair reuse 0: Chamfer 5.44e-3, 139 800 of 139 800; 0.15: 5.43e-3, 13 443 (9.6 %); 0.3: 5.62e-3, 4 539.
+table reuse 0: 5.11e-3, 220 680 of 220 680; 0.05 (no carry-over): 5.22e-3, 53 551; 0.15: 5.53e-3,
+18 951 (8.6 %); 0.3: 6.11e-3, 5 295. Default 0.1 voxel.
 """
 
 from __future__ import annotations
@@ -38,6 +45,9 @@ def main(argv=None):
     ap.add_argument("--weights", default=None, help="neural predictor (default: the shipped weights)")
     ap.add_argument("--extra", nargs="*", default=[], help="more neural predictors as NAME=PATH")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--reuse", default=None,
+                    help="comma list of NeuralClosestPoint reuse_tolerance values [voxels] for the shipped "
+                         "predictor (rows 'neural reuse X', with the network queries per mesh)")
     a = ap.parse_args(argv)
     import warp as wp
 
@@ -46,7 +56,11 @@ def main(argv=None):
     for item in a.extra:
         name, path = item.split("=", 1)
         methods[f"neural {name}"] = ("neural", path)
+    reuse = [float(x) for x in a.reuse.split(",")] if a.reuse else []
+    for tol in reuse:
+        methods[f"neural reuse {tol:g}"] = ("reuse", tol)
     rows = {m: [] for m in methods}
+    queries = {m: [] for m in methods}
     for cat in a.classes.split(","):
         for j in range(a.per_class):
             s = generate_shape(cat, 1_000_000 + j)
@@ -56,7 +70,14 @@ def main(argv=None):
             grid = VoxelGrid(occ, origin, pitch)
             for m, (kind, w) in methods.items():
                 t = time.perf_counter()
-                res = mesh_voxels(grid, closest=kind, closest_weights=w, device=a.device, quality=True)
+                if kind == "reuse":
+                    from nvmg_warp.neural_closest import NeuralClosestPoint
+
+                    ncp = NeuralClosestPoint.from_grid(grid, a.weights, device=a.device, reuse_tolerance=w)
+                    res = mesh_voxels(grid, ncp, device=a.device, quality=True)
+                    queries[m].append((ncp.queries, ncp.requests))
+                else:
+                    res = mesh_voxels(grid, closest=kind, closest_weights=w, device=a.device, quality=True)
                 dt = time.perf_counter() - t
                 from nvmg_warp.mesh import boundary_faces
 
@@ -73,6 +94,11 @@ def main(argv=None):
         x = np.array([t[1:] for t in r], dtype=np.float64)
         print(f"| {m} | {np.median(x[:, 0]):.2e} | {x[:, 0].mean():.2e} | {np.median(x[:, 1]):.2f} | "
               f"{np.median(x[:, 2]):.1f}° | {int(x[:, 3].sum())} | {np.median(x[:, 4]):.1f} |")
+    for m, q in queries.items():
+        if q:
+            sent, asked = np.array(q).sum(0)
+            print(f"{m}: {sent / len(q):.0f} network queries per mesh, "
+                  f"{100 * sent / asked:.1f} % of the points asked for")
     for cat in a.classes.split(","):
         print(cat, "  ".join(f"{m}: {np.median([t[1] for t in r if t[0] == cat]):.2e}" for m, r in rows.items()))
 
