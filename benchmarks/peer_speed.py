@@ -49,7 +49,7 @@ def time_process(cmd: list[str], timeout: float) -> dict:
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
-        return {"ok": False, "error": f"timeout after {timeout:.0f} s"}
+        return {"ok": False, "error": f"timeout after {timeout:.0f} s", "timed_out": True, "wall_s": timeout}
     dt = time.perf_counter() - t
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout or "").strip().splitlines()[-1:]
@@ -140,28 +140,34 @@ def table(rows: list[dict], meta: dict) -> str:
            f"Timed under load from other agents: absolute times are pessimistic, ratios noisy.", "",
            "| mesh | faces | ours [s] | ours tets | fTetWild [s] | fTetWild mesher [s] | fTetWild tets | "
            "fTetWild / ours |", "|---|---|---|---|---|---|---|---|"]
-    ratios = []
+    ratios = []  # (fTetWild / ours, mesh, lower bound: fTetWild timed out)
     for r in rows:
         a, b = r["nvmg"], r["ftetwild"]
-        ratio = b["wall_s"] / a["wall_s"] if a.get("ok") and b.get("ok") else None
-        if ratio is not None:
-            ratios.append((ratio, r["mesh"]))
+        b_timeout = not b.get("ok") and str(b.get("error", "")).startswith("timeout")
+        ratio = None
+        if a.get("ok") and (b.get("ok") or b_timeout):
+            ratio = b.get("wall_s", meta.get("timeout", 300.0)) / a["wall_s"]
+            ratios.append((ratio, r["mesh"], b_timeout))
         cell_a = f"{a['wall_s']:.2f}" if a.get("ok") else "FAIL " + a.get("error", "")[:40]
-        cell_b = f"{b['wall_s']:.2f}" if b.get("ok") else "FAIL " + b.get("error", "")[:40]
+        cell_b = (f"{b['wall_s']:.2f}" if b.get("ok") else
+                  f"> {meta.get('timeout', 300.0):.0f} (timeout)" if b_timeout else "FAIL " + b.get("error", "")[:40])
         out.append(f"| {r['mesh']} | {r.get('faces', '-')} | {cell_a} | {a.get('tets', '-')} | {cell_b} | "
                    f"{b.get('mesher_s', float('nan')):.2f} | {b.get('tets', '-')} | "
-                   f"{'-' if ratio is None else f'{ratio:.2f}'} |")
+                   f"{'-' if ratio is None else ('> ' if b_timeout else '') + f'{ratio:.2f}'} |")
     ours = [r["nvmg"]["wall_s"] for r in rows if r["nvmg"].get("ok")]
     peer = [r["ftetwild"]["wall_s"] for r in rows if r["ftetwild"].get("ok")]
     out.append("")
     if ratios:
         worst = min(ratios)
-        out.append(f"{len(ratios)} meshes both meshed ({sum(r['nvmg'].get('ok', False) for r in rows)}/{len(rows)} "
-                   f"ours, {sum(r['ftetwild'].get('ok', False) for r in rows)}/{len(rows)} fTetWild). "
-                   f"Median ours {np.median(ours):.2f} s, fTetWild {np.median(peer):.2f} s; "
-                   f"median ratio fTetWild/ours **{np.median([x for x, _ in ratios]):.2f}×**, worst case "
-                   f"**{worst[0]:.2f}×** ({worst[1]}); ours slower on {sum(x < 1 for x, _ in ratios)}, "
-                   f"under 10× on {sum(x < 10 for x, _ in ratios)}.")
+        lb = sum(x[2] for x in ratios)
+        out.append(f"{len(ratios)} meshes compared ({sum(r['nvmg'].get('ok', False) for r in rows)}/{len(rows)} "
+                   f"ours ok, {sum(r['ftetwild'].get('ok', False) for r in rows)}/{len(rows)} fTetWild finished, "
+                   f"{lb} fTetWild timeouts counted as the timeout: a lower bound of their ratio). "
+                   f"Median ours {np.median(ours):.2f} s, fTetWild (finished) {np.median(peer):.2f} s; "
+                   f"median ratio fTetWild/ours **{'>= ' if lb else ''}{np.median([x[0] for x in ratios]):.2f}×**, "
+                   f"worst case **{worst[0]:.2f}×** ({worst[1]}); ours slower on {sum(x[0] < 1 for x in ratios)}, "
+                   f"under 10× on {sum(x[0] < 10 and not x[2] for x in ratios)} (+ timeouts under 10×: "
+                   f"{sum(x[0] < 10 and x[2] for x in ratios)}).")
     return "\n".join(out)
 
 
@@ -200,7 +206,8 @@ def main(argv=None) -> int:
 
     faces = {r["name"]: r["faces"] for r in read_manifest()}
     meshes = [(Path(p).stem, p) for p in args.paths] or default_meshes(args.meshes)
-    meta = dict(resolution=args.resolution, threads=args.threads, repeat=args.repeat, machine=_machine())
+    meta = dict(resolution=args.resolution, threads=args.threads, repeat=args.repeat, machine=_machine(),
+                timeout=args.timeout)
     rows = []
     for name, path in meshes:
         row = {"mesh": name, "faces": faces.get(name), "nvmg": run_ours(path, args),
