@@ -44,17 +44,29 @@ def nvmg_command() -> list[str]:
     return [exe] if os.path.exists(exe) else [sys.executable, "-m", "nvmg_warp.cli"]
 
 
+def _children_cpu() -> float:
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
 def time_process(cmd: list[str], timeout: float) -> dict:
+    """Wall clock and CPU time (user + sys, all threads) of one child process [s]. CPU time hardly
+    grows when other processes compete for the cores, so it is the figure to compare under load."""
+    c0 = _children_cpu()
     t = time.perf_counter()
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
-        return {"ok": False, "error": f"timeout after {timeout:.0f} s", "timed_out": True, "wall_s": timeout}
+        return {"ok": False, "error": f"timeout after {timeout:.0f} s", "timed_out": True, "wall_s": timeout,
+                "cpu_s": _children_cpu() - c0}
     dt = time.perf_counter() - t
+    cpu = _children_cpu() - c0
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout or "").strip().splitlines()[-1:]
         return {"ok": False, "error": f"exit {proc.returncode}: {tail[0][:200] if tail else ''}", "wall_s": dt}
-    return {"ok": True, "wall_s": dt, "stdout": proc.stdout[-2000:]}
+    return {"ok": True, "wall_s": dt, "cpu_s": cpu, "stdout": proc.stdout[-2000:]}
 
 
 def ftetwild_worker(args) -> int:
@@ -138,8 +150,10 @@ def table(rows: list[dict], meta: dict) -> str:
     out = [f"Whole process, resolution {meta['resolution']} (fTetWild: edge length = our cell size, "
            f"{meta['threads']} thread(s)); best of {meta['repeat']}. Machine: {meta['machine']}. "
            f"Timed under load from other agents: absolute times are pessimistic, ratios noisy.", "",
-           "| mesh | faces | ours [s] | ours tets | fTetWild [s] | fTetWild mesher [s] | fTetWild tets | "
-           "fTetWild / ours |", "|---|---|---|---|---|---|---|---|"]
+           "| mesh | faces | ours [s] | ours CPU [s] | ours tets | fTetWild [s] | fTetWild CPU [s] | "
+           "fTetWild mesher [s] | fTetWild tets | fTetWild / ours (wall) | (CPU) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    cpu_ratios = []
     ratios = []  # (fTetWild / ours, mesh, lower bound: fTetWild timed out)
     for r in rows:
         a, b = r["nvmg"], r["ftetwild"]
@@ -151,9 +165,15 @@ def table(rows: list[dict], meta: dict) -> str:
         cell_a = f"{a['wall_s']:.2f}" if a.get("ok") else "FAIL " + a.get("error", "")[:40]
         cell_b = (f"{b['wall_s']:.2f}" if b.get("ok") else
                   f"> {meta.get('timeout', 300.0):.0f} (timeout)" if b_timeout else "FAIL " + b.get("error", "")[:40])
-        out.append(f"| {r['mesh']} | {r.get('faces', '-')} | {cell_a} | {a.get('tets', '-')} | {cell_b} | "
+        cr = None
+        if ratio is not None and a.get("cpu_s") and b.get("cpu_s"):
+            cr = b["cpu_s"] / a["cpu_s"]
+            cpu_ratios.append((cr, r["mesh"], b_timeout))
+        out.append(f"| {r['mesh']} | {r.get('faces', '-')} | {cell_a} | {a.get('cpu_s', float('nan')):.2f} | "
+                   f"{a.get('tets', '-')} | {cell_b} | {b.get('cpu_s', float('nan')):.2f} | "
                    f"{b.get('mesher_s', float('nan')):.2f} | {b.get('tets', '-')} | "
-                   f"{'-' if ratio is None else ('> ' if b_timeout else '') + f'{ratio:.2f}'} |")
+                   f"{'-' if ratio is None else ('> ' if b_timeout else '') + f'{ratio:.2f}'} | "
+                   f"{'-' if cr is None else ('> ' if b_timeout else '') + f'{cr:.2f}'} |")
     ours = [r["nvmg"]["wall_s"] for r in rows if r["nvmg"].get("ok")]
     peer = [r["ftetwild"]["wall_s"] for r in rows if r["ftetwild"].get("ok")]
     out.append("")
@@ -168,6 +188,14 @@ def table(rows: list[dict], meta: dict) -> str:
                    f"worst case **{worst[0]:.2f}×** ({worst[1]}); ours slower on {sum(x[0] < 1 for x in ratios)}, "
                    f"under 10× on {sum(x[0] < 10 and not x[2] for x in ratios)} (+ timeouts under 10×: "
                    f"{sum(x[0] < 10 and x[2] for x in ratios)}).")
+    if cpu_ratios:
+        worst = min(cpu_ratios)
+        cpu_a = [r["nvmg"]["cpu_s"] for r in rows if r["nvmg"].get("cpu_s")]
+        out.append(f"CPU time (user + sys of the process, all threads; {len(cpu_ratios)} meshes): median ours "
+                   f"{np.median(cpu_a):.2f} s; median ratio fTetWild/ours "
+                   f"**{'>= ' if any(x[2] for x in cpu_ratios) else ''}{np.median([x[0] for x in cpu_ratios]):.2f}×**, "
+                   f"worst case **{worst[0]:.2f}×** ({worst[1]}); ours more CPU on "
+                   f"{sum(x[0] < 1 for x in cpu_ratios)}, under 10× on {sum(x[0] < 10 for x in cpu_ratios)}.")
     return "\n".join(out)
 
 
