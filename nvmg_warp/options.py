@@ -148,6 +148,9 @@ class MeshOptions:
         deform: Deformation weights and schedule.
         material: MuJoCo material and contact of the soft body.
         placement: Origin, position and rotation of the body.
+        fit: Surfaces: the close-fit stage (peeled template, pinned sharp features, quality-kept snap;
+            :func:`nvmg_warp.targets.fit_surface`); ``False``: the plain deformation.
+        thin_parts: Surfaces: make one-voxel-thin parts two voxels thick before meshing.
         check_steps: ``for_sim``: MuJoCo steps of the written scene as a check (0: compile check only).
         force: Batch reruns: redo items whose outputs exist with the same inputs and options.
         workers: Batch: local worker processes (``None``: all cores).
@@ -168,6 +171,8 @@ class MeshOptions:
     deform: DeformConfig = field(default_factory=DeformConfig)
     material: Any = None  # FlexMaterial; None -> FlexMaterial() (imported lazily: mjcf pulls xml + numpy only)
     placement: Placement = field(default_factory=Placement)
+    fit: bool = True
+    thin_parts: bool = False
     check_steps: int = 0
     force: bool = False
     workers: int | None = None
@@ -233,6 +238,9 @@ class MeshOptions:
         seed_ok = isinstance(self.seed, (int, np.integer)) and not isinstance(self.seed, bool)
         if not seed_ok or not 0 <= self.seed <= MAX_SEED:
             raise ConfigError(f"seed must be an integer in [0, {MAX_SEED}], got {self.seed!r}")
+        for name in ("fit", "thin_parts", "for_sim", "force"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if isinstance(self.check_steps, bool) or not isinstance(self.check_steps, int) or self.check_steps < 0:
             raise ConfigError(f"check_steps must be an integer >= 0, got {self.check_steps!r}")
         if self.workers is not None and (not isinstance(self.workers, int) or self.workers < 1):
@@ -333,7 +341,7 @@ def _material_from_tables(base, mat_table: dict, contact_table: dict):
 
 _MESH_KEYS = {"resolution": int, "target_tets": int, "for_sim": bool, "formats": list, "closest": str,
               "closest_weights": str, "up": str, "scale": float, "size": float, "seed": int, "device": str,
-              "check_steps": int, "workers": int}
+              "check_steps": int, "workers": int, "fit": bool, "thin_parts": bool}
 
 
 def load_options(path: str | Path | None = None, *, base: MeshOptions | None = None,

@@ -67,13 +67,15 @@ class MeshResult:
 
 
 def _deform_template(template: Template, closest_point, target, *, config, device, seed, callback,
-                     quality: bool, timings: dict, t0: float, offset=None) -> MeshResult:
+                     quality: bool, timings: dict, t0: float, offset=None, result=None) -> MeshResult:
     from .optim import deform
 
-    t = time.perf_counter()
-    res = deform(template, closest_point, config=config or DeformConfig(), device=device, seed=seed,
-                 callback=callback)
-    timings["deform"] = time.perf_counter() - t
+    if result is None:
+        t = time.perf_counter()
+        result = deform(template, closest_point, config=config or DeformConfig(), device=device, seed=seed,
+                        callback=callback)
+        timings["deform"] = time.perf_counter() - t
+    res = result
     points = res.points
     if offset is not None:
         # back from the local frame the stages ran in (float64 throughout)
@@ -100,11 +102,16 @@ def _deform_template(template: Template, closest_point, target, *, config, devic
 
 def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float | None = None,
                  phase: float = 0.0, config: DeformConfig | None = None, device: str | None = None,
-                 seed: int = 0, padding: int = 1, callback: Callable | None = None, quality: bool = True) -> MeshResult:
+                 seed: int = 0, padding: int = 1, callback: Callable | None = None, quality: bool = True,
+                 fit: bool = True, thin_parts: bool = False) -> MeshResult:
     """Mesh a given triangle surface into a flip-free tet mesh (no network involved).
 
     Voxelize (generalized winding number), split into Kuhn tets, deform with exact closest points
-    from a BVH over the input, measure. Every stage runs in a local frame centred on the surface's
+    from a BVH over the input, measure. With ``fit`` (default) the close-fit stage of issue 13 runs
+    instead of the plain deformation (:func:`nvmg_warp.targets.fit_surface`: boundary tets that
+    would flatten peeled, sharp edges and corners of the input pinned, tangential relaxation, a final
+    snap that keeps every tet's quality; 2.2x closer to the input on 77 real meshes, see the README).
+    Every stage runs in a local frame centred on the surface's
     bounding box (subtracted in float64), so a shape far from the origin meshes like the same shape
     at the origin.
 
@@ -120,6 +127,8 @@ def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float |
         padding: Empty voxels around the shape.
         callback: Per-step progress callback (``nvmg_warp.optim.IterLog``).
         quality: Compute the quality report (with Chamfer distance to the input).
+        fit: Run the close-fit stage (``False``: the plain deformation of the paper, as before issue 13).
+        thin_parts: Make one-voxel-thin parts two voxels thick first (:func:`nvmg_warp.thin.thicken_thin_parts`).
     """
     from .closest import SurfaceClosestPoint
 
@@ -132,13 +141,44 @@ def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float |
     timings: dict[str, float] = {}
     t = time.perf_counter()
     grid = _voxelize(v, f, resolution=resolution, pitch=pitch, padding=padding, device=device, phase=phase)
+    if thin_parts:
+        from .thin import thicken_thin_parts
+
+        grid = thicken_thin_parts(grid, v, f, device=device)
     timings["voxelize"] = time.perf_counter() - t
+    if fit:
+        from .targets import fit_surface
+
+        t = time.perf_counter()
+        template, res, _, info = fit_surface(grid, v, f, config=fit_deform_config(config), device=device, seed=seed,
+                                             callback=callback)
+        timings["template+deform"] = time.perf_counter() - t
+        timings["deform_runs"] = info["runs"]
+        return _deform_template(template, None, (v, f), config=config, device=device, seed=seed, callback=callback,
+                                quality=quality, timings=timings, t0=t0, offset=offset, result=res)
     t = time.perf_counter()
     template = voxels_to_tets(grid)
     timings["template"] = time.perf_counter() - t
     closest = SurfaceClosestPoint(v, f, device=device)
     return _deform_template(template, closest, (v, f), config=config, device=device, seed=seed,
                             callback=callback, quality=quality, timings=timings, t0=t0, offset=offset)
+
+
+def fit_deform_config(config: DeformConfig | None) -> DeformConfig:
+    """The close-fit settings (:func:`nvmg_warp.targets.fit_config`) on top of ``config``.
+
+    A field the user changed from its default keeps the user's value; the others take the close-fit
+    value, so nothing set in ``[deform]`` is silently overridden.
+    """
+    from dataclasses import fields as dc_fields
+
+    from .targets import fit_config
+
+    cfg = config or DeformConfig()
+    base, fitted = DeformConfig(), fit_config()
+    changes = {f.name: getattr(fitted, f.name) for f in dc_fields(DeformConfig)
+               if getattr(cfg, f.name) == getattr(base, f.name) and getattr(fitted, f.name) != getattr(base, f.name)}
+    return cfg.replace(**changes) if changes else cfg
 
 
 def _voxelize(v, f, *, resolution, pitch, padding, device, phase: float = 0.0) -> VoxelGrid:
@@ -267,7 +307,8 @@ def load_source(source, *, seed: int = 0, device: str | None = None) -> Source:
     """Read a source: a surface or voxel file, a mesh, a grid, or a category name to generate.
 
     Args:
-        source: A surface file (OBJ/STL/PLY/OFF/GLB), a voxel file (.npy/.binvox/.vox), a
+        source: A surface file (OBJ/STL/PLY/OFF/GLB), a voxel file (.npy/.binvox/.vox), an image
+            (.png/.jpg/...: one shape is generated from it, :func:`nvmg_warp.image_gen.generate_image_voxels`), a
             ``trimesh.Trimesh``, a ``(vertices, faces)`` pair, a voxel grid (3-D bool array in the
             unit cube, or a :class:`~nvmg_warp.voxelize.VoxelGrid`) or a category name of the shipped
             diffusion model (one shape is generated with ``seed`` and turned z-up).
@@ -281,10 +322,24 @@ def load_source(source, *, seed: int = 0, device: str | None = None) -> Source:
         p = Path(source)
         if p.is_file():
             suffix = p.suffix.lower()
+            if suffix == ".vox":
+                from .voxelize import load_voxels
+
+                # MagicaVoxel files are z up; load_voxels turns them y up like the generated grids: back to z up
+                grid = VoxelGrid.unit(y_up_to_z_up(load_voxels(p).occupancy))
+                return Source("grid", p.stem, grid=grid, path=p, closest_rotation=Z_UP_TO_Y_UP)
             if suffix in VOXEL_SUFFIXES:
                 from .voxelize import load_voxels
 
                 return Source("grid", p.stem, grid=load_voxels(p), path=p)
+            from .image_gen import IMAGE_SUFFIXES
+
+            if suffix in IMAGE_SUFFIXES:
+                from .image_gen import generate_image_voxels
+
+                occ = generate_image_voxels(p, seed=seed, device=_torch_device(device))
+                return Source("grid", p.stem, grid=VoxelGrid.unit(y_up_to_z_up(occ)), path=p,
+                              closest_rotation=Z_UP_TO_Y_UP)
             if suffix in SURFACE_SUFFIXES:
                 from .surface import load_surface
 
@@ -464,9 +519,20 @@ def mesh_source(src: Source, opts: MeshOptions, *, target: int | None, deform: b
             pitch, phase = fit["pitch"], fit["phase"]
             info.update(pitch=pitch, phase=phase, budget_tries=len(fit["tried"]))
         if deform:
-            res = mesh_surface(v, f, resolution=resolution, pitch=pitch, phase=phase, config=opts.deform,
-                               device=opts.device,
-                               seed=opts.seed, callback=callback, quality=quality)
+            def run(pitch, phase):
+                return mesh_surface(v, f, resolution=resolution, pitch=pitch, phase=phase, config=opts.deform,
+                                    device=opts.device, seed=opts.seed, callback=callback, quality=quality,
+                                    fit=opts.fit, thin_parts=opts.thin_parts)
+
+            res = run(pitch, phase)
+            count = res.mesh.tet_count
+            if target is not None and abs(count - target) > BUDGET_TOLERANCE * target:
+                # the close fit peels a few boundary tets (5-10 %): aim once more, that much higher
+                refit = fit_tet_budget(src, max(1, round(target * target / max(count, 1))), device=opts.device)
+                res2 = run(refit["pitch"], refit["phase"])
+                if abs(res2.mesh.tet_count - target) < abs(count - target):
+                    res, pitch, phase = res2, refit["pitch"], refit["phase"]
+                    info.update(pitch=pitch, phase=phase, budget_retry=True)
             template = res.template
         else:
             template = voxels_to_tets(_voxelize(v, f, resolution=resolution, pitch=pitch, padding=1,

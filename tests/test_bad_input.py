@@ -269,11 +269,18 @@ def test_shape_far_from_the_origin_meshes_like_at_the_origin():
     from nvmg_warp.pipeline import mesh_surface
 
     s = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    # the plain deformation: the same mesh up to float64 round-off of the 1e9 offset
+    near = mesh_surface(s.vertices, s.faces, resolution=12, device="cpu", quality=False, fit=False)
+    far = mesh_surface(s.vertices + 1e9, s.faces, resolution=12, device="cpu", quality=False, fit=False)
+    assert far.mesh.tet_count == near.mesh.tet_count
+    np.testing.assert_allclose(far.mesh.volumes().sum(), near.mesh.volumes().sum(), rtol=1e-6)
+    np.testing.assert_allclose(far.mesh.points - 1e9, near.mesh.points, atol=1e-5)
+    # the close fit takes discrete decisions (pins, held-back snaps): the same mesh within 1e-3 cell
     near = mesh_surface(s.vertices, s.faces, resolution=12, device="cpu", quality=False)
     far = mesh_surface(s.vertices + 1e9, s.faces, resolution=12, device="cpu", quality=False)
     assert far.mesh.tet_count == near.mesh.tet_count
-    np.testing.assert_allclose(far.mesh.volumes().sum(), near.mesh.volumes().sum(), rtol=1e-3)
-    np.testing.assert_allclose(far.mesh.points - 1e9, near.mesh.points, atol=1e-5)
+    np.testing.assert_allclose(far.mesh.volumes().sum(), near.mesh.volumes().sum(), rtol=1e-4)
+    np.testing.assert_allclose(far.mesh.points - 1e9, near.mesh.points, atol=1e-3 * near.template.cell_size)
 
 
 def test_sigterm_leaves_no_temporary_files_and_no_half_set(tmp_path):

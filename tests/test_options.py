@@ -131,3 +131,41 @@ def test_closest_neural_reaches_the_for_sim_pipeline(tmp_path, capsys):
         points[kind] = meshio.read(out / "blk.msh").points
     assert points["neural"].shape == points["smooth"].shape  # same template: the grid as given
     assert not np.allclose(points["neural"], points["smooth"])
+
+
+def test_generate_from_an_image_to_a_sim_body_and_bad_images(tmp_path, capsys):
+    """``generate --image PHOTO --for-sim``: picture -> voxels -> neural closest points -> MuJoCo body."""
+    from PIL import Image, ImageDraw
+
+    img = Image.new("RGB", (128, 128), "white")
+    d = ImageDraw.Draw(img)
+    d.rectangle([40, 30, 52, 100], fill=(90, 60, 40))   # a back
+    d.rectangle([40, 64, 92, 74], fill=(90, 60, 40))    # a seat
+    d.rectangle([84, 74, 92, 104], fill=(90, 60, 40))   # a leg
+    img.save(tmp_path / "photo.png")
+    out = tmp_path / "o"
+    rc = main(["generate", "--image", str(tmp_path / "photo.png"), "-o", str(out), "--for-sim", "--size", "0.3",
+               "--deform-steps", "10", "--json", "--quiet"])
+    assert rc == 0
+    entry = json.loads(capsys.readouterr().out)
+    q = json.loads((out / "photo.quality.json").read_text())
+    assert q["inverted_tets"] == 0 and entry["tet_count"] == q["tet_count"] > 0
+    assert q["sim"]["meta"]["closest"] == "neural"
+    (tmp_path / "blank.png").write_bytes(b"")
+    assert main(["generate", "--image", str(tmp_path / "blank.png"), "-o", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "blank.png" in err
+    assert main(["generate", "--image", str(tmp_path / "photo.png"), "--category", "chair", "-o", str(out)]) == 2
+
+
+def test_vox_input_meshes_upright(tmp_path):
+    """A MagicaVoxel file (z up) meshes standing: its tall axis stays MuJoCo's z."""
+    from nvmg_warp.pipeline import generate_sim_body
+    from nvmg_warp.vox import write_vox
+
+    occ = np.zeros((8, 8, 8), bool)
+    occ[2:6, 1:7, 2:4] = True   # y up in the array (the project's grids): tall along y
+    write_vox(tmp_path / "tower.vox", occ.astype(np.uint8))
+    b = generate_sim_body(tmp_path / "tower.vox", resolution=8, scale=0.1, deform=False, check=False)
+    ext = np.ptp(b.points, axis=0)
+    assert ext[2] == ext.max(), ext

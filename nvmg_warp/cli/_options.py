@@ -40,6 +40,11 @@ def add_mesh_args(parser: argparse.ArgumentParser, *, batch: bool = True, steps_
                    help="tet budget, met within +-10%% by a continuous cell size (--for-sim default: 3000)")
     g.add_argument(steps_flag, dest="deform_steps", type=int_in(0), default=None,
                    help="deformation steps (overrides the config)")
+    g.add_argument("--no-fit", dest="fit", action="store_false", default=None,
+                   help="surfaces: the plain deformation instead of the close fit (peeled template, pinned sharp "
+                        "edges, quality-kept snap; about 2x closer, about 2x the deformation time)")
+    g.add_argument("--thin-parts", action="store_true", default=None,
+                   help="surfaces: make one-voxel-thin parts two voxels thick before meshing")
     g.add_argument("--closest", choices=CLOSEST_KINDS, default=None,
                    help="voxel inputs: closest points to a smoothed voxel surface (mesh default) or from the "
                         "shipped neural predictor (trained on 32^3 y-up grids of the shape families)")
@@ -104,7 +109,7 @@ def options_from_args(args: argparse.Namespace, *, base: MeshOptions | None = No
             raise ConfigError(f"{flags} only apply to simulation bodies: add --for-sim")
     changes = {"for_sim": for_sim}
     for k in ("resolution", "target_tets", "closest", "closest_weights", "up", "scale", "size", "device",
-              "check_steps", "workers", "scheduler"):
+              "check_steps", "workers", "scheduler", "fit", "thin_parts"):
         if given(k):
             changes[k] = getattr(args, k)
     if given("seed"):

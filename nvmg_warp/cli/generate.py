@@ -39,8 +39,12 @@ def _torch_device(device: str | None) -> str:
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     """Register the flags of ``generate``."""
-    parser.add_argument("--category", required=True,
-                        help="shape class of the model: chair, table, lamp, bench, airplane (or 'all')")
+    parser.add_argument("--category", default=None,
+                        help="shape class of the model: chair, table, lamp, bench, airplane (or 'all'); "
+                             "required unless --image is given")
+    parser.add_argument("--image", default=None,
+                        help="generate one shape from this picture instead (PNG/JPG; the shipped image model)")
+    parser.add_argument("--image-weights", default=None, help="--image: checkpoint of the image model")
     parser.add_argument("-n", type=int_in(1, 100_000), default=8, help="number of shapes per category (default 8)")
     parser.add_argument("-o", "--output", required=True, help="output folder")
     parser.add_argument("--steps", type=int_in(1, 1000), default=50,
@@ -93,6 +97,30 @@ def _for_sim(grid: np.ndarray, name: str, outdir: Path, opts: MeshOptions) -> di
     return {"tet_count": int(body.tet_count), "files": {k: str(v) for k, v in files.items()}}
 
 
+def _run_image(args, opts: MeshOptions | None, seed: int, device: str) -> int:
+    """``generate --image PHOTO``: one grid from the picture, its preview, and the sim body with --for-sim."""
+    from nvmg_warp._io import write_atomic
+    from nvmg_warp.export.bundle import prepare_output_dir
+    from nvmg_warp.generate import save_preview
+    from nvmg_warp.image_gen import generate_image_voxels
+
+    grid, info = generate_image_voxels(args.image, seed=seed, device=device, weights=args.image_weights,
+                                       return_info=True)
+    outdir = prepare_output_dir(args.output)
+    name = Path(args.image).stem
+    path = write_atomic(outdir / f"{name}.npy", lambda p: np.save(p, grid))
+    entry = {"npy": str(path), "preview": str(save_preview([grid], outdir / f"{name}_preview.png")),
+             "filled_voxels": int(grid.sum()), "category": info["category"],
+             "class_probabilities": info["class_probabilities"]}
+    if opts is not None:
+        entry.update(_for_sim(grid, name, outdir, opts))
+    if args.json:
+        print(json.dumps(entry, indent=1, default=str))
+    elif not args.quiet:
+        print(f"{args.image}: a {info['category']} -> {path}" + (f", {entry['tet_count']} tets" if opts else ""))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Generate, save, preview (and optionally mesh) the shapes; returns the exit code."""
     from nvmg_warp._io import write_atomic
@@ -115,6 +143,14 @@ def run(args: argparse.Namespace) -> int:
         return 0
     seed = 0 if args.seed is None else args.seed
     device = _torch_device(args.device)
+    if args.image is not None:
+        if args.category is not None:
+            raise ConfigError("give --image or --category, not both")
+        return _run_image(args, opts, seed, device)
+    if args.image_weights is not None:
+        raise ConfigError("--image-weights needs --image")
+    if args.category is None:
+        raise ConfigError("give --category (or --image)")
     known = available_categories(args.weights)
     cats = known if args.category == "all" else [c.strip() for c in args.category.split(",")]
     for c in cats:
