@@ -16,10 +16,10 @@ exit). fTetWild is ``benchmarks/peer_speed.py``'s worker (read, tetrahedralize a
 threads, write .vtu). The import time is ``python -X importtime`` of the same command (the sum of the
 top-level imports), measured on the first mesh.
 
-On a shared machine the wall clock mostly measures the other jobs; the CPU time of a single-threaded
-process is what it would take on a quiet core, so the table shows both, and the ratio against fTetWild
-both ways (fTetWild uses 2 threads: its CPU time is up to 2x its quiet wall time, so CPU/CPU is the
-ratio that is *unfavourable* to us when both are single-core bound).
+On a shared machine the wall clock mostly measures the other jobs; CPU time does not, so the table
+shows both, and three ratios fTetWild / ours: wall (under load, noisy), CPU / CPU, and a conservative
+bound for a quiet 2-core machine, ``(fTetWild CPU / 2) / ours CPU``: fTetWild's wall time there is at
+least half its CPU time (2 threads), ours at most its CPU time (everything serial).
 """
 
 from __future__ import annotations
@@ -190,26 +190,38 @@ def stage_table(runs: dict[str, dict]) -> str:
 
 
 def peer_table(run: dict, peer: dict, label: str) -> str:
-    prow = {r["mesh"]: r.get("ftetwild", {}) for r in peer["rows"]}
-    out = ["| mesh | faces | ours wall [s] | ours CPU [s] | fTetWild wall [s] | fTetWild CPU [s] | "
-           "wall ratio | CPU ratio |", "|---|---|---|---|---|---|---|---|"]
-    wr, cr = [], []
+    prow = {}
+    for r in peer["rows"]:
+        if r.get("ftetwild", {}).get("ok") or r["mesh"] not in prow:
+            prow[r["mesh"]] = r.get("ftetwild", {})
+    out = ["| mesh | faces | ours wall [s] | ours CPU [s] | ours main-thread CPU [s] | fTetWild wall [s] | "
+           "fTetWild CPU [s] | wall ratio | CPU ratio | quiet 2-core bound | quiet 2-core estimate |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    wr, cr, br, er = [], [], [], []
     for r in run["rows"]:
         a, b = r.get("ours", {}), prow.get(r["mesh"], {})
         w = b["wall_s"] / a["wall_s"] if a.get("ok") and b.get("ok") else None
         c = b["cpu_s"] / a["cpu_s"] if a.get("ok") and b.get("ok") else None
+        bound = 0.5 * c if c is not None else None
+        est = 0.5 * b["cpu_s"] / a["main_cpu_s"] if bound is not None and a.get("main_cpu_s") else None
         if w is not None:
             wr.append((w, r["mesh"]))
             cr.append((c, r["mesh"]))
+            br.append((bound, r["mesh"]))
+            if est is not None:
+                er.append((est, r["mesh"]))
         out.append(f"| {r['mesh']} | {r.get('faces', '-')} | {_fmt(a.get('wall_s'))} | {_fmt(a.get('cpu_s'))} | "
+                   f"{_fmt(a.get('main_cpu_s'))} | "
                    f"{_fmt(b.get('wall_s')) if b.get('ok') else 'FAIL ' + str(b.get('error', 'not run'))[:30]} | "
-                   f"{_fmt(b.get('cpu_s'))} | {_fmt(w)} | {_fmt(c)} |")
+                   f"{_fmt(b.get('cpu_s'))} | {_fmt(w)} | {_fmt(c)} | {_fmt(bound)} | {_fmt(est)} |")
     if wr:
         out.append("")
-        for name, rs in (("wall", wr), ("CPU", cr)):
+        for name, rs in (("wall", wr), ("CPU", cr), ("quiet 2-core bound", br), ("quiet 2-core estimate", er)):
+            if not rs:
+                continue
             worst = min(rs)
             med = np.median([x for x, _ in rs])
-            out.append(f"{label}: {len(rs)} meshes, fTetWild/ours by {name} time: median **{med:.2f}x**, "
+            out.append(f"{label}: {len(rs)} meshes, fTetWild/ours by {name}: median **{med:.2f}x**, "
                        f"worst **{worst[0]:.2f}x** ({worst[1]}); ours slower on {sum(x < 1 for x, _ in rs)}, "
                        f"under 10x on {sum(x < 10 for x, _ in rs)}.")
     return "\n".join(out)
@@ -245,13 +257,14 @@ def main(argv=None) -> int:
     ap.add_argument("--memory", default=None, help="comma-separated resolutions: peak RSS per resolution")
     ap.add_argument("--out", default=None)
     ap.add_argument("--report", nargs="*", default=None, help="tables of earlier --out files (ours runs)")
-    ap.add_argument("--peer", default=None, help="with --report: an earlier --side ftetwild file")
+    ap.add_argument("--peer", nargs="*", default=None, help="with --report: earlier --side ftetwild files (merged)")
     args = ap.parse_args(argv)
     if args.report is not None:
         runs = {Path(p).stem: json.loads(Path(p).read_text()) for p in args.report}
         print(stage_table(runs))
         if args.peer:
-            peer = json.loads(Path(args.peer).read_text())
+            peers = [json.loads(Path(p).read_text()) for p in args.peer]
+            peer = {"machine": peers[0].get("machine_end"), "rows": [r for p in peers for r in p["rows"]]}
             for label, run in runs.items():
                 print()
                 print(f"### {label} vs fTetWild ({peer.get('machine')})")
