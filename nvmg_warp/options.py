@@ -284,9 +284,16 @@ def _check_memory(resolution: int) -> None:
         avail = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
         return
-    if need > 0.8 * avail:
-        raise ConfigError(f"resolution {resolution}: {_memory_note(resolution)}, more than this machine's "
+    # the estimate assumes every cell filled; real shapes fill 10-50 % of their grid (a 64^3 bunny used a
+    # third of its estimate), so refuse only what would not fit even a quarter full
+    if FILL_FRACTION_GUARD * need > 0.8 * avail:
+        raise ConfigError(f"resolution {resolution}: {_memory_note(resolution)} when full, "
+                          f"{FILL_FRACTION_GUARD * need / 2**30:.3g} GiB a quarter full: more than this machine's "
                           f"{avail / 2**30:.3g} GiB; use a lower --resolution")
+
+
+#: Share of a grid's cells assumed filled by the memory guard of :meth:`MeshOptions.validate`.
+FILL_FRACTION_GUARD = 0.25
 
 
 # ------------------------------------------------------------------------------------------------ TOML

@@ -84,6 +84,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the process exit code (0 ok, 1 failure, 2 bad input)."""
+    # numpy's BLAS worker threads spin on the second core and buy nothing for this workload's small
+    # matrices (measured: 0.34 s of CPU per run outside the main thread); set before numpy loads
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from nvmg_warp._io import install_signal_cleanup, sigterm_received
     from nvmg_warp._warp import init_warp
 
