@@ -18,7 +18,11 @@ too and the subset EMD's error is printed. **EMD at fewer than 2048 points is no
 
 ``--out X`` writes ``X.md`` (the table) and ``X.json`` (numbers, settings, per-stage timings).
 
-Cost: see ``--eval-timing`` (100 vs 100 clouds) and the per-stage table printed at the end; NVMG mesh +
+Cost: ``--eval-timing`` (100 vs 100 held-out chair clouds, 2048 points, 2 workers) measured on the shared
+2-CPU VM at load 23.6: 673 s wall, 100 CPU-seconds in all (CD 55, EMD ~33 of which 7 075 of 19 900
+entries solved, the 3 full-size check pairs the rest), i.e. about 1 minute on 2 idle cores; subset EMD
+vs exact 2048-point EMD within +-7.5 % on the 9 pairs checked (mean +2.4 %). The per-stage table
+printed at the end gives the rest; NVMG mesh +
 sampling is ~1-2 s per grid per core, marching cubes 0.06 s. Sample on a GPU (``--device cuda
 --save-samples samples.npz --sample-only``) or with the fast default sampler on the CPU.
 """
