@@ -123,8 +123,7 @@ def surface_topology(faces: np.ndarray, vertex_count: int | None = None) -> dict
         ``manifold`` (edge and vertex manifold), ``euler_characteristic`` (V - E + F over used
         vertices), ``boundary_edges``, ``nonmanifold_edges``, ``nonmanifold_vertices``, ``components``.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from .surface import connected_components  # numpy: no scipy import on the mesh path
 
     f = np.asarray(faces, dtype=np.int64)
     nf = len(f)
@@ -161,13 +160,9 @@ def surface_topology(faces: np.ndarray, vertex_count: int | None = None) -> dict
             rows.append(na)
             cols.append(nb)
     n_nodes = len(uniq_nodes)
-    if rows:
-        r_ = np.concatenate(rows)
-        c_ = np.concatenate(cols)
-        g = coo_matrix((np.ones(len(r_)), (r_, c_)), shape=(n_nodes, n_nodes))
-    else:
-        g = coo_matrix((n_nodes, n_nodes))
-    _, labels = connected_components(g, directed=False)
+    r_ = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
+    c_ = np.concatenate(cols) if cols else np.zeros(0, dtype=np.int64)
+    _, labels = connected_components(n_nodes, r_, c_)
     node_vertex = uniq_nodes // nf
     fan_keys = np.unique(node_vertex * (int(labels.max()) + 1) + labels)
     fans_per_vertex = np.bincount(fan_keys // (int(labels.max()) + 1),
@@ -175,11 +170,7 @@ def surface_topology(faces: np.ndarray, vertex_count: int | None = None) -> dict
     nonmanifold_v = int((fans_per_vertex > 1).sum())
     # connected components of faces via shared edges
     comp_rows, comp_cols = face_of[pair_a], face_of[pair_b]
-    if nf:
-        gf = coo_matrix((np.ones(len(comp_rows)), (comp_rows, comp_cols)), shape=(nf, nf))
-        ncomp, _ = connected_components(gf, directed=False)
-    else:
-        ncomp = 0
+    ncomp = connected_components(nf, comp_rows, comp_cols)[0] if nf else 0
     edge_manifold = bool(np.all(counts <= 2))
     return {
         "watertight": bool(np.all(counts == 2)) and nf > 0,
@@ -259,7 +250,7 @@ def _tri_tri_intersect(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return hit
 
 
-def _candidate_pairs(cen: np.ndarray, rad: np.ndarray, cKDTree) -> np.ndarray:
+def _candidate_pairs(cen: np.ndarray, rad: np.ndarray) -> np.ndarray:
     # Bounding-sphere overlaps. Small triangles (radius <= 2x median) pair through one fixed-radius
     # query; the few large ones query individually, so one big triangle cannot blow the radius up.
     small = np.flatnonzero(rad <= 1.5 * float(np.median(rad)))
@@ -267,13 +258,12 @@ def _candidate_pairs(cen: np.ndarray, rad: np.ndarray, cKDTree) -> np.ndarray:
     r0 = float(rad[small].max()) + 1e-15 if len(small) else 0.0
     out = []
     if len(small) > 1:
-        tree = cKDTree(cen[small])
-        ps = tree.query_pairs(r=2.0 * r0, output_type="ndarray")
-        out.append(small[ps])
+        from .surface import close_pairs  # numpy grid hash: no scipy import on the mesh path
+
+        out.append(small[close_pairs(cen[small], 2.0 * r0)])
         for li in large:
-            hits = tree.query_ball_point(cen[li], r=float(rad[li]) + r0)
-            if hits:
-                h = small[np.asarray(hits, dtype=np.int64)]
+            h = small[np.flatnonzero(np.linalg.norm(cen[small] - cen[li], axis=1) <= float(rad[li]) + r0)]
+            if len(h):
                 out.append(np.stack([np.minimum(h, li), np.maximum(h, li)], axis=1))
     if len(large) > 1:
         a, b = np.triu_indices(len(large), 1)
@@ -286,15 +276,13 @@ def _candidate_pairs(cen: np.ndarray, rad: np.ndarray, cKDTree) -> np.ndarray:
 def self_intersections(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Pairs of surface triangles that intersect or touch, other than at what they share.
 
-    Candidate pairs come from a bounding-sphere KD-tree; each is tested exactly (closed triangles,
+    Candidate pairs come from bounding-sphere overlaps (a grid hash); each is tested exactly (closed triangles,
     so touching counts). Triangles sharing an edge intersect only when folded onto each other
     (coplanar on the same side); triangles sharing one vertex are tested with their opposite edges.
 
     Returns:
         (k, 2) int64 array of face index pairs ``i < j``.
     """
-    from scipy.spatial import cKDTree
-
     p = np.asarray(points, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     if len(f) < 2:
@@ -302,7 +290,7 @@ def self_intersections(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     tri = p[f]
     cen = tri.mean(axis=1)
     rad = np.linalg.norm(tri - cen[:, None], axis=2).max(axis=1)
-    pairs = _candidate_pairs(cen, rad, cKDTree)
+    pairs = _candidate_pairs(cen, rad)
     i, j = pairs[:, 0], pairs[:, 1]
     near = np.linalg.norm(cen[i] - cen[j], axis=1) <= rad[i] + rad[j] + 1e-12
     i, j = i[near], j[near]
