@@ -21,12 +21,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from nvmg_warp.errors import EvalInputError
 from nvmg_warp.metrics.quality_table import QUALITY_COLUMNS, collect_quality, markdown_table
 
-from . import add_common_args
+from . import add_common_args, int_in
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -40,7 +41,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--category", default=None,
                    help="instead of --samples/--reference: sample this class of the shipped diffusion model "
                         "and compare with its held-out procedural shapes (chair, table, lamp, bench, airplane)")
-    g.add_argument("--n", type=int, default=100,
+    g.add_argument("--n", type=int_in(1), default=100,
                    help="--category: grids to sample (default 100); with --samples-npz the first n of the file")
     g.add_argument("--references", type=int, default=None,
                    help="--category: held-out shapes to compare with (default: as many as samples; the "
@@ -52,18 +53,28 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                    help="--category: evaluate these grids instead of sampling: .npz with one (K, r, r, r) bool "
                         "array per class named by the class (or a single array 'voxels'), or a folder of "
                         "<category>_<i>.npy from nvmg-warp generate")
-    g.add_argument("--steps", type=int, default=50, help="--category: DDIM steps of the sampler (default 50)")
+    g.add_argument("--steps", type=int_in(1, 1000), default=None,
+                   help="--category: network calls of the sampler (default: the generator's, 15)")
+    g.add_argument("--sampler", choices=("dpm", "ddim", "ddpm"), default=None,
+                   help="--category: sampler of the diffusion model (default: the generator's, dpm)")
     g.add_argument("--closest", choices=("smooth", "neural"), default="smooth",
                    help="--category --method nvmg: closest-point targets of the mesher, smooth (the blurred voxel "
                         "surface, default) or neural (the shipped predictor)")
     g.add_argument("--normalize", choices=("box", "grid"), default="box",
                    help="--category: per-shape bounding box to [-1, 1]^3 (box, default) or the grid frame "
                         "mapped to [-1, 1]^3 (grid)")
-    g.add_argument("--emd-points", type=int, default=None,
-                   help="--category: points per cloud for the EMD (seeded subset; default --points)")
-    g.add_argument("--workers", type=int, default=1,
-                   help="--category: processes for meshing, CD and exact EMD (default 1)")
-    g.add_argument("--points", type=int, default=2048, help="points per shape (default 2048)")
+    g.add_argument("--emd-points", type=int_in(1), default=None,
+                   help="points per cloud for the EMD (seeded farthest-point subset; default 256 for exact, all "
+                        "for approx)")
+    g.add_argument("--emd-subset", choices=("fps", "random"), default="fps",
+                   help="how the EMD subset is drawn: farthest-point (default) or random")
+    g.add_argument("--emd-check", type=int_in(0), default=3,
+                   help="pairs also solved on all points to print the subset EMD's error (0: skip; default 3)")
+    g.add_argument("--no-prune", action="store_true",
+                   help="solve every exact-EMD entry (default: only those the metrics can depend on; same result)")
+    g.add_argument("--workers", type=int_in(1), default=os.cpu_count() or 1,
+                   help="processes/threads for meshing, CD and exact EMD (default: all cores)")
+    g.add_argument("--points", type=int_in(1), default=2048, help="points per shape (default 2048)")
     g.add_argument("--emd", choices=("auto", "approx", "exact", "none"), default="auto",
                    help="EMD: approx (Sinkhorn dual bound, torch; for CUDA devices), exact (scipy Hungarian, "
                         "CPU), none; auto (default) = approx on a CUDA --device, else exact. "
@@ -176,18 +187,21 @@ def run_generation(args: argparse.Namespace) -> int:
 
             samples, reference, extra = category_clouds(
                 args.category, args.n, method=args.method, references=args.references, samples_npz=args.samples_npz,
-                steps=args.steps, closest=args.closest, normalize=args.normalize, points=args.points, seed=args.seed,
-                device=args.device, workers=args.workers, cache_dir=args.cache_dir, progress=progress)
+                steps=args.steps, sampler=args.sampler, closest=args.closest, normalize=args.normalize,
+                points=args.points, seed=args.seed, device=args.device, workers=args.workers,
+                cache_dir=args.cache_dir, progress=progress)
             res = evaluate_clouds(samples, reference, emd=emd, emd_points=args.emd_points, seed=args.seed,
                                   workers=args.workers, cache_dir=args.cache_dir, device=args.device,
-                                  ties=args.ties, progress=progress)
+                                  ties=args.ties, progress=progress, emd_subset=args.emd_subset,
+                                  emd_check=args.emd_check, prune=not args.no_prune)
         else:
             samples = load_point_sets(args.samples, points=args.points, seed=args.seed)
             reference = load_point_sets(args.reference, points=args.points,
                                         seed=args.seed + REFERENCE_SEED_OFFSET)
             res = evaluate_generation(samples, reference, emd=emd, device=args.device,
                                       batch_size=args.batch_size, cache_dir=args.cache_dir, ties=args.ties,
-                                      progress=progress)
+                                      progress=progress, emd_points=args.emd_points, emd_subset=args.emd_subset,
+                                      emd_check=args.emd_check, workers=args.workers, prune=not args.no_prune)
     finally:
         progress.close()
     d = res.to_dict()
@@ -204,7 +218,15 @@ def run_generation(args: argparse.Namespace) -> int:
                       + "; ".join(f"#{k} {v}" for k, v in list(extra["failed"].items())[:5]))
         emd_pts = f" at {m['emd_points']} points" if m.get("emd_points") not in (None, m["points"]) else ""
         print(f"{m['samples']} samples vs {m['references']} references, {m['points']} points each, "
-              f"EMD: {m['emd'] or 'none'}{emd_pts}, 1-NN ties: {m['ties']}\n")
+              f"EMD: {m.get('emd_kind') or m['emd'] or 'none'}{emd_pts}, 1-NN ties: {m['ties']}")
+        if m.get("emd_pairs"):
+            print(f"exact EMD solved for {m['emd_pairs']['computed']} of {m['emd_pairs']['total']} pairs "
+                  "(the others cannot change a metric)")
+        chk = m.get("emd_check")
+        if chk:
+            print(f"subset EMD vs EMD on all {chk['full_points']} points over {chk['pairs']} pairs: mean relative "
+                  f"error {chk['mean_rel_error']:+.1%}, max {chk['max_abs_rel_error']:.1%}")
+        print()
         print(generation_table(d))
     return 0
 

@@ -47,15 +47,18 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-weights", default=None, help="--image: checkpoint of the image model")
     parser.add_argument("-n", type=int_in(1, 100_000), default=8, help="number of shapes per category (default 8)")
     parser.add_argument("-o", "--output", required=True, help="output folder")
-    parser.add_argument("--steps", type=int_in(1, 1000), default=50,
-                        help="DDIM denoising steps (default 50; ddpm uses 1000)")
-    parser.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim",
-                        help="ddim: deterministic, fast (default); ddpm: ancestral, 1000 steps (paper)")
+    parser.add_argument("--steps", type=int_in(1, 1000), default=15,
+                        help="network calls of dpm/ddim (default 15; ddpm runs 1000)")
+    parser.add_argument("--sampler", choices=("dpm", "ddim", "ddpm"), default="dpm",
+                        help="dpm: DPM-Solver++(2M), deterministic, 10-20 steps (default); ddim: --eta sets its "
+                             "noise; ddpm: 1000 ancestral steps (paper)")
+    parser.add_argument("--no-prior", action="store_true",
+                        help="start from pure noise instead of the class's data marginal at t=T (the prior start "
+                             "avoids solid blocks and noise cubes)")
     parser.add_argument("--guidance", type=float, default=1.0,
                         help="classifier-free guidance scale (default 1 = plain class-conditional)")
     parser.add_argument("--eta", type=float, default=1.0,
-                        help="DDIM noise re-injection: 1 (default, far fewer noise grids with the shipped "
-                             "model) or 0 (deterministic DDIM)")
+                        help="ddim only: noise re-injection, 1 (default) or 0 (deterministic DDIM)")
     parser.add_argument("--no-redraw", action="store_true",
                         help="keep implausible (noise-cube) samples instead of redrawing them")
     parser.add_argument("--weights", default=None, help="checkpoint file (default: the shipped weights)")
@@ -158,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
             raise NvmgError(f"unknown category {c!r}; the model knows {', '.join(known)}")
     outdir = prepare_output_dir(args.output)
     show = not args.quiet and sys.stderr.isatty()
-    steps = args.steps if args.sampler == "ddim" else 1000
+    steps = args.steps if args.sampler != "ddpm" else 1000
     summary = {"categories": {}, "sampler": args.sampler, "steps": steps,
                "seed": seed, "device": device}
     for cat in cats:
@@ -176,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
 
         grids = generate_voxels(cat, args.n, steps=args.steps, sampler=args.sampler, seed=seed,
                                 device=device, weights=args.weights, guidance=args.guidance, eta=args.eta,
-                                redraw=not args.no_redraw,
+                                redraw=not args.no_redraw, prior=not args.no_prior,
                                 batch_size=args.batch_size, clean=not args.no_clean, callback=progress)
         if bar is not None:
             bar.close()

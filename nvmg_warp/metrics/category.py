@@ -12,7 +12,8 @@ __all__ = ["category_clouds"]
 
 
 def category_clouds(category: str, n: int, *, method: str = "nvmg", references: int | None = None,
-                    samples_npz: str | None = None, steps: int = 50, closest: str = "smooth",
+                    samples_npz: str | None = None, steps: int | None = None, sampler: str | None = None,
+                    closest: str = "smooth",
                     normalize: str = "box", points: int = 2048, seed: int = 0, device: str | None = None,
                     workers: int = 1, cache_dir: str | None = None, progress=None) -> tuple:
     """Sample (or load) ``n`` grids of ``category``, mesh them, sample clouds; build the references.
@@ -23,7 +24,8 @@ def category_clouds(category: str, n: int, *, method: str = "nvmg", references: 
         method: Surface of a grid: ``"nvmg"`` (the tet mesh) or ``"vox"`` (marching cubes).
         references: Held-out shapes to compare with (default ``n``).
         samples_npz: Grids to evaluate instead of sampling.
-        steps: Sampler steps.
+        steps: Sampler steps (``None``: the generator's default).
+        sampler: ``"dpm"``, ``"ddim"`` or ``"ddpm"`` (``None``: the generator's default).
         closest: Closest-point source of the mesher (``"smooth"`` or ``"neural"``).
         normalize: ``"box"`` or ``"grid"`` (:mod:`nvmg_warp.metrics.shapes`).
         points: Points per cloud.
@@ -55,8 +57,10 @@ def category_clouds(category: str, n: int, *, method: str = "nvmg", references: 
             if progress is not None:
                 progress("sample", done, total)
 
-        grids = shapes.sample_grids(cat, n, seed=seed, device=device, steps=steps, callback=cb)
-        meta["grids"] = f"shipped model, DDIM {steps} (eta 1, redraw, largest component)"
+        grids = shapes.sample_grids(cat, n, seed=seed, device=device, steps=steps, sampler=sampler,
+                                    callback=cb)
+        meta["grids"] = (f"shipped model, {sampler or 'default'} sampler, {steps or 'default'} steps "
+                         "(redraw, largest component)")
     count = references if references is not None else len(grids)
     if count < 1:
         raise EvalInputError(f"--references must be >= 1, got {count}")
