@@ -274,20 +274,23 @@ def _f(x, spec=".3g"):
 
 
 def summarise(runs: list[dict], budgets, peers) -> str:
-    lines = ["| budget | peer | meshed | tets (median) | Chamfer/L (median) | max tet AR (median) | "
+    lines = ["Medians over the runs within the budget (ours +-10 %, peers +-tolerance); 'meshed' counts all "
+             "successful runs, 'in budget' those within it.", "",
+             "| budget | peer | meshed | in budget | tets (median) | Chamfer/L (median) | max tet AR (median) | "
              "min dihedral ° (median) | inverted (sum) | wall s (median) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for n in budgets:
         for peer in peers:
             rs = [r for r in runs if r["budget"] == n and r["peer"] == peer]
-            ok = [r for r in rs if r.get("ok")]
+            meshed = [r for r in rs if r.get("ok")]
+            ok = [r for r in meshed if r.get("in_budget", True)]  # medians: runs within the budget only
 
             def med(k, pool=ok):
                 vals = [r[k] for r in pool if r.get(k) is not None]
                 return float(np.median(vals)) if vals else None
 
             inv = sum(r["inverted"] for r in ok) if ok else None
-            lines.append(f"| {n} | {peer} | {len(ok)}/{len(rs)} | {_f(med('tet_count'), '.0f')} | "
+            lines.append(f"| {n} | {peer} | {len(meshed)}/{len(rs)} | {len(ok)} | {_f(med('tet_count'), '.0f')} | "
                          f"{_f(med('chamfer'), '.2e')} | {_f(med('tet_ar_max'), '.2f')} | "
                          f"{_f(med('min_dihedral'), '.1f')} | {_f(inv, 'd')} | {_f(med('wall_s'), '.2f')} |")
     lines += ["", "Ours against each peer, mesh by mesh (meshes both meshed, the peer within its budget "
