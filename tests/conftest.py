@@ -1,9 +1,14 @@
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 DATA = Path(__file__).parent / "data"
+
+# MuJoCo picks its GL backend when first imported; unset, it takes glfw, which aborts the whole test
+# process on a machine without a display. CI sets osmesa (.ci/run); elsewhere EGL (headless Mesa).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 @pytest.fixture
