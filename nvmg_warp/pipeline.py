@@ -154,6 +154,7 @@ def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float |
                                              callback=callback)
         timings["template+deform"] = time.perf_counter() - t
         timings["deform_runs"] = info["runs"]
+        timings["fit_fallback"] = bool(info["fallback"])
         return _deform_template(template, None, (v, f), config=config, device=device, seed=seed, callback=callback,
                                 quality=quality, timings=timings, t0=t0, offset=offset, result=res)
     t = time.perf_counter()
@@ -409,7 +410,7 @@ def _secant_log(tried: dict[float, int], target: int, x0: float, count, *, toler
 
 
 def fit_tet_budget(source: Source, target_tets: int, *, tolerance: float = BUDGET_TOLERANCE,
-                   device: str | None = None, max_iter: int = 14) -> dict:
+                   device: str | None = None, max_iter: int = 14, peeled: bool = False) -> dict:
     """The template cell size whose Kuhn split gives ``target_tets`` tets within ``tolerance``.
 
     The tet count is 6 x filled voxels (after manifold cleaning) and falls like ``pitch^-3``; the
@@ -421,6 +422,9 @@ def fit_tet_budget(source: Source, target_tets: int, *, tolerance: float = BUDGE
         tolerance: Accepted relative error.
         device: Warp device of the voxelization.
         max_iter: Most templates tried.
+        peeled: Count the tets of the close fit's peeled template (:func:`nvmg_warp.targets.fit_template`,
+            which drops boundary tets that would flatten: 5-50 % of a thin shape's tets) instead of the
+            plain Kuhn split, so the budget holds for what ``mesh_surface(fit=True)`` makes.
 
     Returns:
         dict with ``pitch`` [input unit] and ``phase`` (:func:`~nvmg_warp.voxelize.voxelize_mesh`),
@@ -437,7 +441,8 @@ def fit_tet_budget(source: Source, target_tets: int, *, tolerance: float = BUDGE
         # for it: the same continuous search as a surface, with no integer-factor jumps
         tpl = voxels_to_tets(source.grid)
         staircase = Source("surface", source.name, surface=(tpl.mesh.points, tpl.surface_faces.astype(np.int64)))
-        fit = fit_tet_budget(staircase, target_tets, tolerance=tolerance, device=device, max_iter=max_iter)
+        fit = fit_tet_budget(staircase, target_tets, tolerance=tolerance, device=device, max_iter=max_iter,
+                             peeled=False)  # a grid is meshed by mesh_voxels: no peeling there
         fit["factor"] = float(source.grid.pitch) / fit["pitch"]
         return fit
     tried: dict[float, int] = {}
@@ -450,6 +455,10 @@ def fit_tet_budget(source: Source, target_tets: int, *, tolerance: float = BUDGE
 
     def count(p: float, phase: float = 0.0) -> int:
         grids[(p, phase)] = g = _voxelize(v, f, resolution=None, pitch=p, padding=1, device=device, phase=phase)
+        if peeled:
+            from .targets import fit_template
+
+            return int(fit_template(g, v, f, device=device)[0].mesh.tet_count)
         return tet_count_of_grid(g)
 
     tri = v[f]
@@ -515,24 +524,24 @@ def mesh_source(src: Source, opts: MeshOptions, *, target: int | None, deform: b
         v, f = src.surface
         pitch, phase, resolution = None, 0.0, opts.resolution
         if target is not None:
-            fit = fit_tet_budget(src, target, device=opts.device)
+            fit = fit_tet_budget(src, target, device=opts.device, peeled=deform and opts.fit)
             pitch, phase = fit["pitch"], fit["phase"]
             info.update(pitch=pitch, phase=phase, budget_tries=len(fit["tried"]))
         if deform:
-            def run(pitch, phase):
+            def run(pitch, phase, fit):
                 return mesh_surface(v, f, resolution=resolution, pitch=pitch, phase=phase, config=opts.deform,
                                     device=opts.device, seed=opts.seed, callback=callback, quality=quality,
-                                    fit=opts.fit, thin_parts=opts.thin_parts)
+                                    fit=fit, thin_parts=opts.thin_parts)
 
-            res = run(pitch, phase)
-            count = res.mesh.tet_count
-            if target is not None and abs(count - target) > BUDGET_TOLERANCE * target:
-                # the close fit peels a few boundary tets (5-10 %): aim once more, that much higher
-                refit = fit_tet_budget(src, max(1, round(target * target / max(count, 1))), device=opts.device)
-                res2 = run(refit["pitch"], refit["phase"])
-                if abs(res2.mesh.tet_count - target) < abs(count - target):
-                    res, pitch, phase = res2, refit["pitch"], refit["phase"]
-                    info.update(pitch=pitch, phase=phase, budget_retry=True)
+            res = run(pitch, phase, opts.fit)
+            if (target is not None and res.timings.get("fit_fallback")
+                    and abs(res.mesh.tet_count - target) > BUDGET_TOLERANCE * target):
+                # the close fit kept the plain stage (fewer self-intersections), whose template is not
+                # peeled: mesh it plainly at the plain budget's cell size
+                fit = fit_tet_budget(src, target, device=opts.device)
+                pitch, phase = fit["pitch"], fit["phase"]
+                res = run(pitch, phase, False)
+                info.update(pitch=pitch, phase=phase, fit_fallback=True)
             template = res.template
         else:
             template = voxels_to_tets(_voxelize(v, f, resolution=resolution, pitch=pitch, padding=1,

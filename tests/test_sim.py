@@ -203,3 +203,12 @@ def test_sliver_makes_mujoco_stiffness_nan():
     assert not np.isfinite(model.flex_stiffness).all()
     rep = check_in_mujoco(body, steps=5)
     assert rep["loaded"] and not rep["stiffness_finite"] and not rep["ok"]
+
+
+@pytest.mark.parametrize("name", ["tray_tray_textured", "teddy2_VHACD_CHs", "racecar_meshes_cone"])
+def test_tet_budget_holds_for_the_close_fit_body(data_dir, name):
+    """The close fit peels boundary tets (half of a thin tray's): the budget counts the peeled template,
+    and a body whose fit fell back to the plain stage is remeshed at the plain budget."""
+    for target in (1000, 3000):
+        b = generate_sim_body(data_dir / f"{name}.obj", target_tets=target, scale=0.1, check=False)
+        assert abs(b.tet_count - target) <= 0.1 * target, (name, target, b.tet_count, b.meta)

@@ -18,7 +18,7 @@ from . import int_in
 #: flag dest -> FlexMaterial field (material and contact flags)
 _MATERIAL_FLAGS = {"young": "young", "poisson": "poisson", "density": "density", "mass": "mass",
                    "damping": "damping", "dof": "dof", "friction": "friction", "solref": "solref",
-                   "contact_radius": "radius"}
+                   "solimp": "solimp", "margin": "margin", "solmix": "solmix", "contact_radius": "radius"}
 _PLACEMENT_FLAGS = {"origin": "origin", "pos": "pos", "euler": "euler", "quat": "quat"}
 _SIM_ONLY = tuple(_MATERIAL_FLAGS) + tuple(_PLACEMENT_FLAGS) + ("check_steps",)
 
@@ -75,7 +75,13 @@ def add_mesh_args(parser: argparse.ArgumentParser, *, batch: bool = True, steps_
     m.add_argument("--dof", default=None, help="MuJoCo flex dofs: full (every vertex), trilinear or quadratic")
     m.add_argument("--friction", type=float, default=None, help="sliding friction coefficient")
     m.add_argument("--solref", type=float, nargs=2, metavar=("A", "B"), default=None,
-                   help="contact solref (timeconst dampratio, or -stiffness -damping)")
+                   help="contact solref: timeconst dampratio, or -stiffness -damping (default: (2 dt, 1), dt from "
+                        "the body's size and mass; see README 'Contact')")
+    m.add_argument("--solimp", type=float, nargs=5, metavar=("D0", "D1", "WIDTH", "MID", "POWER"), default=None,
+                   help="contact solimp (default: flat 0.9999, MuJoCo's maximum impedance)")
+    m.add_argument("--margin", type=float, default=None, help="contact margin [m] (default 0)")
+    m.add_argument("--solmix", type=float, default=None,
+                   help="weight of the body's contact settings against the other geom's (default 1000)")
     m.add_argument("--contact-radius", type=float, default=None, help="flex collision radius [m]")
     m.add_argument("--check-steps", type=int_in(0), default=None,
                    help="--for-sim: load the written scene in MuJoCo and step it N times as a check")
