@@ -141,7 +141,7 @@ def test_samples_npz_without_the_class_key_exits_2(tmp_path, capsys):
     (["--category", "chair", "--samples", "x", "--reference", "y"], "not both"),
     (["--samples", "x"], "give --samples and --reference"),
     (["--samples", "x", "--reference", "y", "--samples-npz", "z"], "--samples-npz needs --category"),
-    (["--category", "chair", "--n", "0"], "--n must be >= 1"),
+    (["--category", "chair", "--n", "0"], "argument --n: must be in"),
 ])
 def test_inconsistent_flags_exit_2(argv, message, capsys):
     """Conflicting or missing inputs are rejected before any work."""
