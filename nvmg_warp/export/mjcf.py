@@ -424,6 +424,30 @@ def rest_position(points: np.ndarray, *, radius: float, drop_height: float) -> n
     return np.array([-c[0], -c[1], -lo[2] + radius + drop_height])
 
 
+def scene_root(name: str, timestep: float, options: SceneOptions, *, compiler: dict | None = None):
+    """The ``<mujoco>`` root of a stand-alone scene; returns ``(root, asset)``.
+
+    It holds the option (``timestep`` [s], integrator, solver, iterations, gravity), the offscreen
+    size and the checker floor material.
+
+    Shared by :func:`scene_mjcf` and :class:`nvmg_warp.export.scene.Scene` (``compiler``: attributes
+    of a ``<compiler>`` element, e.g. ``{"angle": "degree"}``).
+    """
+    root = ET.Element("mujoco", {"model": name})
+    if compiler:
+        ET.SubElement(root, "compiler", compiler)
+    ET.SubElement(root, "option", {"timestep": _fmt(timestep), "integrator": options.integrator,
+                                   "solver": options.solver, "iterations": str(int(options.iterations)),
+                                   "gravity": _vec(options.gravity)})
+    ET.SubElement(root, "visual").append(ET.Element("global", {"offwidth": "1280", "offheight": "960"}))
+    asset = ET.SubElement(root, "asset")
+    ET.SubElement(asset, "texture", {"name": "grid", "type": "2d", "builtin": "checker", "width": "512",
+                                     "height": "512", "rgb1": ".2 .3 .4", "rgb2": ".3 .4 .5"})
+    ET.SubElement(asset, "material", {"name": "grid", "texture": "grid", "texrepeat": "8 8",
+                                      "reflectance": "0.1"})
+    return root, asset
+
+
 def scene_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | None = None,
                material: FlexMaterial | None = None, options: SceneOptions | None = None,
                extra_bodies: list[ET.Element] | None = None, pos=None, quat=None) -> str:
@@ -455,16 +479,7 @@ def scene_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | N
                             drop_height=opt.drop_height)
     size = float(np.linalg.norm(points.max(0) - points.min(0)))
     floor = opt.floor_size if opt.floor_size is not None else max(1.0, 5 * size)
-    root = ET.Element("mujoco", {"model": name})
-    ET.SubElement(root, "option", {"timestep": _fmt(contact.timestep), "integrator": opt.integrator,
-                                   "solver": opt.solver, "iterations": str(int(opt.iterations)),
-                                   "gravity": _vec(opt.gravity)})
-    ET.SubElement(root, "visual").append(ET.Element("global", {"offwidth": "1280", "offheight": "960"}))
-    asset = ET.SubElement(root, "asset")
-    ET.SubElement(asset, "texture", {"name": "grid", "type": "2d", "builtin": "checker", "width": "512",
-                                     "height": "512", "rgb1": ".2 .3 .4", "rgb2": ".3 .4 .5"})
-    ET.SubElement(asset, "material", {"name": "grid", "texture": "grid", "texrepeat": "8 8",
-                                      "reflectance": "0.1"})
+    root, _ = scene_root(name, contact.timestep, opt)
     wb = ET.SubElement(root, "worldbody")
     ET.SubElement(wb, "light", {"pos": _vec([0, 0, 3 * max(size, 0.3)]), "dir": "0 0 -1",
                                 "directional": "true"})

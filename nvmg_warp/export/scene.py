@@ -35,7 +35,7 @@ import numpy as np
 
 from nvmg_warp.errors import ConfigError, ExportError
 
-from .mjcf import FlexMaterial, SceneOptions, contact_for_body, flexcomp_element
+from .mjcf import FlexMaterial, SceneOptions, contact_for_body, flexcomp_element, scene_root
 
 __all__ = ["Scene", "SceneError", "SoftPlacement", "RigidObject", "ParallelGripper", "GripperControl",
            "RIGID_KINDS", "ORIGINS", "JOINTS", "TET_SUFFIXES", "load_tet_body", "euler_to_quat", "quat_to_matrix",
@@ -802,17 +802,7 @@ class Scene:
         lo = np.min([b[2] for b in self._boxes()], axis=0)
         hi = np.max([b[3] for b in self._boxes()], axis=0)
         extent = float(np.linalg.norm(hi - lo))
-        root = ET.Element("mujoco", {"model": self.name})
-        ET.SubElement(root, "compiler", {"angle": "degree"})
-        ET.SubElement(root, "option", {"timestep": _fmt(dt), "integrator": opt.integrator,
-                                       "solver": opt.solver, "iterations": str(int(opt.iterations)),
-                                       "gravity": _vecs(opt.gravity)})
-        ET.SubElement(root, "visual").append(ET.Element("global", {"offwidth": "1280", "offheight": "960"}))
-        asset = ET.SubElement(root, "asset")
-        ET.SubElement(asset, "texture", {"name": "grid", "type": "2d", "builtin": "checker", "width": "512",
-                                         "height": "512", "rgb1": ".2 .3 .4", "rgb2": ".3 .4 .5"})
-        ET.SubElement(asset, "material", {"name": "grid", "texture": "grid", "texrepeat": "8 8",
-                                          "reflectance": "0.1"})
+        root, asset = scene_root(self.name, dt, opt, compiler={"angle": "degree"})
         for r in self.rigid:
             if r.kind != "mesh":
                 continue
