@@ -58,8 +58,8 @@ class TorchEnergy:
         x0 = torch.as_tensor(prob.x.numpy().astype(np.float64))  # the template = rest shape of the distortion
         self.dm_inv = torch.linalg.inv(self._edge_matrix(x0)).to(torch.float32)
         d = self.dev
-        self.tets, self.edges, self.s, self.faces, self.pairs = (a.to(d) for a in
-                                                                 (self.tets, self.edges, self.s, self.faces, self.pairs))
+        self.tets, self.edges, self.s, self.faces, self.pairs = (
+            a.to(d) for a in (self.tets, self.edges, self.s, self.faces, self.pairs))
         self.lap_v = tuple(a.to(d) if hasattr(a, "to") else a for a in self.lap_v)
         self.lap_s = tuple(a.to(d) if hasattr(a, "to") else a for a in self.lap_s)
         self.dm_inv = self.dm_inv.to(d)
@@ -162,6 +162,7 @@ def torch_deform(prob: DeformProblem, te: TorchEnergy, cp, cfg: DeformConfig, st
     S = len(prob.surface_vertices_np)
     s_idx = te.s
     t0 = time.perf_counter()
+    c0 = time.process_time()
     for step in range(steps):
         xs = prob.to_world(x.detach()[s_idx].cpu().numpy())
         h = torch.as_tensor(prob.to_local(cp(xs)).astype(np.float32), device=dev)
@@ -181,7 +182,7 @@ def torch_deform(prob: DeformProblem, te: TorchEnergy, cp, cfg: DeformConfig, st
             x.add_(alpha * d)
     if dev.type == "cuda":
         torch.cuda.synchronize()
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def warp_group_launcher(prob: DeformProblem, name: str):
@@ -264,6 +265,8 @@ def main(argv=None):
                     help="res:steps pairs; the full-run time is extrapolated from this many steps")
     ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     ap.add_argument("--no-torch", action="store_true")
+    ap.add_argument("--warp-threads", type=int, default=None,
+                    help="deform(threads=) of the Warp CPU loop (default: deform's own choice, 2 on >= 2 cores)")
     args = ap.parse_args(argv)
     import torch
     import warp as wp
@@ -293,15 +296,19 @@ def main(argv=None):
 
         t_w_eval = timed(warp_eval)
         n_steps = min(args.steps, limits.get(r, args.steps))
-        deform(tpl, cp, config=cfg.replace(steps=2, snap_final=False), device=args.device)  # compile/warm
+        kw = {} if args.warp_threads is None else {"threads": args.warp_threads}
+        deform(tpl, cp, config=cfg.replace(steps=2, snap_final=False), device=args.device, **kw)  # compile/warm
         with LaunchTraffic(wp) as traffic:
-            deform(tpl, cp, config=cfg.replace(steps=1, snap_final=False), device=args.device)
+            deform(tpl, cp, config=cfg.replace(steps=1, snap_final=False), device=args.device, **kw)
         wp.synchronize()
         t = time.perf_counter()
-        res = deform(tpl, cp, config=cfg.replace(steps=n_steps, snap_final=False), device=args.device)
+        c = time.process_time()
+        res = deform(tpl, cp, config=cfg.replace(steps=n_steps, snap_final=False), device=args.device, **kw)
         wp.synchronize()
+        c_w_full = (time.process_time() - c) * args.steps / n_steps  # setup included (its CPU is not split off)
         t_w_full = (time.perf_counter() - t - res.setup_seconds) * args.steps / n_steps
         row = dict(res=r, V=prob.vertex_count, T=prob.tet_count, S=S, w_eval=t_w_eval, w_full=t_w_full,
+                   w_full_cpu=c_w_full, w_full_with_setup=(time.perf_counter() - t) * args.steps / n_steps,
                    extrap=n_steps < args.steps, step_bytes=traffic.bytes, step_launches=traffic.launches,
                    setup=res.setup_seconds, loop=res.loop_seconds * args.steps / n_steps)
         if str(args.device).startswith("cuda"):  # Warp's pool high-water mark (all arrays of this process so far)
@@ -340,7 +347,8 @@ def main(argv=None):
                         torch.cuda.synchronize()
 
                 row["terms"][name] = (timed(w_term), timed(t_term))
-            row["t_full"] = torch_deform(prob, te, cp, cfg, n_steps) * args.steps / n_steps
+            tw, tc = torch_deform(prob, te, cp, cfg, n_steps)
+            row["t_full"], row["t_full_cpu"] = tw * args.steps / n_steps, tc * args.steps / n_steps
         rows.append(row)
         print(_fmt_row(row), flush=True) if len(rows) == 1 else None
     print()
@@ -355,7 +363,7 @@ def main(argv=None):
                 print(f"{r['res']:>4} " + " ".join(f"{c:>30}" for c in cells))
     card, bw = peak_bandwidth(args.device)
     print(f"device={args.device} ({card}) steps={args.steps} torch_threads={args.threads} "
-          f"(* = extrapolated from fewer steps)")
+          f"warp_threads={args.warp_threads or 'auto'} (* = extrapolated from fewer steps)")
     hdr = f"{'res':>4} {'V':>8} {'T':>9} {'S':>7} | {'warp eval':>10} {'torch eval':>10} {'x':>5} | " \
           f"{'warp 80-step':>12} {'torch 80-step':>13} {'x':>5} | {'E/grad rel diff':>16}"
     print(hdr)
@@ -364,6 +372,15 @@ def main(argv=None):
         print(_fmt_row(row))
     print("(80-step columns: the whole deform() call after problem setup, i.e. the loop plus the final float64 "
           "det check; setup [s]: " + ", ".join(f"{r['res']}^3 {r['setup']:.2f}" for r in rows) + ")")
+    print()
+    print("CPU time (all threads, time.process_time) of the same runs, and the Warp deform() with its setup:")
+    print(f"{'res':>4} | {'warp deform CPU':>15} {'torch CPU':>10} {'x':>5} | {'warp deform+setup wall':>22}")
+    for row in rows:
+        wc, tc = row["w_full_cpu"], row.get("t_full_cpu", float("nan"))
+        print(f"{row['res']:>4} | {wc:>14.2f}s {tc:>9.2f}s {tc / wc:>5.1f} | {row['w_full_with_setup']:>21.2f}s")
+    import json
+
+    print("JSON " + json.dumps(rows))
     if bw == bw:  # known card: the memory-traffic floor of one step
         print()
         print(f"memory-traffic floor at {bw / 1e12:.2f} TB/s peak ({card}):")

@@ -96,10 +96,11 @@ def eval_tet_step_bound(
     keep_fraction: float,
     det_floor: float,
     alpha_max: float,
+    slot: int,
     # outputs:
     alpha_out: wp.array[float],
 ):
-    """Lower the scalar ``alpha_out[0]`` to a step that keeps every tet's det above a safe fraction.
+    """Lower the scalar ``alpha_out[slot]`` to a step that keeps every tet's det above a safe fraction.
 
     The bound is ``max(keep_fraction * det0, min(det_floor, det0))``: a det never falls below
     ``det_floor`` (it may only grow once there), which keeps it far above float32 round-off of the det
@@ -123,12 +124,12 @@ def eval_tet_step_bound(
     f3 = direction[tets[t, 3]] - pa
     c0, c1, c2, c3 = det_cubic(e1, e2, e3, f1, f2, f3)
     if c0 <= 0.0:
-        wp.atomic_min(alpha_out, 0, 0.0)
+        wp.atomic_min(alpha_out, slot, 0.0)
         return
     target = wp.max(keep_fraction * c0, wp.min(det_floor, c0))
     s = cubic_lower_root(c0, c1, c2, c3, target, alpha_max)
     if s < alpha_max:
-        wp.atomic_min(alpha_out, 0, s)
+        wp.atomic_min(alpha_out, slot, s)
 
 
 @wp.kernel
@@ -222,8 +223,12 @@ def launch_tet_barrier_energy_grad(points: wp.array, tets: wp.array, v0: float, 
 
 
 def launch_tet_step_bound(points: wp.array, direction: wp.array, tets: wp.array, keep_fraction: float,
-                          alpha_max: float, alpha_out: wp.array, *, det_floor: float = 0.0, device=None) -> None:
-    """Compute the flip-free step bound into ``alpha_out[0]`` (fills it with ``alpha_max`` first).
+                          alpha_max: float, alpha_out: wp.array, *, det_floor: float = 0.0, slot: int = 0,
+                          fill: bool = True, device=None) -> None:
+    """Compute the flip-free step bound into ``alpha_out[slot]`` (fills ``alpha_out`` with ``alpha_max`` first).
+
+    Two CPU threads may bound two blocks of tets (``tets[lo:hi]`` views) into two slots of one
+    ``alpha_out`` (filled once, ``fill=False`` for both): the step is the smaller slot.
 
     Args:
         points: Vertex positions, shape (vertex_count,), wp.vec3; every det must be > 0.
@@ -231,11 +236,16 @@ def launch_tet_step_bound(points: wp.array, direction: wp.array, tets: wp.array,
         tets: Vertex indices, shape (tet_count, 4), wp.int32.
         keep_fraction: In [0, 1): each det stays >= ``keep_fraction`` x its current value on the segment.
         alpha_max: Largest step considered.
-        alpha_out: Output, shape (1,), float32.
+        alpha_out: Output, shape (>= slot + 1,), float32.
         det_floor: No det is lowered below this value (length^3); 0 disables the floor.
+        slot: Element of ``alpha_out`` to lower.
+        fill: Fill ``alpha_out`` with ``alpha_max`` first.
         device: Warp device; defaults to ``points.device``.
     """
-    alpha_out.fill_(float(alpha_max))
+    if fill:
+        alpha_out.fill_(float(alpha_max))
+    if tets.shape[0] == 0:
+        return
     wp.launch(eval_tet_step_bound, dim=tets.shape[0],
-              inputs=[points, direction, tets, float(keep_fraction), float(det_floor), float(alpha_max)],
+              inputs=[points, direction, tets, float(keep_fraction), float(det_floor), float(alpha_max), int(slot)],
               outputs=[alpha_out], device=device or points.device)

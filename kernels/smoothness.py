@@ -87,6 +87,7 @@ def eval_laplacian_edge_energy_grad(
     neighbors: wp.array[wp.int32],
     weight_laplacian: float,
     weight_edge: float,
+    first_row: int,
     # outputs:
     laplacian_energy_out: wp.array[float],
     edge_energy_out: wp.array[float],
@@ -94,12 +95,15 @@ def eval_laplacian_edge_energy_grad(
 ):
     """Volume Laplacian and edge term in one pass over the symmetric vertex CSR (row ``r`` = vertex ``r``).
 
+    Thread ``i`` handles row ``first_row + i`` (a launch may cover a block of rows: two CPU threads
+    each take one block, into separate gradient buffers).
+
     Each undirected edge appears in both of its rows, so row ``r`` carries half of its edges' energy,
     ``weight_edge / 2 * sum_j ||v_r - v_j||^2``, and the whole edge gradient of ``v_r``,
     ``2 weight_edge sum_j (v_r - v_j)`` (no scatter).  The Laplacian part is
     :func:`eval_laplacian_energy_grad`'s.
     """
-    r = wp.tid()
+    r = wp.tid() + first_row
     start = offsets[r]
     end = offsets[r + 1]
     if end <= start:
@@ -219,7 +223,8 @@ def launch_laplacian_energy_grad(points: wp.array, row_vertex: wp.array, offsets
 
 def launch_laplacian_edge_energy_grad(points: wp.array, offsets: wp.array, neighbors: wp.array,
                                       weight_laplacian: float, weight_edge: float, laplacian_energy_out: wp.array,
-                                      edge_energy_out: wp.array, grad_out: wp.array, *, device=None) -> None:
+                                      edge_energy_out: wp.array, grad_out: wp.array, *,
+                                      rows: tuple[int, int] | None = None, device=None) -> None:
     """Launch :func:`eval_laplacian_edge_energy_grad`.
 
     Args:
@@ -231,10 +236,14 @@ def launch_laplacian_edge_energy_grad(points: wp.array, offsets: wp.array, neigh
         laplacian_energy_out: Per-vertex Laplacian energy, shape (vertex_count,), float32 (overwritten).
         edge_energy_out: Per-vertex half edge energy, shape (vertex_count,), float32 (overwritten).
         grad_out: Vertex gradient, shape (vertex_count,), wp.vec3 (accumulated).
+        rows: Only rows ``lo .. hi - 1`` (``(lo, hi)``); ``None``: all.
         device: Warp device; defaults to ``points.device``.
     """
-    wp.launch(eval_laplacian_edge_energy_grad, dim=offsets.shape[0] - 1,
-              inputs=[points, offsets, neighbors, float(weight_laplacian), float(weight_edge)],
+    lo, hi = rows if rows is not None else (0, offsets.shape[0] - 1)
+    if hi <= lo:
+        return
+    wp.launch(eval_laplacian_edge_energy_grad, dim=hi - lo,
+              inputs=[points, offsets, neighbors, float(weight_laplacian), float(weight_edge), int(lo)],
               outputs=[laplacian_energy_out, edge_energy_out, grad_out], device=device or points.device)
 
 

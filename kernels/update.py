@@ -39,6 +39,52 @@ def eval_adam_direction(
 
 
 @wp.kernel
+def eval_adam_direction_sum(
+    # inputs:
+    grad: wp.array[wp.vec3],
+    grad2: wp.array[wp.vec3],
+    beta1: float,
+    beta2: float,
+    bias1: float,
+    bias2: float,
+    lr: float,
+    eps: float,
+    # outputs:
+    m_out: wp.array[wp.vec3],
+    v_out: wp.array[wp.vec3],
+    direction_out: wp.array[wp.vec3],
+):
+    """:func:`eval_adam_direction` of the gradient ``grad + grad2`` (two CPU threads' partial gradients)."""
+    i = wp.tid()
+    g = grad[i] + grad2[i]
+    m = beta1 * m_out[i] + (1.0 - beta1) * g
+    v = beta2 * v_out[i] + (1.0 - beta2) * wp.cw_mul(g, g)
+    m_out[i] = m
+    v_out[i] = v
+    mh = m / bias1
+    vh = v / bias2
+    direction_out[i] = wp.vec3(
+        -lr * mh[0] / (wp.sqrt(vh[0]) + eps),
+        -lr * mh[1] / (wp.sqrt(vh[1]) + eps),
+        -lr * mh[2] / (wp.sqrt(vh[2]) + eps),
+    )
+
+
+@wp.kernel
+def eval_axpy_min2(
+    # inputs:
+    x: wp.array[wp.vec3],
+    direction: wp.array[wp.vec3],
+    alpha: wp.array[float],
+    # outputs:
+    y_out: wp.array[wp.vec3],
+):
+    """Write ``y = x + min(alpha[0], alpha[1]) * direction`` (two slots of the step bound)."""
+    i = wp.tid()
+    y_out[i] = x[i] + wp.min(alpha[0], alpha[1]) * direction[i]
+
+
+@wp.kernel
 def eval_axpy(
     # inputs:
     x: wp.array[wp.vec3],
@@ -79,6 +125,22 @@ def launch_adam_direction(grad: wp.array, step: int, lr: float, m_out: wp.array,
               inputs=[grad, float(beta1), float(beta2), float(1.0 - beta1**step), float(1.0 - beta2**step),
                       float(lr), float(eps)],
               outputs=[m_out, v_out, direction_out], device=device or grad.device)
+
+
+def launch_adam_direction_sum(grad: wp.array, grad2: wp.array, step: int, lr: float, m_out: wp.array,
+                              v_out: wp.array, direction_out: wp.array, *, beta1: float = 0.9, beta2: float = 0.999,
+                              eps: float = 1e-8, device=None) -> None:
+    """Launch :func:`eval_adam_direction_sum` (gradient ``grad + grad2``, all (vertex_count,) vec3)."""
+    wp.launch(eval_adam_direction_sum, dim=grad.shape[0],
+              inputs=[grad, grad2, float(beta1), float(beta2), float(1.0 - beta1**step), float(1.0 - beta2**step),
+                      float(lr), float(eps)],
+              outputs=[m_out, v_out, direction_out], device=device or grad.device)
+
+
+def launch_axpy_min2(x: wp.array, direction: wp.array, alpha: wp.array, y_out: wp.array, *, device=None) -> None:
+    """Launch :func:`eval_axpy_min2`: ``y_out = x + min(alpha[0], alpha[1]) * direction``; ``alpha`` shape (2,)."""
+    wp.launch(eval_axpy_min2, dim=x.shape[0], inputs=[x, direction, alpha], outputs=[y_out],
+              device=device or x.device)
 
 
 def launch_axpy(x: wp.array, direction: wp.array, alpha: wp.array, y_out: wp.array, *, device=None) -> None:

@@ -19,6 +19,8 @@ so no tet ever flips, whatever the weights, the noise or the learning rate.
 from __future__ import annotations
 
 import math
+import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -203,7 +205,7 @@ class DeformProblem:
         self.queries = wp.zeros(len(s), dtype=wp.vec3, device=dev)
         self.relaxation_weights = wp.ones(len(s), dtype=float, device=dev)
         self.noise = wp.zeros(len(s), dtype=wp.vec3, device=dev)
-        self.alpha = wp.zeros(1, dtype=float, device=dev)
+        self.alpha = wp.zeros(2, dtype=float, device=dev)  # two slots: the step bound of two tet blocks
         self.vertex_alpha = wp.zeros(len(p), dtype=float, device=dev)
         self.snap_direction = wp.zeros_like(self.x)
         self.minus_one = wp.full(1, -1.0, dtype=float, device=dev)
@@ -321,9 +323,72 @@ class DeformProblem:
                                           self.alpha, det_floor=self.config.min_det_ratio)
         else:
             self.alpha.fill_(float(alpha_max))
-        update.launch_axpy(self.x, direction, self.alpha, self.x_trial)
+        return self._apply_step(direction, sync)
+
+    def _apply_step(self, direction: wp.array, sync: bool) -> float:
+        """``x <- x + min(alpha[0], alpha[1]) direction`` (the bound already in ``self.alpha``)."""
+        update.launch_axpy_min2(self.x, direction, self.alpha, self.x_trial)
         self.x, self.x_trial = self.x_trial, self.x
-        return float(self.alpha.numpy()[0]) if sync else float("nan")
+        return float(self.alpha.numpy().min()) if sync else float("nan")
+
+    # -- two CPU threads ----------------------------------------------------------------------------
+    def split_blocks(self, tet_fraction: float) -> None:
+        """Prepare two blocks of the per-tet and per-vertex work for :meth:`block_terms` / :meth:`block_bound`.
+
+        Block 0 holds the first ``tet_fraction`` of the tets and of the vertex rows, block 1 the rest;
+        each block's kernels run on their own CPU thread into their own gradient buffer (Warp's CPU
+        kernels run on the calling thread and release the GIL), so the two never write the same memory.
+        """
+        T, V, S = self.tet_count, self.vertex_count, len(self.surface_vertices_np)
+        kt = min(max(int(round(T * tet_fraction)), 0), T)
+        kv = min(max(int(round(V * tet_fraction)), 0), V)
+        ks = S // 2
+        self.grad2 = wp.zeros_like(self.x)
+        self._tet_views = [(self.tets[a:b], self.rest_inverse[a:b], self.e["orientation"][a:b],
+                            self.e["distortion"][a:b]) for a, b in ((0, kt), (kt, T))]
+        self._row_blocks = [(0, kv), (kv, V)]
+        self._surface_blocks = [(self.surface_vertices[a:b], self.query_ids[a:b], self.targets[a:b])
+                                for a, b in ((0, ks), (ks, S))]
+
+    def block_terms(self, x: wp.array, block: int, grad_out: wp.array) -> None:
+        """Barrier + distortion of one tet block and edge + volume Laplacian of one row block into ``grad_out``."""
+        c = self.config
+        tets, rinv, e_o, e_d = self._tet_views[block]
+        if tets.shape[0]:
+            distortion.launch_tet_barrier_distortion_energy_grad(x, tets, rinv, self.v0, c.weight_orientation,
+                                                                 c.weight_distortion, e_o, e_d, grad_out)
+        smoothness.launch_laplacian_edge_energy_grad(x, self.off_v, self.nb_v, c.weight_laplacian * c.laplacian_alpha,
+                                                     c.weight_edge, self.e["laplacian_volume"], self.e["edge_rows"],
+                                                     grad_out, rows=self._row_blocks[block])
+
+    def surface_terms(self, x: wp.array, grad_out: wp.array, *, projection_term: bool = True) -> None:
+        """Projection (optional), surface Laplacian and normal consistency into ``grad_out``."""
+        c = self.config
+        if projection_term:
+            self.projection_term(x, grad_out)
+        smoothness.launch_laplacian_energy_grad(x, self.rows_s, self.off_s, self.nb_s,
+                                                c.weight_laplacian * c.laplacian_beta, self.e["laplacian_surface"],
+                                                grad_out)
+        smoothness.launch_normal_energy_grad(x, self.faces, self.pairs, c.weight_normal, self.e["normal"], grad_out)
+
+    def projection_term(self, x: wp.array, grad_out: wp.array) -> None:
+        """The data term (current targets and noise) into ``grad_out``."""
+        c = self.config
+        projection.launch_projection_energy_grad(x, self.surface_vertices, self.targets, self.noise, self.noise_k,
+                                                 c.projection_eps, self.weight_projection, self.e["projection"],
+                                                 grad_out)
+
+    def block_bound(self, direction: wp.array, block: int) -> None:
+        """Flip-free bound of one tet block into ``self.alpha[block]`` (``self.alpha`` filled with 1 first)."""
+        tets = self._tet_views[block][0]
+        barrier.launch_tet_step_bound(self.x, direction, tets, self.config.keep_fraction, 1.0, self.alpha,
+                                      det_floor=self.config.min_det_ratio, slot=block, fill=False)
+
+    def energy_terms(self) -> dict[str, float]:
+        """``{term: weighted energy}`` of the per-element energies of the last gradient pass."""
+        out = {k: _sum(self.e[k]) for k in TERMS}
+        out["edge"] = _sum(self.e["edge_rows"])
+        return out
 
 
     def snap(self, direction: wp.array, *, rounds: int = 1) -> float:
@@ -440,6 +505,116 @@ def _quality_snap(prob: DeformProblem, dloc: np.ndarray, tets: np.ndarray, faces
         prob.x.assign(x_pre)
 
 
+_POOL_LOCK = threading.Lock()
+_POOL = None
+
+
+def _worker_pool():
+    """One long-lived worker thread for the second half of each step's CPU kernels."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nvmg-deform")
+        return _POOL
+
+
+def _deform_threads(threads: int | None) -> int:
+    """Threads of the CPU step loop: the argument, else ``NVMG_DEFORM_THREADS``, else 2 on >= 2 cores."""
+    if threads is None:
+        env = os.environ.get("NVMG_DEFORM_THREADS", "").strip()
+        if env:
+            try:
+                threads = int(env)
+            except ValueError:
+                from .errors import ConfigError
+
+                raise ConfigError(f"NVMG_DEFORM_THREADS must be an integer, got {env!r}") from None
+        else:
+            threads = 2 if (os.cpu_count() or 1) >= 2 else 1
+    return 2 if int(threads) >= 2 else 1
+
+
+def _splittable_targets(closest_point) -> bool:
+    """Whether ``device_targets`` answers any block of rows alone (the plain BVH: one query per row)."""
+    from .closest import SurfaceClosestPoint
+
+    return type(closest_point) is SurfaceClosestPoint
+
+
+def _parallel_step(prob: DeformProblem, cfg: DeformConfig, closest_point, step: int, first_step: int, seed: int,
+                   on_device: bool, split_targets: bool, log: bool):
+    """One optimisation step with its CPU kernels over two threads (same maths as the serial loop).
+
+    Worker: (half the closest-point queries), barrier + distortion of tet block 0 and edge + volume
+    Laplacian of row block 0 into ``grad2``.  Main: the other half, the noise, block 1, the surface terms into
+    ``grad``; then the projection (needs every target), Adam on ``grad + grad2``, and the exact flip-free
+    bound of the two tet blocks, again one per thread, into two slots whose minimum is the step.
+    """
+    S = len(prob.surface_vertices_np)
+    pool = _worker_pool()
+    hinted = step > first_step
+    if cfg.relaxation > 0 and S:
+        projection.launch_relaxed_queries(prob.x, prob.surface_vertices, prob.off_s, prob.nb_s, cfg.relaxation,
+                                          prob.relaxation_weights, prob.queries)
+        q_points, q_block = prob.queries, 1
+    else:
+        q_points, q_block = prob.x, 0
+    x = prob.x
+    prob.v0 = cfg.barrier_v0_ratio_at(step)
+    prob.weight_projection = cfg.weight_projection_at(step)
+
+    def targets_block(b):
+        blk = prob._surface_blocks[b]
+        if blk[2].shape[0]:
+            closest_point.device_targets(q_points, blk[q_block], prob.cell_size, prob.center, blk[2], hinted=hinted)
+
+    def work():
+        if split_targets:
+            targets_block(0)
+        prob.grad2.zero_()
+        prob.block_terms(x, 0, prob.grad2)
+
+    fut = pool.submit(work)
+    try:
+        if split_targets:
+            targets_block(1)
+        elif on_device:
+            q_ids = prob.query_ids if q_block else prob.surface_vertices
+            closest_point.device_targets(q_points, q_ids, prob.cell_size, prob.center, prob.targets, hinted=hinted)
+        elif cfg.relaxation > 0 and S:
+            prob.set_targets(np.asarray(closest_point(prob.to_world(prob.queries.numpy())), dtype=np.float64))
+        else:
+            prob.set_targets(np.asarray(closest_point(prob.surface_points_world()), dtype=np.float64))
+        k_cells = cfg.noise_scale(step) * prob.extent
+        prob.draw_noise(_step_seed(seed, step), k_cells)
+        prob.grad.zero_()
+        prob.block_terms(x, 1, prob.grad)
+        prob.surface_terms(x, prob.grad, projection_term=False)
+    finally:
+        fut.result()
+    prob.projection_term(x, prob.grad)
+    lr = cfg.learning_rate_at(step)
+    update.launch_adam_direction_sum(prob.grad, prob.grad2, step - first_step + 1, lr, prob.m, prob.v,
+                                     prob.direction)
+    terms = prob.energy_terms() if log else None
+    min_det = xs = h = None
+    if log:
+        min_det = prob.min_det(prob.x)
+        xs = prob.surface_points_world()
+        h = prob.to_world(prob.targets.numpy())
+    prob.alpha.fill_(1.0)
+    if cfg.flip_guard:
+        fut = pool.submit(prob.block_bound, prob.direction, 0)
+        try:
+            prob.block_bound(prob.direction, 1)
+        finally:
+            fut.result()
+    alpha = prob._apply_step(prob.direction, log)
+    return alpha, terms, k_cells, lr, min_det, xs, h
+
+
 def _step_seed(seed: int, step: int) -> int:
     """Noise stream of one step: distinct per (seed, step), reproducible, int32."""
     return (int(seed) * 1_000_003 + int(step) * 7919 + 12345) % 2_147_483_647
@@ -519,7 +694,7 @@ def gradient_check(problem: DeformProblem, *, eps: float = 1e-3, seed: int = 0,
 def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, config: DeformConfig | None = None,
            device=None, seed: int = 0, callback: Callable[[IterLog], None] | None = None,
            check_gradients: bool = False, start_points: np.ndarray | None = None,
-           first_step: int = 0) -> DeformResult:
+           first_step: int = 0, threads: int | None = None) -> DeformResult:
     """Deform a voxel template so its surface vertices reach the target surface without any flip.
 
     Args:
@@ -540,6 +715,9 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
             distortion's rest shape stays the template.
         first_step: Run only steps ``first_step .. steps - 1`` of the schedule (with ``start_points``:
             continue late in the schedule); Adam restarts.
+        threads: CPU threads of the step loop on a CPU device: 2 splits every step's kernels over two
+            threads (the same steps up to float32 summation order of the gradient); ``None``: 2 when the
+            machine has 2 or more cores, unless ``NVMG_DEFORM_THREADS`` says otherwise.  Ignored on a GPU.
 
     Returns:
         :class:`DeformResult` with the deformed points [input frame], float64, every tet det > 0.
@@ -565,9 +743,27 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         prob.relaxation_weights.assign(np.asarray(rw, dtype=np.float32))
     history: list[IterLog] = []
     grad_report = None
+    n_threads = _deform_threads(threads) if prob.device.is_cpu else 1
+    split_targets = on_device and _splittable_targets(closest_point)
+    if n_threads >= 2:
+        # the worker also takes half the closest-point queries when they split; else main runs them all
+        prob.split_blocks(0.5 if split_targets or not on_device else 0.75)
     wp.synchronize_device(prob.device)
     t_loop = time.perf_counter()
     for step in range(first_step, cfg.steps):
+        if n_threads >= 2 and not (check_gradients and step == first_step):
+            alpha, terms, k_cells, lr, min_det, xs, h = _parallel_step(prob, cfg, closest_point, step, first_step, seed,
+                                                                      on_device, split_targets, callback is not None)
+            if callback is not None:
+                dist = np.linalg.norm(xs - h, axis=1)
+                log = IterLog(step=step, energy=float(sum(terms.values())), terms=terms,
+                              max_distance=float(dist.max()) if S else 0.0,
+                              mean_distance=float(dist.mean()) if S else 0.0,
+                              min_det_ratio=min_det, step_size=alpha, noise_scale=k_cells * prob.cell_size,
+                              learning_rate=lr, seconds=time.perf_counter() - t_start)
+                history.append(log)
+                callback(log)
+            continue
         if cfg.relaxation > 0 and S:  # targets = closest points of the tangentially relaxed positions
             projection.launch_relaxed_queries(prob.x, prob.surface_vertices, prob.off_s, prob.nb_s, cfg.relaxation,
                                               prob.relaxation_weights, prob.queries)

@@ -158,3 +158,31 @@ def test_continue_from_start_points_late_in_the_schedule(ball):
     bad[t0[0]], bad[t0[1]] = r0.points[t0[1]], r0.points[t0[0]]
     with pytest.raises(InvertedTetError):
         deform(tpl, cp, config=cfg, device="cpu", start_points=bad, first_step=15)
+
+
+def test_two_threads_match_one(ball):
+    """The CPU step split over two threads takes the same steps as one thread (float32 summation order apart).
+
+    Step 0 sees identical energies (same per-element kernels, same targets and noise); the final points agree to
+    float32 round-off grown over 20 steps (Adam's normalised step amplifies it where a gradient is near 0: a few
+    1e-3 cells at most); both stay flip-free.  Also run with tangential relaxation and a host
+    closest-point callable (no ``device_targets``: the main thread answers all queries)."""
+    tpl, cp, _ = ball
+    cfg = DeformConfig(steps=20)
+    runs = {}
+    for th in (1, 2):
+        logs: list[IterLog] = []
+        res = deform(tpl, cp, config=cfg, device="cpu", callback=logs.append, threads=th)
+        assert (_dets(res.points, tpl.mesh.tets) > 0).all()
+        runs[th] = (res, logs)
+    (r1, l1), (r2, l2) = runs[1], runs[2]
+    for k, v in l1[0].terms.items():
+        assert l2[0].terms[k] == pytest.approx(v, rel=1e-5, abs=1e-6), k
+    assert [g.step_size for g in l2] == pytest.approx([g.step_size for g in l1], abs=1e-4)
+    diff = np.abs(r1.points - r2.points)
+    assert diff.max() < 2e-2 and np.median(diff) < 1e-4  # cells (pitch 1)
+    host = deform(tpl, lambda p: cp(p), config=cfg.replace(relaxation=0.5), device="cpu", threads=2)
+    ref = deform(tpl, lambda p: cp(p), config=cfg.replace(relaxation=0.5), device="cpu", threads=1)
+    assert (_dets(host.points, tpl.mesh.tets) > 0).all()
+    diff = np.abs(host.points - ref.points)
+    assert diff.max() < 2e-2 and np.median(diff) < 1e-4
