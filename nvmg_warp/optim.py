@@ -96,26 +96,50 @@ class DeformResult:
 
 
 def neighbor_csr(edges: np.ndarray, rows: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
-    """CSR neighbour lists of ``rows`` over undirected ``edges``: (offsets (R+1,), neighbors (nnz,)), int32."""
-    src = np.concatenate([edges[:, 0], edges[:, 1]])
-    dst = np.concatenate([edges[:, 1], edges[:, 0]])
+    """CSR neighbour lists of ``rows`` over undirected ``edges``: (offsets (R+1,), neighbors (nnz,)), int32.
+
+    Each row's neighbours ascend.  One (SIMD) sort of int64 keys ``row * V + neighbour`` instead of a lexsort.
+    """
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    src = np.concatenate([e[:, 0], e[:, 1]])
+    dst = np.concatenate([e[:, 1], e[:, 0]])
     row_of = np.full(vertex_count, -1, dtype=np.int64)
     row_of[rows] = np.arange(len(rows))
     r = row_of[src]
     keep = r >= 0
-    r, dst = r[keep], dst[keep]
-    order = np.lexsort((dst, r))
-    r, dst = r[order], dst[order]
-    counts = np.bincount(r, minlength=len(rows))
+    n = max(int(vertex_count), 1)
+    key = np.sort(r[keep] * n + dst[keep])
+    counts = np.bincount(key // n, minlength=len(rows))
     offsets = np.zeros(len(rows) + 1, dtype=np.int64)
     np.cumsum(counts, out=offsets[1:])
-    return offsets.astype(np.int32), dst.astype(np.int32)
+    return offsets.astype(np.int32), (key % n).astype(np.int32)
+
+
+def tet_edges(tets: np.ndarray, vertex_count: int | None = None) -> np.ndarray:
+    """:func:`nvmg_warp.mesh.unique_edges` (same rows, same order) by one sort of int64 edge keys."""
+    from .mesh import TET_EDGES
+
+    t = np.asarray(tets, dtype=np.int64)
+    if len(t) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    n = int(vertex_count) if vertex_count is not None else int(t.max()) + 1
+    e = t[:, TET_EDGES].reshape(-1, 2)
+    key = np.sort(np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1]))
+    first = np.ones(len(key), dtype=bool)
+    first[1:] = key[1:] != key[:-1]
+    key = key[first]
+    return np.stack([key // n, key % n], axis=1)
 
 
 def face_edges(faces: np.ndarray) -> np.ndarray:
-    """Unique undirected edges of triangles, shape (E, 2), int64."""
-    e = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1).astype(np.int64)
-    return np.unique(e, axis=0)
+    """Unique undirected edges of triangles, shape (E, 2), int64, ascending (one sort of int64 keys)."""
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    e = np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+    n = int(f.max()) + 1
+    key = np.unique(e[:, 0] * n + e[:, 1])
+    return np.stack([key // n, key % n], axis=1)
 
 
 def adjacent_face_pairs(faces: np.ndarray) -> np.ndarray:
@@ -175,7 +199,7 @@ class DeformProblem:
             raise InvertedTetError(f"template has {bad.size} non-positive tets (first {int(bad[0])})", indices=bad)
         self.vertex_count, self.tet_count = len(p), len(t)
         self.surface_vertices_np = s
-        edges = unique_edges(t)
+        edges = tet_edges(t, len(p))
         off_v, nb_v = neighbor_csr(edges, np.arange(len(p)), len(p))
         off_s, nb_s = neighbor_csr(face_edges(f), s, len(p)) if len(f) else (np.zeros(len(s) + 1, np.int32),
                                                                            np.zeros(0, np.int32))

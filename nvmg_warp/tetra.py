@@ -19,7 +19,7 @@ from itertools import permutations
 import numpy as np
 
 from .errors import InvalidVoxelError
-from .mesh import TET_FACES, TetMesh, boundary_faces, row_keys
+from .mesh import TET_FACES, TetMesh, boundary_faces, row_keys  # noqa: F401  (boundary_faces: re-export)
 from .voxelize import VoxelGrid
 
 #: Cube corner c = x + 2y + 4z has offset (x, y, z).
@@ -153,7 +153,7 @@ def peel_surface_tets(tets: np.ndarray, *, allowed: np.ndarray | None = None, ma
     # face has three surface vertices, and so do both tets that could hold it: working on the tets with
     # >= 3 surface vertices (the shell, ~10% of a template) gives every boundary face and edge exactly.
     surf = np.zeros(nv, dtype=bool)
-    surf[boundary_faces(t_all).ravel()] = True
+    surf[_boundary_faces(t_all).ravel()] = True
     shell = np.flatnonzero(surf[t_all].sum(axis=1) >= 3)
     t = t_all[shell]
     may = np.ones(len(t), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)[shell]
@@ -223,6 +223,38 @@ class Template:
     grid: VoxelGrid
 
 
+def _boundary_faces(tets: np.ndarray) -> np.ndarray:
+    """:func:`nvmg_warp.mesh.boundary_faces` (same faces, same order), by one sort of the face keys.
+
+    ``np.unique(..., return_inverse=True, return_counts=True)`` does a stable argsort of the 4T keys; a face is
+    held once exactly when its key differs from both neighbours in sorted order, so one (SIMD) argsort and
+    a re-sort of the boundary faces' positions (to keep the tets' order) give the same result several
+    times faster at 128^3.
+    """
+    tets = np.asarray(tets, dtype=np.int64)
+    faces = tets[:, TET_FACES].reshape(-1, 3)
+    if len(faces) == 0:
+        return faces.astype(np.int32)
+    key = row_keys(np.sort(faces, axis=1))
+    order = np.argsort(key)
+    sk = key[order]
+    single = np.ones(len(sk), dtype=bool)
+    same = sk[1:] == sk[:-1]
+    single[1:] &= ~same
+    single[:-1] &= ~same
+    return faces[np.sort(order[single])].astype(np.int32)
+
+
+def _compact_ids(lin: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(lin, return_inverse=True)`` for ids in ``[0, size)``, by a dense table instead of a sort."""
+    mark = np.zeros(size, dtype=bool)
+    mark[lin] = True
+    used = np.flatnonzero(mark)
+    remap = np.full(size, -1, dtype=np.int64)
+    remap[used] = np.arange(len(used), dtype=np.int64)
+    return used, remap[lin]
+
+
 def voxels_to_tets(grid: VoxelGrid, *, clean: bool = True, peel: bool = False) -> Template:
     """Split every filled voxel into 6 Kuhn tets (paper §3.1) and extract the boundary surface.
 
@@ -257,13 +289,13 @@ def voxels_to_tets(grid: VoxelGrid, *, clean: bool = True, peel: bool = False) -
     vox = np.argwhere(occ)  # (N, 3), C order
     corners = vox[:, None, :] + CUBE_CORNERS[None, :, :]  # (N, 8, 3)
     lin = (corners[..., 0] * (r[1] + 1) + corners[..., 1]) * (r[2] + 1) + corners[..., 2]
-    used, inverse = np.unique(lin.ravel(), return_inverse=True)
+    used, inverse = _compact_ids(lin.ravel(), int(np.prod(r + 1)))
     local = inverse.reshape(-1, 8)
     tets = local[:, KUHN_TETS].reshape(-1, 4)
     gi = np.stack(np.unravel_index(used, tuple(r + 1)), axis=1)
     points = origin + gi * grid.pitch
     voxel_index = np.repeat(vox, 6, axis=0).astype(np.int32)
-    faces = boundary_faces(tets)
+    faces = _boundary_faces(tets)
     mesh = TetMesh(points, tets, faces)
     template = Template(
         mesh=mesh,
@@ -292,7 +324,7 @@ def peel_template(template: Template, allowed: np.ndarray | None = None) -> tupl
     tets = tets.reshape(-1, 4)
     old_to_new = np.full(len(mesh.points), -1, dtype=np.int64)
     old_to_new[alive] = np.arange(len(alive))
-    faces = boundary_faces(tets)
+    faces = _boundary_faces(tets)
     out = TetMesh(mesh.points[alive], tets, faces)
     return Template(mesh=out, surface_vertices=np.unique(faces).astype(np.int64), surface_faces=out.surface_faces,
                     cell_size=template.cell_size, voxel_index=template.voxel_index[kept],
