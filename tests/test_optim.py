@@ -186,3 +186,21 @@ def test_two_threads_match_one(ball):
     assert (_dets(host.points, tpl.mesh.tets) > 0).all()
     diff = np.abs(host.points - ref.points)
     assert diff.max() < 2e-2 and np.median(diff) < 1e-4
+
+
+def test_setup_topology_matches_reference(ball):
+    """Setup topology: tet edges = mesh.unique_edges; each CSR row holds exactly its vertex's edge neighbours."""
+    from nvmg_warp.mesh import unique_edges
+    from nvmg_warp.optim import face_edges, neighbor_csr, tet_edges
+
+    tpl = ball[0]
+    t, V = tpl.mesh.tets, len(tpl.mesh.points)
+    e = tet_edges(t, V)
+    assert np.array_equal(e, unique_edges(t))
+    off, nb = neighbor_csr(e, np.arange(V), V)
+    for v in (0, V // 2, V - 1):
+        ref = np.sort(np.concatenate([e[e[:, 0] == v, 1], e[e[:, 1] == v, 0]]))
+        assert np.array_equal(nb[off[v]:off[v + 1]], ref)
+    fe = face_edges(tpl.surface_faces)
+    ref = np.unique(np.sort(tpl.surface_faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1), axis=0)
+    assert np.array_equal(fe, ref)

@@ -183,3 +183,21 @@ def box_grid_local():
     occ = np.zeros((7, 7, 7), bool)
     occ[1:6, 1:5, 1:4] = True
     return occ
+
+
+def test_fast_topology_matches_numpy_unique():
+    """The sort-based boundary faces / vertex compaction give exactly np.unique's results (same order)."""
+    from nvmg_warp.mesh import boundary_faces
+    from nvmg_warp.tetra import _boundary_faces, _compact_ids
+
+    rng = np.random.default_rng(3)
+    occ = rng.random((9, 8, 7)) > 0.4
+    tpl = voxels_to_tets(VoxelGrid(occ, np.zeros(3), 1.0))
+    assert np.array_equal(_boundary_faces(tpl.mesh.tets), boundary_faces(tpl.mesh.tets))
+    assert np.array_equal(tpl.surface_faces, boundary_faces(tpl.mesh.tets))
+    sub = tpl.mesh.tets[rng.random(len(tpl.mesh.tets)) > 0.3]  # holes: faces held by one tet inside too
+    assert np.array_equal(_boundary_faces(sub), boundary_faces(sub))
+    ids = rng.integers(0, 50, 200)
+    used, inv = _compact_ids(ids, 50)
+    ref_used, ref_inv = np.unique(ids, return_inverse=True)
+    assert np.array_equal(used, ref_used) and np.array_equal(inv, ref_inv)
