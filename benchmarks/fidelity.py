@@ -151,6 +151,10 @@ def two_thick_fraction(points, tets, surface_vertices) -> float:
 # ------------------------------------------------------------------------------------------ pipeline
 
 
+#: keyword arguments of ``targets.fit_surface`` for ``--targets fit`` (``--qef``, ``--no-qef``)
+FIT_ARGS: dict = {}
+
+
 def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=False):
     """Voxelize -> template -> deform (as ``pipeline.mesh_surface``) with the levers; returns dict of figures."""
     import warp as wp
@@ -174,7 +178,7 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
     if targets == "fit":  # the whole close-fit stage, with its fallback (targets.fit_surface)
         from nvmg_warp.targets import fit_surface
 
-        tpl, res, _, info = fit_surface(grid, v, f, config=config, device=device, seed=seed)
+        tpl, res, _, info = fit_surface(grid, v, f, config=config, device=device, seed=seed, **FIT_ARGS)
         runs = info["runs"] + 100 * info["fallback"]
     elif targets in ("feature", "flat"):  # the levers of nvmg_warp.targets (peel by flat targets, features)
         from nvmg_warp.targets import deform_fitted, fit_template
@@ -232,6 +236,9 @@ def main(argv=None) -> int:
     ap.add_argument("--thin", action="store_true", help="thicken thin parts (nvmg_warp.thin)")
     ap.add_argument("--peel", action="store_true", help="voxels_to_tets(peel=True)")
     ap.add_argument("--set", nargs="*", default=None, help="DeformConfig overrides key=value")
+    ap.add_argument("--qef", nargs="*", default=None,
+                    help="with --targets fit: QEF stage arguments key=value (targets.qef_stage)")
+    ap.add_argument("--no-qef", action="store_true", help="with --targets fit: no QEF stage")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
@@ -243,6 +250,16 @@ def main(argv=None) -> int:
     from nvmg_warp.config import DeformConfig
     from nvmg_warp.surface import load_surface
 
+    if args.no_qef:
+        FIT_ARGS["qef"] = None
+    elif args.qef is not None:
+        from nvmg_warp.targets import QEF_STAGE
+
+        q = dict(QEF_STAGE or {})
+        for it in args.qef:
+            k, _, val = it.partition("=")
+            q[k] = int(val) if k in ("steps", "samples_per_vertex") else float(val)
+        FIT_ARGS["qef"] = q
     if args.targets == "fit":  # fit_surface's own settings (targets.fit_config), overrides on top
         from nvmg_warp.targets import fit_config
 
@@ -289,6 +306,7 @@ def main(argv=None) -> int:
               + (f" 2-thick {row['two_thick']:.2f}" if "two_thick" in row else "")
               + f" deform {row['deform_s']:.2f}s mesh {row['mesh_s']:.2f}s (cpu {row['mesh_cpu_s']:.2f}s)", flush=True)
     print(f"\nresolution {args.resolution}, targets {args.targets}, thin {args.thin}, peel {args.peel}, "
+          f"fit {FIT_ARGS}, "
           f"overrides {args.set or {}}; "
           f"{os.cpu_count()} cores (shared, under load)")
     print("| figure | median | worst |\n|---|---|---|")

@@ -411,12 +411,57 @@ def fit_config(base=None, **changes):
     return cfg.replace(**changes) if changes else cfg
 
 
+def qef_stage(template: Template, result, vertices, faces, *, config, device=None, seed: int = 0, callback=None,
+              steps: int = 10, closest=None, relaxation_weights=None, retries: int = 1, **qef_args):
+    """Continue a fitted deformation toward the tangent-plane (QEF) targets of :mod:`nvmg_warp.features`.
+
+    The last ``steps`` steps of ``config``'s schedule run again from ``result.points`` with the
+    :class:`~nvmg_warp.features.QEFTargets` of the input (re-solved at every step), then ``config``'s
+    final snap: the vertices of concave creases and sharp edges reach them.  Flip-free as ``deform``.
+    If the surface self-intersects, the vertices of the crossing triangles and their neighbours take the
+    plain closest point and the stage runs again (at most ``retries`` times); the run with the fewest
+    self-intersecting pairs is returned.
+
+    Returns:
+        ``(DeformResult, self_intersecting_pairs (k, 2) int64)``.
+    """
+    from .features import QEFTargets
+    from .optim import deform
+    from .quality import self_intersections
+
+    q = QEFTargets(vertices, faces, cell_size=template.cell_size, closest=closest, device=device,
+                   **qef_args).bind(template)
+    if relaxation_weights is not None:
+        q.relaxation_weights = relaxation_weights
+    best = None
+    for _ in range(1 + max(int(retries), 0)):
+        res = deform(template, q, config=config, device=device, seed=seed, callback=callback,
+                     start_points=result.points, first_step=max(config.steps - int(steps), 0))
+        si = res.self_intersections
+        if si is None:
+            si = self_intersections(res.points, template.surface_faces)
+        if best is None or len(si) < len(best[1]):
+            best = (res, si)
+        # a fold: the vertices of the crossing triangles (and their ring) keep the plain closest point
+        if len(best[1]) == 0 or q.release(si.ravel()) == 0:
+            break
+    return best
+
+
+#: QEF stage of :func:`fit_surface` (``None``: off); keyword arguments of :func:`qef_stage`.
+QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 20}
+
+
 def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, seed: int = 0, callback=None,
-                retries: int = 1, fallback: bool = True):
+                retries: int = 1, fallback: bool = True, qef=QEF_STAGE):
     """Fit a flip-free tet mesh of ``grid`` to ``(vertices, faces)`` closely: the whole close-fit stage.
 
     :func:`fit_template` (peeled template, feature targets), then :func:`deform_fitted` with ``config``
-    (default :func:`fit_config`).  If the surface still self-intersects and ``fallback`` is set, the
+    (default :func:`fit_config`).  With ``qef`` (default :data:`QEF_STAGE`; ``None``: off) the fit runs
+    without its snap, then :func:`qef_stage` (``qef`` holds its keyword arguments, plus ``main_steps``:
+    the steps of the first run): the last steps again toward the input's tangent planes and the snap;
+    if that surface self-intersects, :func:`deform_fitted` with the snap runs too and the one with fewer
+    pairs is kept (Chamfer 1.25e-3 -> 8.0e-4 on 14 meshes, ``benchmarks/fidelity.py``).  If the surface still self-intersects and ``fallback`` is set, the
     plain stage (``voxels_to_tets`` + closest points + ``DeformConfig()``, the mesher before issue 13)
     runs too and the one with fewer self-intersecting pairs is kept (the fit on a tie).
 
@@ -429,8 +474,26 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
     from .quality import self_intersections
 
     template, targets = fit_template(grid, vertices, faces, device=device)
-    res, si, runs = deform_fitted(template, targets, config=config if config is not None else fit_config(),
-                                  device=device, seed=seed, callback=callback, retries=retries)
+    cfg = config if config is not None else fit_config()
+    if qef is not None:
+        # the fit without its snap, then the QEF stage (a few more steps toward the tangent planes, the snap)
+        qargs = dict(qef)
+        main_steps = int(qargs.pop("main_steps", cfg.steps))
+        r1, _, runs = deform_fitted(template, targets, config=cfg.replace(snap_final=False, steps=main_steps),
+                                    device=device, seed=seed, callback=callback, retries=retries)
+        res, si = qef_stage(template, r1, vertices, faces, config=cfg.replace(steps=main_steps), device=device,
+                            seed=seed, callback=callback, closest=getattr(targets, "closest", targets),
+                            relaxation_weights=getattr(targets, "relaxation_weights", None), **qargs)
+        runs += 1
+        if len(si):  # folded: the pin-releasing re-runs of the fit with its own snap, the better one kept
+            r2, si2, runs2 = deform_fitted(template, targets, config=cfg, device=device, seed=seed,
+                                           callback=callback, retries=retries)
+            runs += runs2
+            if len(si2) < len(si):
+                res, si = r2, si2
+    else:
+        res, si, runs = deform_fitted(template, targets, config=cfg, device=device, seed=seed, callback=callback,
+                                      retries=retries)
     if len(si) and fallback:
         plain = voxels_to_tets(grid)
         r0 = deform(plain, SurfaceClosestPoint(vertices, faces, device=device), config=DeformConfig(), device=device,
