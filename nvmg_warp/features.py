@@ -95,9 +95,6 @@ class QEFTargets:
         row[sv] = np.arange(len(sv))
         self.surface_faces = row[np.asarray(template.surface_faces, dtype=np.int64)]  # in surface-row indices
         self.rows = len(sv)
-        fr = self.surface_faces
-        e = np.concatenate([fr[:, [0, 1]], fr[:, [1, 2]], fr[:, [2, 0]]])
-        self._edges = np.unique(np.concatenate([e, e[:, ::-1]]), axis=0)  # directed surface edges (rows)
         n = int(min(max(self.samples_per_vertex * len(sv), 2000), 500_000))
         self.samples, fi = sample_surface(self.vertices, self.faces, n, seed=self.seed, return_faces=True)
         self.sample_normals = face_normals(self.vertices, self.faces)[fi]
@@ -150,17 +147,9 @@ class QEFTargets:
         ln = np.linalg.norm(move, axis=1)
         cap = self.max_move * self.cell
         move *= np.minimum(1.0, cap / np.maximum(ln, 1e-300))[:, None]
-        out = c + move
-        if self.plain is not None and len(self.plain) == S and self.plain.any():
-            # released rows (a fold): the closest point of their neighbours' mean, which unfolds a fan
-            e = self._edges
-            nb = np.zeros((S, 3))
-            deg = np.bincount(e[:, 0], minlength=S).astype(np.float64)
-            for k in range(3):
-                nb[:, k] = np.bincount(e[:, 0], x[e[:, 1], k], minlength=S)
-            rows = np.flatnonzero(self.plain & (deg > 0))
-            out[rows] = self.closest(nb[rows] / deg[rows, None])
-        return out
+        if self.plain is not None and len(self.plain) == S:
+            move[self.plain] = 0.0  # released rows (a fold): the plain closest point
+        return c + move
 
     def release(self, faces_rows: np.ndarray) -> int:
         """Give the vertices of the surface triangles ``faces_rows`` (k,) and their neighbours the plain closest point.
