@@ -148,26 +148,20 @@ def eval_tet_distortion_energy_grad(
         wp.atomic_add(grad_out, i3, gd)
 
 
-@wp.kernel
-def eval_tet_barrier_distortion_energy_grad(
-    # inputs:
+@wp.func
+def tet_barrier_distortion(
+    t: int,
     points: wp.array[wp.vec3],
     tets: wp.array2d[wp.int32],
     rest_inverse: wp.array[wp.mat33],
     v0: float,
     weight_barrier: float,
     weight_distortion: float,
-    # outputs:
     barrier_energy_out: wp.array[float],
     distortion_energy_out: wp.array[float],
     grad_out: wp.array[wp.vec3],
 ):
-    """Both per-tet terms in one pass (one load of the tet).
-
-    The orientation barrier ``weight_barrier * l(det)`` of :mod:`nvmg_warp.kernels.barrier` and
-    ``weight_distortion * amips(J)``; gradients added to ``grad_out``.
-    """
-    t = wp.tid()
+    """Tet ``t`` of :func:`eval_tet_barrier_distortion_energy_grad` (shared with the scheduled kernel)."""
     i0 = tets[t, 0]
     i1 = tets[t, 1]
     i2 = tets[t, 2]
@@ -192,6 +186,55 @@ def eval_tet_barrier_distortion_energy_grad(
     wp.atomic_add(grad_out, i1, gb)
     wp.atomic_add(grad_out, i2, gc)
     wp.atomic_add(grad_out, i3, gd)
+
+
+@wp.kernel
+def eval_tet_barrier_distortion_energy_grad(
+    # inputs:
+    points: wp.array[wp.vec3],
+    tets: wp.array2d[wp.int32],
+    rest_inverse: wp.array[wp.mat33],
+    v0: float,
+    weight_barrier: float,
+    weight_distortion: float,
+    # outputs:
+    barrier_energy_out: wp.array[float],
+    distortion_energy_out: wp.array[float],
+    grad_out: wp.array[wp.vec3],
+):
+    """Both per-tet terms in one pass (one load of the tet).
+
+    The orientation barrier ``weight_barrier * l(det)`` of :mod:`nvmg_warp.kernels.barrier` and
+    ``weight_distortion * amips(J)``; gradients added to ``grad_out``.
+    """
+    tet_barrier_distortion(wp.tid(), points, tets, rest_inverse, v0, weight_barrier, weight_distortion,
+                           barrier_energy_out, distortion_energy_out, grad_out)
+
+
+@wp.kernel
+def eval_tet_barrier_distortion_energy_grad_sched(
+    # inputs:
+    points: wp.array[wp.vec3],
+    tets: wp.array2d[wp.int32],
+    rest_inverse: wp.array[wp.mat33],
+    schedule: wp.array2d[float],
+    step: wp.array[wp.int32],
+    v0_column: int,
+    weight_barrier: float,
+    weight_distortion: float,
+    # outputs:
+    barrier_energy_out: wp.array[float],
+    distortion_energy_out: wp.array[float],
+    grad_out: wp.array[wp.vec3],
+):
+    """:func:`eval_tet_barrier_distortion_energy_grad` with ``v0 = schedule[step[0], v0_column]`` read on the device.
+
+    A CUDA graph freezes a launch's scalar arguments: a step that replays must read what changes from
+    step to step (here the barrier threshold) from memory.
+    """
+    v0 = schedule[step[0], v0_column]
+    tet_barrier_distortion(wp.tid(), points, tets, rest_inverse, v0, weight_barrier, weight_distortion,
+                           barrier_energy_out, distortion_energy_out, grad_out)
 
 
 def launch_tet_barrier_distortion_energy_grad(points: wp.array, tets: wp.array, rest_inverse: wp.array, v0: float,

@@ -13,6 +13,29 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.func
+def projection_element(
+    s: int,
+    points: wp.array[wp.vec3],
+    surface_vertices: wp.array[wp.int32],
+    targets: wp.array[wp.vec3],
+    noise: wp.array[wp.vec3],
+    noise_scale: float,
+    eps: float,
+    weight: float,
+    compute_grad: int,
+    energy_out: wp.array[float],
+    grad_out: wp.array[wp.vec3],
+):
+    """Surface vertex ``s`` of :func:`eval_projection_energy_grad` (shared with the scheduled kernel)."""
+    i = surface_vertices[s]
+    r = points[i] - targets[s] + noise_scale * noise[s]
+    q = wp.sqrt(wp.dot(r, r) + eps * eps)
+    energy_out[s] = weight * (q - eps)
+    if compute_grad != 0:
+        wp.atomic_add(grad_out, i, (weight / q) * r)
+
+
 @wp.kernel
 def eval_projection_energy_grad(
     # inputs:
@@ -29,13 +52,30 @@ def eval_projection_energy_grad(
     grad_out: wp.array[wp.vec3],
 ):
     """Per surface vertex energy ``weight * (sqrt(||v - h + k n||^2 + eps^2) - eps)``."""
-    s = wp.tid()
-    i = surface_vertices[s]
-    r = points[i] - targets[s] + noise_scale * noise[s]
-    q = wp.sqrt(wp.dot(r, r) + eps * eps)
-    energy_out[s] = weight * (q - eps)
-    if compute_grad != 0:
-        wp.atomic_add(grad_out, i, (weight / q) * r)
+    projection_element(wp.tid(), points, surface_vertices, targets, noise, noise_scale, eps, weight, compute_grad,
+                       energy_out, grad_out)
+
+
+@wp.kernel
+def eval_projection_energy_grad_sched(
+    # inputs:
+    points: wp.array[wp.vec3],
+    surface_vertices: wp.array[wp.int32],
+    targets: wp.array[wp.vec3],
+    noise: wp.array[wp.vec3],
+    schedule: wp.array2d[float],
+    step: wp.array[wp.int32],
+    weight_column: int,
+    noise_column: int,
+    eps: float,
+    # outputs:
+    energy_out: wp.array[float],
+    grad_out: wp.array[wp.vec3],
+):
+    """:func:`eval_projection_energy_grad` (gradient on) with weight and noise scale read from ``schedule[step[0]]``."""
+    c = step[0]
+    projection_element(wp.tid(), points, surface_vertices, targets, noise, schedule[c, noise_column], eps,
+                       schedule[c, weight_column], 1, energy_out, grad_out)
 
 
 def launch_projection_energy_grad(points: wp.array, surface_vertices: wp.array, targets: wp.array,
@@ -73,6 +113,20 @@ def eval_gaussian_noise(
     """Standard normal 3-vectors, one per element; stream ``seed``, element ``i`` at offset ``i``."""
     i = wp.tid()
     state = wp.rand_init(seed, i)
+    noise_out[i] = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state))
+
+
+@wp.kernel
+def eval_gaussian_noise_sched(
+    # inputs:
+    seeds: wp.array[wp.int32],
+    step: wp.array[wp.int32],
+    # outputs:
+    noise_out: wp.array[wp.vec3],
+):
+    """:func:`eval_gaussian_noise` of stream ``seeds[step[0]]`` (the seed read on the device)."""
+    i = wp.tid()
+    state = wp.rand_init(seeds[step[0]], i)
     noise_out[i] = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state))
 
 

@@ -7,6 +7,34 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.func
+def adam_element(
+    i: int,
+    g: wp.vec3,
+    beta1: float,
+    beta2: float,
+    bias1: float,
+    bias2: float,
+    lr: float,
+    eps: float,
+    m_out: wp.array[wp.vec3],
+    v_out: wp.array[wp.vec3],
+    direction_out: wp.array[wp.vec3],
+):
+    """Adam moments and step of row ``i`` for gradient ``g`` (shared by the Adam kernels)."""
+    m = beta1 * m_out[i] + (1.0 - beta1) * g
+    v = beta2 * v_out[i] + (1.0 - beta2) * wp.cw_mul(g, g)
+    m_out[i] = m
+    v_out[i] = v
+    mh = m / bias1
+    vh = v / bias2
+    direction_out[i] = wp.vec3(
+        -lr * mh[0] / (wp.sqrt(vh[0]) + eps),
+        -lr * mh[1] / (wp.sqrt(vh[1]) + eps),
+        -lr * mh[2] / (wp.sqrt(vh[2]) + eps),
+    )
+
+
 @wp.kernel
 def eval_adam_direction(
     # inputs:
@@ -24,18 +52,40 @@ def eval_adam_direction(
 ):
     """Update the Adam moments in place and write the (unclamped) step ``-lr m^ / (sqrt(v^) + eps)``."""
     i = wp.tid()
-    g = grad[i]
-    m = beta1 * m_out[i] + (1.0 - beta1) * g
-    v = beta2 * v_out[i] + (1.0 - beta2) * wp.cw_mul(g, g)
-    m_out[i] = m
-    v_out[i] = v
-    mh = m / bias1
-    vh = v / bias2
-    direction_out[i] = wp.vec3(
-        -lr * mh[0] / (wp.sqrt(vh[0]) + eps),
-        -lr * mh[1] / (wp.sqrt(vh[1]) + eps),
-        -lr * mh[2] / (wp.sqrt(vh[2]) + eps),
-    )
+    adam_element(i, grad[i], beta1, beta2, bias1, bias2, lr, eps, m_out, v_out, direction_out)
+
+
+@wp.kernel
+def eval_adam_direction_sched(
+    # inputs:
+    grad: wp.array[wp.vec3],
+    schedule: wp.array2d[float],
+    step: wp.array[wp.int32],
+    lr_column: int,
+    bias1_column: int,
+    bias2_column: int,
+    beta1: float,
+    beta2: float,
+    eps: float,
+    # outputs:
+    m_out: wp.array[wp.vec3],
+    v_out: wp.array[wp.vec3],
+    direction_out: wp.array[wp.vec3],
+):
+    """:func:`eval_adam_direction` with the step size and bias corrections read from ``schedule[step[0]]``."""
+    i = wp.tid()
+    c = step[0]
+    adam_element(i, grad[i], beta1, beta2, schedule[c, bias1_column], schedule[c, bias2_column],
+                 schedule[c, lr_column], eps, m_out, v_out, direction_out)
+
+
+@wp.kernel
+def eval_advance_step(
+    # outputs:
+    step: wp.array[wp.int32],
+):
+    """``step[0] += 1`` (the schedule row of a replayed graph's next step)."""
+    step[0] = step[0] + 1
 
 
 @wp.kernel
@@ -56,18 +106,7 @@ def eval_adam_direction_sum(
 ):
     """:func:`eval_adam_direction` of the gradient ``grad + grad2`` (two CPU threads' partial gradients)."""
     i = wp.tid()
-    g = grad[i] + grad2[i]
-    m = beta1 * m_out[i] + (1.0 - beta1) * g
-    v = beta2 * v_out[i] + (1.0 - beta2) * wp.cw_mul(g, g)
-    m_out[i] = m
-    v_out[i] = v
-    mh = m / bias1
-    vh = v / bias2
-    direction_out[i] = wp.vec3(
-        -lr * mh[0] / (wp.sqrt(vh[0]) + eps),
-        -lr * mh[1] / (wp.sqrt(vh[1]) + eps),
-        -lr * mh[2] / (wp.sqrt(vh[2]) + eps),
-    )
+    adam_element(i, grad[i] + grad2[i], beta1, beta2, bias1, bias2, lr, eps, m_out, v_out, direction_out)
 
 
 @wp.kernel

@@ -79,6 +79,10 @@ class DeformResult:
         loop_seconds: Of which the ``steps`` optimisation steps, device synchronised [s].
         self_intersections: Self-intersecting surface triangle pairs of ``points``, (k, 2) int64, when the
             quality-kept snap already counted them (else None).
+        graph: How the steps ran: ``"cuda-graph"`` (one step captured, replayed), ``"scheduled"`` (the same
+            device-scheduled launches, not captured), ``"threads"`` (two CPU threads) or ``"serial"``.
+        snap_seconds: Of ``seconds``, the final snap [s].
+        check_seconds: Of ``seconds``, reading the points back and the float64 det check [s].
     """
 
     points: np.ndarray
@@ -89,6 +93,9 @@ class DeformResult:
     setup_seconds: float = 0.0
     loop_seconds: float = 0.0
     self_intersections: np.ndarray | None = None
+    graph: str = "serial"
+    snap_seconds: float = 0.0
+    check_seconds: float = 0.0
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -639,6 +646,96 @@ def _parallel_step(prob: DeformProblem, cfg: DeformConfig, closest_point, step: 
     return alpha, terms, k_cells, lr, min_det, xs, h
 
 
+#: Columns of the device-side schedule of :func:`_scheduled_loop`.
+_SCHED_W_PROJ, _SCHED_NOISE, _SCHED_V0, _SCHED_LR, _SCHED_BIAS1, _SCHED_BIAS2 = range(6)
+_ADAM_BETA1, _ADAM_BETA2 = 0.9, 0.999
+
+
+def _scheduled_loop(prob: DeformProblem, cfg: DeformConfig, closest_point, first_step: int, seed: int, *,
+                    capture: bool) -> str:
+    """Steps ``first_step .. steps - 1`` with every per-step scalar read from a device schedule.
+
+    Row ``i`` of a (n, 6) float32 table holds step ``first_step + i``'s data weight, noise scale [cells],
+    barrier threshold, Adam step size and bias corrections (the values the plain loop passes as launch
+    arguments, so the results are the same bit for bit); a (n,) int32 table its noise seed; a device
+    counter, advanced by the step's last kernel, picks the row.  The x/x_trial swap becomes a device copy
+    so every step launches the same arrays.  With ``capture`` (CUDA) the first step runs directly (its
+    closest-point search is not warm-started), the second is captured once in a CUDA graph and replayed
+    for every later step; if capturing fails (a target source that reads back to the host) the steps run
+    directly.  Returns the mode, ``"cuda-graph"`` or ``"scheduled"``.
+    """
+    c = cfg
+    steps = list(range(first_step, cfg.steps))
+    table = np.zeros((len(steps), 6), dtype=np.float32)
+    seeds = np.zeros(len(steps), dtype=np.int32)
+    for i, step in enumerate(steps):
+        j = step - first_step + 1
+        table[i] = (cfg.weight_projection_at(step), cfg.noise_scale(step) * prob.extent, cfg.barrier_v0_ratio_at(step),
+                    cfg.learning_rate_at(step), 1.0 - _ADAM_BETA1**j, 1.0 - _ADAM_BETA2**j)
+        seeds[i] = _step_seed(seed, step) & 0x7FFFFFFF
+    dev = prob.device
+    sched = wp.array(table, dtype=float, device=dev)
+    sched_seeds = wp.array(seeds, dtype=wp.int32, device=dev)
+    counter = wp.zeros(1, dtype=wp.int32, device=dev)
+    S = len(prob.surface_vertices_np)
+    prob.noise_k = float("nan")  # the schedule holds it
+    relax = cfg.relaxation > 0 and S > 0
+    q_points, q_ids = (prob.queries, prob.query_ids) if relax else (prob.x, prob.surface_vertices)
+
+    def one_step(hinted: bool) -> None:
+        x = prob.x
+        if relax:
+            projection.launch_relaxed_queries(x, prob.surface_vertices, prob.off_s, prob.nb_s, cfg.relaxation,
+                                              prob.relaxation_weights, prob.queries)
+        closest_point.device_targets(q_points, q_ids, prob.cell_size, prob.center, prob.targets, hinted=hinted)
+        prob.grad.zero_()
+        if S:
+            wp.launch(projection.eval_gaussian_noise_sched, dim=S, inputs=[sched_seeds, counter], outputs=[prob.noise],
+                      device=dev)
+            wp.launch(projection.eval_projection_energy_grad_sched, dim=S,
+                      inputs=[x, prob.surface_vertices, prob.targets, prob.noise, sched, counter, _SCHED_W_PROJ,
+                              _SCHED_NOISE, float(c.projection_eps)],
+                      outputs=[prob.e["projection"], prob.grad], device=dev)
+        smoothness.launch_laplacian_edge_energy_grad(x, prob.off_v, prob.nb_v, c.weight_laplacian * c.laplacian_alpha,
+                                                     c.weight_edge, prob.e["laplacian_volume"], prob.e["edge_rows"],
+                                                     prob.grad)
+        prob.surface_terms(x, prob.grad, projection_term=False)
+        wp.launch(distortion.eval_tet_barrier_distortion_energy_grad_sched, dim=prob.tet_count,
+                  inputs=[x, prob.tets, prob.rest_inverse, sched, counter, _SCHED_V0, float(c.weight_orientation),
+                          float(c.weight_distortion)],
+                  outputs=[prob.e["orientation"], prob.e["distortion"], prob.grad], device=dev)
+        wp.launch(update.eval_adam_direction_sched, dim=prob.vertex_count,
+                  inputs=[prob.grad, sched, counter, _SCHED_LR, _SCHED_BIAS1, _SCHED_BIAS2, _ADAM_BETA1, _ADAM_BETA2,
+                          1e-8],
+                  outputs=[prob.m, prob.v, prob.direction], device=dev)
+        if c.flip_guard:
+            barrier.launch_tet_step_bound(x, prob.direction, prob.tets, c.keep_fraction, 1.0, prob.alpha,
+                                          det_floor=c.min_det_ratio)
+        else:
+            prob.alpha.fill_(1.0)
+        update.launch_axpy_min2(x, prob.direction, prob.alpha, prob.x_trial)
+        wp.copy(x, prob.x_trial)
+        wp.launch(update.eval_advance_step, dim=1, inputs=[], outputs=[counter], device=dev)
+
+    one_step(False)
+    rest = len(steps) - 1
+    if not capture or rest == 0:
+        for _ in range(rest):
+            one_step(True)
+        return "scheduled"
+    try:
+        with wp.ScopedCapture(device=dev) as cap:
+            one_step(True)
+    except Exception:  # a launch that cannot be captured (host work in the targets): run the steps directly
+        wp.synchronize_device(dev)
+        for _ in range(rest):
+            one_step(True)
+        return "scheduled"
+    for _ in range(rest):
+        wp.capture_launch(cap.graph)
+    return "cuda-graph"
+
+
 def _step_seed(seed: int, step: int) -> int:
     """Noise stream of one step: distinct per (seed, step), reproducible, int32."""
     return (int(seed) * 1_000_003 + int(step) * 7919 + 12345) % 2_147_483_647
@@ -718,7 +815,7 @@ def gradient_check(problem: DeformProblem, *, eps: float = 1e-3, seed: int = 0,
 def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, config: DeformConfig | None = None,
            device=None, seed: int = 0, callback: Callable[[IterLog], None] | None = None,
            check_gradients: bool = False, start_points: np.ndarray | None = None,
-           first_step: int = 0, threads: int | None = None) -> DeformResult:
+           first_step: int = 0, threads: int | None = None, graph: bool | None = None) -> DeformResult:
     """Deform a voxel template so its surface vertices reach the target surface without any flip.
 
     Args:
@@ -742,6 +839,12 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         threads: CPU threads of the step loop on a CPU device: 2 splits every step's kernels over two
             threads (the same steps up to float32 summation order of the gradient); ``None``: 2 when the
             machine has 2 or more cores, unless ``NVMG_DEFORM_THREADS`` says otherwise.  Ignored on a GPU.
+        graph: Run the steps from a device-side schedule (every per-step scalar read from device memory, the
+            step counter advanced by a kernel) so that one step captured in a CUDA graph replays as every
+            later step: the same launches and results as the plain loop, without a host launch per kernel.
+            ``None``: on a CUDA device when the targets answer there and neither ``callback`` nor
+            ``check_gradients`` asks for host work per step; ``True`` also on the CPU (the scheduled
+            launches run directly; what tests compare); ``False``: the plain loop.
 
     Returns:
         :class:`DeformResult` with the deformed points [input frame], float64, every tet det > 0.
@@ -772,9 +875,14 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
     if n_threads >= 2:
         # the worker also takes half the closest-point queries when they split; else main runs them all
         prob.split_blocks(0.5 if split_targets or not on_device else 0.75)
+    scheduled = (graph is not False and on_device and callback is None and not check_gradients
+                 and cfg.steps > first_step and (graph or prob.device.is_cuda))
+    mode = "threads" if n_threads >= 2 else "serial"
     wp.synchronize_device(prob.device)
     t_loop = time.perf_counter()
-    for step in range(first_step, cfg.steps):
+    if scheduled:
+        mode = _scheduled_loop(prob, cfg, closest_point, first_step, seed, capture=prob.device.is_cuda)
+    for step in range(first_step, cfg.steps if not scheduled else first_step):
         if n_threads >= 2 and not (check_gradients and step == first_step):
             alpha, terms, k_cells, lr, min_det, xs, h = _parallel_step(prob, cfg, closest_point, step, first_step, seed,
                                                                       on_device, split_targets, callback is not None)
@@ -830,6 +938,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
     wp.synchronize_device(prob.device)
     loop_s = time.perf_counter() - t_loop
     prob.final_self_intersections = None
+    t_snap = time.perf_counter()
     if cfg.snap_final and S:
         xs = prob.surface_points_world()
         h = np.asarray(closest_point(xs), dtype=np.float64)  # host path: the snap runs once
@@ -840,6 +949,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         else:
             prob.direction.assign(dloc)
             prob.snap(prob.direction, rounds=cfg.snap_rounds)
+    t_check = time.perf_counter()
     out = prob.points_world()
     d = _dets64(prob.to_local(out), np.asarray(tets, dtype=np.int64))
     # pragma: no cover below - guarded by the step bound; only float32 -> float64 round-off could trip it
@@ -848,4 +958,5 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         raise InvertedTetError(f"{bad.size} tets inverted after deformation", indices=bad)
     return DeformResult(points=out, history=history, min_det_ratio=float(d.min()), gradient_check=grad_report,
                         seconds=time.perf_counter() - t_start, setup_seconds=t_loop - t_start, loop_seconds=loop_s,
-                        self_intersections=prob.final_self_intersections)
+                        self_intersections=prob.final_self_intersections, graph=mode,
+                        snap_seconds=t_check - t_snap, check_seconds=time.perf_counter() - t_check)

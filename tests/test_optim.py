@@ -204,3 +204,21 @@ def test_setup_topology_matches_reference(ball):
     fe = face_edges(tpl.surface_faces)
     ref = np.unique(np.sort(tpl.surface_faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1), axis=0)
     assert np.array_equal(fe, ref)
+
+
+def test_scheduled_steps_match_plain_loop(ball):
+    """The device-scheduled step (what a CUDA graph replays) gives the plain loop's points bit for bit.
+
+    Every per-step scalar (data weight, noise scale and seed, barrier threshold, Adam step and bias corrections) is
+    read from a device table instead of passed at launch; on the CPU those launches run directly.  Also with
+    tangential relaxation and a continuation (``start_points``, ``first_step``)."""
+    tpl, cp, _ = ball
+    cfg = DeformConfig(steps=12)
+    plain = deform(tpl, cp, config=cfg, device="cpu", threads=1, graph=False)
+    sched = deform(tpl, cp, config=cfg, device="cpu", threads=1, graph=True)
+    assert plain.graph == "serial" and sched.graph == "scheduled"
+    assert np.array_equal(plain.points, sched.points)
+    relaxed = cfg.replace(relaxation=0.5)
+    a = deform(tpl, cp, config=relaxed, device="cpu", threads=1, graph=False, start_points=plain.points, first_step=6)
+    b = deform(tpl, cp, config=relaxed, device="cpu", graph=True, start_points=plain.points, first_step=6)
+    assert np.array_equal(a.points, b.points) and (_dets(b.points, tpl.mesh.tets) > 0).all()
