@@ -38,6 +38,46 @@ def eval_tet_det(
 
 
 @wp.kernel
+def eval_tet_det64(
+    # inputs:
+    points: wp.array[wp.vec3d],
+    tets: wp.array2d[wp.int32],
+    center: wp.vec3d,
+    scale: wp.float64,
+    # outputs:
+    det_out: wp.array[wp.float64],
+):
+    """Float64 ``det[b - a, c - a, d - a]`` of every tet at the points ``(p - center) / scale``.
+
+    The same float64 operations as numpy's ``(p - center) / scale`` then ``dot(b - a, cross(c - a, d - a))``
+    (the final check of a deformation: its sign is what counts).
+    """
+    t = wp.tid()
+    a = (points[tets[t, 0]] - center) / scale
+    b = (points[tets[t, 1]] - center) / scale
+    c = (points[tets[t, 2]] - center) / scale
+    d = (points[tets[t, 3]] - center) / scale
+    det_out[t] = wp.dot(b - a, wp.cross(c - a, d - a))
+
+
+def launch_tet_det64(points: wp.array, tets: wp.array, center, scale: float, det_out: wp.array, *,
+                     device=None) -> None:
+    """Launch :func:`eval_tet_det64`.
+
+    Args:
+        points: Vertex positions, shape (vertex_count,), wp.vec3d (float64).
+        tets: Vertex indices, shape (tet_count, 4), wp.int32.
+        center: Subtracted from every point first, 3 floats.
+        scale: Then divided by this (> 0).
+        det_out: Output dets, shape (tet_count,), wp.float64.
+        device: Warp device; defaults to ``points.device``.
+    """
+    wp.launch(eval_tet_det64, dim=tets.shape[0],
+              inputs=[points, tets, wp.vec3d(*[float(c) for c in center]), wp.float64(scale)], outputs=[det_out],
+              device=device or points.device)
+
+
+@wp.kernel
 def eval_tet_barrier_energy(
     # inputs:
     points: wp.array[wp.vec3],

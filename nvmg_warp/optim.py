@@ -200,7 +200,10 @@ class DeformProblem:
         self.center = 0.5 * (p.min(axis=0) + p.max(axis=0))
         self.extent = float(np.max(p.max(axis=0) - p.min(axis=0))) / self.cell_size  # cells
         x = (p - self.center) / self.cell_size
-        d0 = _dets64(x, t)
+        if t.min() < 0 or t.max() >= len(p):
+            raise InvalidMeshError(f"tets: vertex indices must be in [0, {len(p)}), got [{t.min()}, {t.max()}]")
+        self.tets = wp.array(np.ascontiguousarray(t, dtype=np.int32), dtype=wp.int32, device=self.device)
+        d0 = self.dets64(x)
         if not (d0 > 0).all():
             bad = np.flatnonzero(~(d0 > 0))
             raise InvertedTetError(f"template has {bad.size} non-positive tets (first {int(bad[0])})", indices=bad)
@@ -216,7 +219,6 @@ class DeformProblem:
         i32_2d = lambda a: wp.array(  # noqa: E731
             np.ascontiguousarray(a, dtype=np.int32).reshape(-1, a.shape[1] if a.ndim == 2 else 1),
             dtype=wp.int32, device=dev)
-        self.tets = i32_2d(t)
         self.edges = i32_2d(edges)
         self.faces = i32_2d(f.reshape(-1, 3))
         self.pairs = i32_2d(pairs.reshape(-1, 2))
@@ -256,6 +258,17 @@ class DeformProblem:
         self.v0 = config.barrier_v0_ratio  # the template's cell det is 1 in cell units; scheduled by deform()
         self.weight_projection = config.weight_projection
         self.noise_k = 0.0
+
+    def dets64(self, points: np.ndarray, center=(0.0, 0.0, 0.0), scale: float = 1.0) -> np.ndarray:
+        """Float64 det of every tet at ``(points - center) / scale`` ((V, 3) float64), shape (T,), on the device.
+
+        A Warp float64 kernel (one pass, no (T, 3) temporaries); the same float64 operations as
+        :func:`_dets64` on ``(points - center) / scale``.
+        """
+        p = wp.array(np.ascontiguousarray(points, dtype=np.float64), dtype=wp.vec3d, device=self.device)
+        out = wp.empty(self.tets.shape[0], dtype=wp.float64, device=self.device)
+        barrier.launch_tet_det64(p, self.tets, center, scale, out)
+        return out.numpy()
 
     # -- frames -------------------------------------------------------------------------------------
     def to_world(self, x_local: np.ndarray) -> np.ndarray:
@@ -858,7 +871,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
     prob = DeformProblem(points, tets, sfaces, svert, cell, cfg, device)
     if start_points is not None:
         xs0 = prob.to_local(np.asarray(start_points, dtype=np.float64))
-        if xs0.shape != (prob.vertex_count, 3) or not (_dets64(xs0, np.asarray(tets, dtype=np.int64)) > 0).all():
+        if xs0.shape != (prob.vertex_count, 3) or not (prob.dets64(xs0) > 0).all():
             raise InvertedTetError("start_points: expected (V, 3) positions with every tet positive")
         prob.x.assign(xs0.astype(np.float32))
     first_step = min(max(int(first_step), 0), cfg.steps)
@@ -951,7 +964,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
             prob.snap(prob.direction, rounds=cfg.snap_rounds)
     t_check = time.perf_counter()
     out = prob.points_world()
-    d = _dets64(prob.to_local(out), np.asarray(tets, dtype=np.int64))
+    d = prob.dets64(out, prob.center, prob.cell_size)  # float64, on the final (input-frame) points
     # pragma: no cover below - guarded by the step bound; only float32 -> float64 round-off could trip it
     if cfg.flip_guard and not (d > 0).all():  # pragma: no cover
         bad = np.flatnonzero(~(d > 0))

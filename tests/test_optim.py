@@ -222,3 +222,22 @@ def test_scheduled_steps_match_plain_loop(ball):
     a = deform(tpl, cp, config=relaxed, device="cpu", threads=1, graph=False, start_points=plain.points, first_step=6)
     b = deform(tpl, cp, config=relaxed, device="cpu", graph=True, start_points=plain.points, first_step=6)
     assert np.array_equal(a.points, b.points) and (_dets(b.points, tpl.mesh.tets) > 0).all()
+
+
+def test_float64_det_check_matches_numpy(ball):
+    """The device float64 det (final flip check) equals numpy's float64 dets of the same points (to round-off)."""
+    from nvmg_warp.optim import DeformProblem, _dets64
+
+    tpl, _, _ = ball
+    prob = DeformProblem(tpl.mesh.points, tpl.mesh.tets, tpl.surface_faces, tpl.surface_vertices, 1.0,
+                         DeformConfig(), "cpu")
+    rng = np.random.default_rng(1)
+    p = tpl.mesh.points * 3.7 + 1e3 + rng.uniform(-0.1, 0.1, tpl.mesh.points.shape)  # far from the origin
+    center, scale = p.mean(axis=0), 3.7
+    ref = _dets64((p - center) / scale, tpl.mesh.tets.astype(np.int64))
+    got = prob.dets64(p, center, scale)
+    assert got.dtype == np.float64 and np.allclose(got, ref, rtol=1e-12, atol=1e-12)
+    flipped = p.copy()
+    t0 = tpl.mesh.tets[0]
+    flipped[t0[0]] = 2 * flipped[t0[1:]].mean(axis=0) - flipped[t0[0]]  # mirror a vertex through its face
+    assert prob.dets64(flipped, center, scale)[0] < 0
