@@ -108,14 +108,24 @@ def neighbor_csr(edges: np.ndarray, rows: np.ndarray, vertex_count: int) -> tupl
     Each row's neighbours ascend.  One (SIMD) sort of int64 keys ``row * V + neighbour`` instead of a lexsort.
     """
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-    src = np.concatenate([e[:, 0], e[:, 1]])
-    dst = np.concatenate([e[:, 1], e[:, 0]])
-    row_of = np.full(vertex_count, -1, dtype=np.int64)
-    row_of[rows] = np.arange(len(rows))
-    r = row_of[src]
-    keep = r >= 0
     n = max(int(vertex_count), 1)
-    key = np.sort(r[keep] * n + dst[keep])
+    rows = np.asarray(rows, dtype=np.int64)
+    E = len(e)
+    if len(rows) == vertex_count and (len(rows) == 0 or (rows[0] == 0 and (np.diff(rows) == 1).all())):
+        key = np.zeros(2 * E, dtype=np.int64)  # every vertex is a row: no row mapping
+        np.multiply(e[:, 0], n, out=key[:E])
+        key[:E] += e[:, 1]
+        np.multiply(e[:, 1], n, out=key[E:])
+        key[E:] += e[:, 0]
+    else:
+        src = np.concatenate([e[:, 0], e[:, 1]])
+        dst = np.concatenate([e[:, 1], e[:, 0]])
+        row_of = np.full(vertex_count, -1, dtype=np.int64)
+        row_of[rows] = np.arange(len(rows))
+        r = row_of[src]
+        keep = r >= 0
+        key = r[keep] * n + dst[keep]
+    key.sort()
     counts = np.bincount(key // n, minlength=len(rows))
     offsets = np.zeros(len(rows) + 1, dtype=np.int64)
     np.cumsum(counts, out=offsets[1:])
@@ -123,19 +133,33 @@ def neighbor_csr(edges: np.ndarray, rows: np.ndarray, vertex_count: int) -> tupl
 
 
 def tet_edges(tets: np.ndarray, vertex_count: int | None = None) -> np.ndarray:
-    """:func:`nvmg_warp.mesh.unique_edges` (same rows, same order) by one sort of int64 edge keys."""
+    """:func:`nvmg_warp.mesh.unique_edges` (same rows, same order) by one sort of int64 edge keys.
+
+    The keys ``min * V + max`` of the 6 edges of every tet are written column by column into one (6T,)
+    array (no (T, 6, 2) temporaries: 460 MB at 128^3), sorted (numpy's SIMD sort) and deduplicated.
+    """
     from .mesh import TET_EDGES
 
-    t = np.asarray(tets, dtype=np.int64)
+    t = np.asarray(tets)
     if len(t) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     n = int(vertex_count) if vertex_count is not None else int(t.max()) + 1
-    e = t[:, TET_EDGES].reshape(-1, 2)
-    key = np.sort(np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1]))
-    first = np.ones(len(key), dtype=bool)
-    first[1:] = key[1:] != key[:-1]
+    T = len(t)
+    key = np.zeros(6 * T, dtype=np.int64)
+    for k, (i, j) in enumerate(TET_EDGES):
+        a = t[:, i].astype(np.int64)
+        b = t[:, j].astype(np.int64)
+        np.multiply(np.minimum(a, b), n, out=key[k * T:(k + 1) * T])
+        key[k * T:(k + 1) * T] += np.maximum(a, b)
+    key.sort()
+    first = np.zeros(len(key), dtype=bool)
+    first[0] = True
+    np.not_equal(key[1:], key[:-1], out=first[1:])
     key = key[first]
-    return np.stack([key // n, key % n], axis=1)
+    out = np.zeros((len(key), 2), dtype=np.int64)
+    np.floor_divide(key, n, out=out[:, 0])
+    np.remainder(key, n, out=out[:, 1])
+    return out
 
 
 def face_edges(faces: np.ndarray) -> np.ndarray:

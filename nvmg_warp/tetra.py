@@ -229,20 +229,31 @@ def _boundary_faces(tets: np.ndarray) -> np.ndarray:
     ``np.unique(..., return_inverse=True, return_counts=True)`` does a stable argsort of the 4T keys; a face is
     held once exactly when its key differs from both neighbours in sorted order, so one (SIMD) argsort and
     a re-sort of the boundary faces' positions (to keep the tets' order) give the same result several
-    times faster at 128^3.
+    times faster at 128^3.  The key of a face is built from its sorted corners (min, mid, max) column by
+    column, without (4T, 3) temporaries.
     """
-    tets = np.asarray(tets, dtype=np.int64)
-    faces = tets[:, TET_FACES].reshape(-1, 3)
-    if len(faces) == 0:
-        return faces.astype(np.int32)
-    key = row_keys(np.sort(faces, axis=1))
+    t = np.asarray(tets, dtype=np.int64)
+    if len(t) == 0:
+        return np.zeros((0, 3), dtype=np.int32)
+    T = len(t)
+    base = int(t.max()) + 1
+    if base ** 3 >= 2**63:
+        return boundary_faces(t)
+    key = np.zeros((T, 4), dtype=np.int64)  # face k of tet i at row-major position 4 i + k, as TET_FACES orders
+    for k, (i, j, m) in enumerate(TET_FACES):
+        a, b, c = t[:, i], t[:, j], t[:, m]
+        lo = np.minimum(np.minimum(a, b), c)
+        hi = np.maximum(np.maximum(a, b), c)
+        key[:, k] = (lo * base + (a + b + c - lo - hi)) * base + hi
+    key = key.ravel()
     order = np.argsort(key)
     sk = key[order]
     single = np.ones(len(sk), dtype=bool)
     same = sk[1:] == sk[:-1]
     single[1:] &= ~same
     single[:-1] &= ~same
-    return faces[np.sort(order[single])].astype(np.int32)
+    pos = np.sort(order[single])
+    return t[pos // 4][np.arange(len(pos))[:, None], TET_FACES[pos % 4]].astype(np.int32)
 
 
 def _compact_ids(lin: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
