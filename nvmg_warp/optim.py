@@ -589,7 +589,12 @@ def _worker_pool():
 
 
 def _deform_threads(threads: int | None) -> int:
-    """Threads of the CPU step loop: the argument, else ``NVMG_DEFORM_THREADS``, else 2 on >= 2 cores."""
+    """Threads of the CPU step loop: the argument, else ``NVMG_DEFORM_THREADS``, else 2.
+
+    2 whatever the core count: the two-thread split sums the gradient in another float32 order than one
+    thread, so a fixed default keeps the output the same on every machine (on one core the threads
+    interleave at a small cost).
+    """
     if threads is None:
         env = os.environ.get("NVMG_DEFORM_THREADS", "").strip()
         if env:
@@ -600,7 +605,7 @@ def _deform_threads(threads: int | None) -> int:
 
                 raise ConfigError(f"NVMG_DEFORM_THREADS must be an integer, got {env!r}") from None
         else:
-            threads = 2 if (os.cpu_count() or 1) >= 2 else 1
+            threads = 2
     return 2 if int(threads) >= 2 else 1
 
 
@@ -874,8 +879,9 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         first_step: Run only steps ``first_step .. steps - 1`` of the schedule (with ``start_points``:
             continue late in the schedule); Adam restarts.
         threads: CPU threads of the step loop on a CPU device: 2 splits every step's kernels over two
-            threads (the same steps up to float32 summation order of the gradient); ``None``: 2 when the
-            machine has 2 or more cores, unless ``NVMG_DEFORM_THREADS`` says otherwise.  Ignored on a GPU.
+            threads (the same steps up to float32 summation order of the gradient); 1 is the plain loop;
+            ``None``: ``NVMG_DEFORM_THREADS`` or 2 (on any machine, so results do not depend on its
+            core count).  Ignored on a GPU.
         graph: Run the steps from a device-side schedule (every per-step scalar read from device memory, the
             step counter advanced by a kernel) so that one step captured in a CUDA graph replays as every
             later step: the same launches and results as the plain loop, without a host launch per kernel.
