@@ -239,6 +239,7 @@ def main(argv=None) -> int:
     ap.add_argument("--qef", nargs="*", default=None,
                     help="with --targets fit: QEF stage arguments key=value (targets.qef_stage)")
     ap.add_argument("--no-qef", action="store_true", help="with --targets fit: no QEF stage")
+    ap.add_argument("--trim", type=int, default=None, help="with --targets fit: fit_surface(trim=...) (0/1)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
@@ -250,6 +251,8 @@ def main(argv=None) -> int:
     from nvmg_warp.config import DeformConfig
     from nvmg_warp.surface import load_surface
 
+    if args.trim is not None:
+        FIT_ARGS["trim"] = bool(args.trim)
     if args.no_qef:
         FIT_ARGS["qef"] = None
     elif args.qef is not None:

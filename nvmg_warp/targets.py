@@ -453,17 +453,19 @@ QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 20}
 
 
 def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, seed: int = 0, callback=None,
-                retries: int = 1, fallback: bool = True, qef=QEF_STAGE):
+                retries: int = 1, fallback: bool = True, qef=QEF_STAGE, trim: bool = False):
     """Fit a flip-free tet mesh of ``grid`` to ``(vertices, faces)`` closely: the whole close-fit stage.
 
-    :func:`fit_template` (peeled template, feature targets), then :func:`deform_fitted` with ``config``
-    (default :func:`fit_config`).  With ``qef`` (default :data:`QEF_STAGE`; ``None``: off) the fit runs
-    without its snap, then :func:`qef_stage` (``qef`` holds its keyword arguments, plus ``main_steps``:
-    the steps of the first run): the last steps again toward the input's tangent planes and the snap;
-    if that surface self-intersects, :func:`deform_fitted` with the snap runs too and the one with fewer
-    pairs is kept (Chamfer 1.25e-3 -> 8.0e-4 on 14 meshes, ``benchmarks/fidelity.py``).  If the surface still self-intersects and ``fallback`` is set, the
-    plain stage (``voxels_to_tets`` + closest points + ``DeformConfig()``, the mesher before issue 13)
-    runs too and the one with fewer self-intersecting pairs is kept (the fit on a tie).
+    With ``trim``, the distance band's dilation of solid parts is taken off the grid first
+    (:func:`nvmg_warp.thin.trim_band`).  :func:`fit_template` (peeled template, feature targets), then
+    :func:`deform_fitted` with ``config`` (default :func:`fit_config`).  With ``qef`` (default
+    :data:`QEF_STAGE`; ``None``: off) that fit runs without its snap, then :func:`qef_stage` (``qef``
+    holds its keyword arguments, plus ``main_steps``: the steps of the first run): the last steps again
+    toward the input's tangent planes, then the snap; if that surface self-intersects,
+    :func:`deform_fitted` with the snap runs too and the one with fewer pairs is kept.  If the surface
+    still self-intersects and ``fallback`` is set, the plain stage (``voxels_to_tets`` of the untrimmed
+    grid + closest points + ``DeformConfig()``, the mesher before issue 13) runs too and the one with
+    fewer self-intersecting pairs is kept (the fit on a tie).  ``benchmarks/fidelity.py`` measures it.
 
     Returns:
         ``(template, DeformResult, self_intersecting_pairs (k, 2) int64, info)``; ``info`` has ``runs``
@@ -473,6 +475,11 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
     from .optim import deform
     from .quality import self_intersections
 
+    plain_grid = grid
+    if trim:  # the distance band's dilation of solid parts off (thin parts keep theirs): thin.trim_band
+        from .thin import trim_band
+
+        grid = trim_band(grid, vertices, faces, device=device)
     template, targets = fit_template(grid, vertices, faces, device=device)
     cfg = config if config is not None else fit_config()
     if qef is not None:
@@ -495,7 +502,7 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
         res, si, runs = deform_fitted(template, targets, config=cfg, device=device, seed=seed, callback=callback,
                                       retries=retries)
     if len(si) and fallback:
-        plain = voxels_to_tets(grid)
+        plain = voxels_to_tets(plain_grid)
         r0 = deform(plain, SurfaceClosestPoint(vertices, faces, device=device), config=DeformConfig(), device=device,
                     seed=seed, callback=callback)
         si0 = self_intersections(r0.points, plain.surface_faces)

@@ -82,3 +82,86 @@ def thicken_thin_parts(grid: VoxelGrid, vertices, faces, *, device=None, rounds:
         if not added:
             break
     return VoxelGrid(occ, grid.origin.copy(), grid.pitch)
+
+
+def inside_voxels(grid: VoxelGrid, vertices, faces, *, device=None) -> np.ndarray:
+    """Filled voxels of ``grid`` whose centre is inside the surface (generalized winding number > 0.5), (r,r,r) bool.
+
+    The voxelizer's distance band also fills voxels whose centre is outside but within half a voxel of
+    the surface; this tells them apart (only the filled voxels are queried).
+    """
+    from ._warp import init_warp
+    from .kernels.winding import launch_point_occupancy
+    from .surface import orient_consistently
+
+    wp = init_warp()
+    occ = np.asarray(grid.occupancy, dtype=bool)
+    idx = np.argwhere(occ)
+    out = np.zeros_like(occ)
+    if len(idx) == 0:
+        return out
+    v = np.asarray(vertices, dtype=np.float64)
+    f = orient_consistently(v, np.asarray(faces, dtype=np.int64))
+    center = 0.5 * (v.min(axis=0) + v.max(axis=0))
+    with wp.ScopedDevice(device):
+        mesh = wp.Mesh(points=wp.array(v - center, dtype=wp.vec3),
+                       indices=wp.array(f.astype(np.int32).ravel(), dtype=wp.int32), support_winding_number=True)
+        pts = wp.array((grid.origin + (idx + 0.5) * grid.pitch - center).astype(np.float32), dtype=wp.vec3)
+        inside = wp.zeros(len(idx), dtype=wp.int32)
+        dist = wp.zeros(len(idx), dtype=float)
+        launch_point_occupancy(mesh, pts, float(grid.pitch * max(occ.shape) * 4.0), inside, dist, accuracy=1.0)
+        out[tuple(idx.T)] = inside.numpy().astype(bool)
+    return out
+
+
+def _shift_or(a: np.ndarray, ax: int) -> np.ndarray:
+    """``a`` or'ed with its two neighbours along axis ``ax`` (a 3-wide dilation along one axis)."""
+    out = a.copy()
+    lo = [slice(None)] * 3
+    hi = [slice(None)] * 3
+    lo[ax], hi[ax] = slice(1, None), slice(None, -1)
+    out[tuple(lo)] |= a[tuple(hi)]
+    out[tuple(hi)] |= a[tuple(lo)]
+    return out
+
+
+def _dilate26(a: np.ndarray) -> np.ndarray:
+    """Dilation of a boolean grid by its 3x3x3 neighbourhood (separable: one axis after the other)."""
+    return _shift_or(_shift_or(_shift_or(a, 0), 1), 2)
+
+
+def _dilate6(a: np.ndarray) -> np.ndarray:
+    """Dilation of a boolean grid by its 6 face neighbours."""
+    return _shift_or(a, 0) | _shift_or(a, 1) | _shift_or(a, 2)
+
+
+def trim_band(grid: VoxelGrid, vertices, faces, *, device=None, keep_thickness: int = 26) -> VoxelGrid:
+    """Empty the band voxels next to inside voxels, keeping those of thin parts and their junctions.
+
+    The distance band of :func:`~nvmg_warp.voxelize.voxelize_mesh` fills a voxel whose centre is outside
+    the surface but within half a voxel of it: that keeps parts thinner than a voxel, but it also
+    dilates every solid part, closes grooves and the gaps between studs, and the fitted surface then
+    bridges them a cell above their floor.  A band-only voxel (centre outside) with an inside voxel
+    among its 26 neighbours only dilates a solid part: emptied.  One with none belongs to a part
+    thinner than a voxel: kept, and so are the emptied ones next to it (the junction of a thin rod with
+    its block).  With ``keep_thickness`` (26 or 6) the emptied voxels next to inside voxels that the
+    trim would leave one voxel thin come back (a leg two voxels thick stays two thick).
+
+    Returns:
+        A new grid with the same placement, a subset of ``grid`` (``grid`` itself if nothing is emptied).
+    """
+    occ = np.asarray(grid.occupancy, dtype=bool)
+    inside = inside_voxels(grid, vertices, faces, device=device)
+    band = occ & ~inside
+    near = _dilate26(inside)
+    drop = band & near
+    keep = band & ~near
+    drop &= ~_dilate26(keep)
+    if not drop.any():
+        return grid
+    out = occ & ~drop
+    if keep_thickness:  # inside voxels the trim would leave one voxel thin get their band neighbours back
+        newly = one_voxel_thin(out) & ~one_voxel_thin(occ)
+        out |= drop & (_dilate6(newly) if keep_thickness == 6 else _dilate26(newly))
+    return VoxelGrid(out, grid.origin.copy(), grid.pitch)
+
