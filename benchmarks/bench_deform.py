@@ -282,8 +282,10 @@ def main(argv=None):
         tpl = kuhn_template(occ, origin=(-r / 2,) * 3, pitch=1.0)
         v, f = icosphere(5, radius=0.45 * r)
         cp = SurfaceClosestPoint(v, f, device=args.device)
+        c_setup = time.process_time()
         prob = DeformProblem(tpl.mesh.points, tpl.mesh.tets, tpl.surface_faces, tpl.surface_vertices, 1.0, cfg,
                              args.device)
+        c_setup = time.process_time() - c_setup  # the CPU of deform()'s own setup, taken off its total below
         S = len(tpl.surface_vertices)
         prob.set_targets(cp(prob.surface_points_world()))
         prob.set_noise(np.random.default_rng(0).standard_normal((S, 3)), 0.1)
@@ -305,10 +307,10 @@ def main(argv=None):
         c = time.process_time()
         res = deform(tpl, cp, config=cfg.replace(steps=n_steps, snap_final=False), device=args.device, **kw)
         wp.synchronize()
-        c_w_full = (time.process_time() - c) * args.steps / n_steps  # setup included (its CPU is not split off)
+        c_w_full = max(time.process_time() - c - c_setup, 0.0) * args.steps / n_steps
         t_w_full = (time.perf_counter() - t - res.setup_seconds) * args.steps / n_steps
         row = dict(res=r, V=prob.vertex_count, T=prob.tet_count, S=S, w_eval=t_w_eval, w_full=t_w_full,
-                   w_full_cpu=c_w_full, w_full_with_setup=(time.perf_counter() - t) * args.steps / n_steps,
+                   w_full_cpu=c_w_full, setup_cpu=c_setup, w_full_with_setup=res.setup_seconds + t_w_full,
                    extrap=n_steps < args.steps, step_bytes=traffic.bytes, step_launches=traffic.launches,
                    setup=res.setup_seconds, loop=res.loop_seconds * args.steps / n_steps)
         if str(args.device).startswith("cuda"):  # Warp's pool high-water mark (all arrays of this process so far)
@@ -373,11 +375,15 @@ def main(argv=None):
     print("(80-step columns: the whole deform() call after problem setup, i.e. the loop plus the final float64 "
           "det check; setup [s]: " + ", ".join(f"{r['res']}^3 {r['setup']:.2f}" for r in rows) + ")")
     print()
-    print("CPU time (all threads, time.process_time) of the same runs, and the Warp deform() with its setup:")
-    print(f"{'res':>4} | {'warp deform CPU':>15} {'torch CPU':>10} {'x':>5} | {'warp deform+setup wall':>22}")
+    print("CPU time (all threads, time.process_time) of the same runs (Warp: deform() less the CPU of its setup), "
+          "and the whole Warp deform() with its setup:")
+    print(f"{'res':>4} | {'warp deform CPU':>15} {'torch CPU':>10} {'x':>5} | {'setup CPU':>9} | "
+          f"{'warp deform+setup wall':>22} {'x torch':>7}")
     for row in rows:
         wc, tc = row["w_full_cpu"], row.get("t_full_cpu", float("nan"))
-        print(f"{row['res']:>4} | {wc:>14.2f}s {tc:>9.2f}s {tc / wc:>5.1f} | {row['w_full_with_setup']:>21.2f}s")
+        tw = row.get("t_full", float("nan"))
+        print(f"{row['res']:>4} | {wc:>14.2f}s {tc:>9.2f}s {tc / wc:>5.1f} | {row['setup_cpu']:>8.2f}s | "
+              f"{row['w_full_with_setup']:>21.2f}s {tw / row['w_full_with_setup']:>7.1f}")
     import json
 
     print("JSON " + json.dumps(rows))
