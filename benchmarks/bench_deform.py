@@ -282,10 +282,11 @@ def main(argv=None):
         tpl = kuhn_template(occ, origin=(-r / 2,) * 3, pitch=1.0)
         v, f = icosphere(5, radius=0.45 * r)
         cp = SurfaceClosestPoint(v, f, device=args.device)
-        c_setup = time.process_time()
         prob = DeformProblem(tpl.mesh.points, tpl.mesh.tets, tpl.surface_faces, tpl.surface_vertices, 1.0, cfg,
                              args.device)
-        c_setup = time.process_time() - c_setup  # the CPU of deform()'s own setup, taken off its total below
+        c_setup = time.process_time()  # a second, warm setup: the CPU of deform()'s own, taken off its total below
+        DeformProblem(tpl.mesh.points, tpl.mesh.tets, tpl.surface_faces, tpl.surface_vertices, 1.0, cfg, args.device)
+        c_setup = time.process_time() - c_setup
         S = len(tpl.surface_vertices)
         prob.set_targets(cp(prob.surface_points_world()))
         prob.set_noise(np.random.default_rng(0).standard_normal((S, 3)), 0.1)
