@@ -616,6 +616,14 @@ def _splittable_targets(closest_point) -> bool:
     return type(closest_point) is SurfaceClosestPoint
 
 
+def _join(fut, fn, *args) -> None:
+    """Wait for the worker's half; if it has not started yet (a loaded machine), run it here instead."""
+    if fut.cancel():
+        fn(*args)
+    else:
+        fut.result()
+
+
 def _parallel_step(prob: DeformProblem, cfg: DeformConfig, closest_point, step: int, first_step: int, seed: int,
                    on_device: bool, split_targets: bool, log: bool):
     """One optimisation step with its CPU kernels over two threads (same maths as the serial loop).
@@ -666,7 +674,7 @@ def _parallel_step(prob: DeformProblem, cfg: DeformConfig, closest_point, step: 
         prob.block_terms(x, 1, prob.grad)
         prob.surface_terms(x, prob.grad, projection_term=False)
     finally:
-        fut.result()
+        _join(fut, work)
     prob.projection_term(x, prob.grad)
     lr = cfg.learning_rate_at(step)
     update.launch_adam_direction_sum(prob.grad, prob.grad2, step - first_step + 1, lr, prob.m, prob.v,
@@ -683,7 +691,7 @@ def _parallel_step(prob: DeformProblem, cfg: DeformConfig, closest_point, step: 
         try:
             prob.block_bound(prob.direction, 1)
         finally:
-            fut.result()
+            _join(fut, prob.block_bound, prob.direction, 0)
     alpha = prob._apply_step(prob.direction, log)
     return alpha, terms, k_cells, lr, min_det, xs, h
 
