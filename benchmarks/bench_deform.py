@@ -3,7 +3,8 @@
 Prints one table: per resolution (filled ball in an r^3 grid, Kuhn template, BVH closest points to an
 icosphere), the time of one energy+gradient evaluation and of the full deformation (``--steps``,
 default 80), for Warp and for torch autograd.  Where ``--max-steps-at`` limits the steps actually run
-at a resolution, the full time is extrapolated linearly from the measured steps (marked ``*``).
+at a resolution, the full time is extrapolated linearly from the measured steps (marked ``*``); what
+``deform()`` pays once (its final float64 check) is not scaled.
 
     /work/venv/bin/python benchmarks/bench_deform.py [--res 32 64 128] [--device cpu] [--threads 2]
     python benchmarks/bench_deform.py --device cuda:0 --max-steps-at ""      # GPU: Warp CUDA vs torch CUDA
@@ -308,8 +309,11 @@ def main(argv=None):
         c = time.process_time()
         res = deform(tpl, cp, config=cfg.replace(steps=n_steps, snap_final=False), device=args.device, **kw)
         wp.synchronize()
-        c_w_full = max(time.process_time() - c - c_setup, 0.0) * args.steps / n_steps
-        t_w_full = (time.perf_counter() - t - res.setup_seconds) * args.steps / n_steps
+        c_all = time.process_time() - c
+        # the loop scales with the steps; setup, snap and the final float64 check are paid once
+        once = time.perf_counter() - t - res.setup_seconds - res.loop_seconds
+        t_w_full = res.loop_seconds * args.steps / n_steps + once
+        c_w_full = max(c_all - c_setup - once, 0.0) * args.steps / n_steps + once
         row = dict(res=r, V=prob.vertex_count, T=prob.tet_count, S=S, w_eval=t_w_eval, w_full=t_w_full,
                    w_full_cpu=c_w_full, setup_cpu=c_setup, w_full_with_setup=res.setup_seconds + t_w_full,
                    extrap=n_steps < args.steps, step_bytes=traffic.bytes, step_launches=traffic.launches,
