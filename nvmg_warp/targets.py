@@ -394,6 +394,10 @@ def deform_fitted(template: Template, targets, *, config=None, device=None, seed
                 targets.fixed[release] = False
                 targets._pinned_key = None
                 released = True
+            rw = targets.relaxation_weights
+            if rw is not None and (rw[release] > 0).any():  # the tangential relaxation folds fans too
+                rw[release] = 0.0
+                released = True
         if not released:
             run_seed = int(seed) + runs
 
@@ -443,13 +447,22 @@ def qef_stage(template: Template, result, vertices, faces, *, config, device=Non
         if best is None or len(si) < len(best[1]):
             best = (res, si)
         # a fold: the vertices of the crossing triangles (and their ring) keep the plain closest point
-        if len(best[1]) == 0 or q.release(si.ravel()) == 0:
+        if len(best[1]) == 0:
+            break
+        new = q.release(si.ravel())
+        rw = getattr(q, "relaxation_weights", None)
+        if rw is not None and (rw[q.plain] > 0).any():  # and no tangential relaxation there
+            rw = np.array(rw, dtype=np.float32)
+            rw[q.plain] = 0.0
+            q.relaxation_weights = rw
+            new += 1
+        if new == 0:
             break
     return best
 
 
 #: QEF stage of :func:`fit_surface` (``None``: off); keyword arguments of :func:`qef_stage`.
-QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 20}
+QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 20, "main_steps": 50}
 
 
 def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, seed: int = 0, callback=None,
@@ -488,16 +501,18 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
         main_steps = int(qargs.pop("main_steps", cfg.steps))
         r1, _, runs = deform_fitted(template, targets, config=cfg.replace(snap_final=False, steps=main_steps),
                                     device=device, seed=seed, callback=callback, retries=retries)
+        base_template = template
+        closest = getattr(targets, "closest", targets)
+        rw = getattr(targets, "relaxation_weights", None)
         res, si = qef_stage(template, r1, vertices, faces, config=cfg.replace(steps=main_steps), device=device,
-                            seed=seed, callback=callback, closest=getattr(targets, "closest", targets),
-                            relaxation_weights=getattr(targets, "relaxation_weights", None), **qargs)
+                            seed=seed, callback=callback, closest=closest, relaxation_weights=rw, **qargs)
         runs += 1
         if len(si):  # folded: the pin-releasing re-runs of the fit with its own snap, the better one kept
-            r2, si2, runs2 = deform_fitted(template, targets, config=cfg, device=device, seed=seed,
+            r2, si2, runs2 = deform_fitted(base_template, targets, config=cfg, device=device, seed=seed,
                                            callback=callback, retries=retries)
             runs += runs2
             if len(si2) < len(si):
-                res, si = r2, si2
+                res, si, template = r2, si2, base_template
     else:
         res, si, runs = deform_fitted(template, targets, config=cfg, device=device, seed=seed, callback=callback,
                                       retries=retries)

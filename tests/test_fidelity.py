@@ -109,8 +109,10 @@ def test_deform_fitted_reports_a_clean_surface_and_releases_pins(fitted_box):
     v, f, grid = fitted_box
     tpl, tg = fit_template(grid, v, f, device="cpu")
     pinned = int(tg.fixed.sum())
+    relaxed = tg.relaxation_weights.copy()
     res, si, runs = deform_fitted(tpl, tg, config=DeformConfig(steps=30, relaxation=1.0), device="cpu")
     assert 1 <= runs <= 3 and int(tg.fixed.sum()) <= pinned
+    assert (tg.relaxation_weights <= relaxed).all()  # a fold only ever turns relaxation off
     np.testing.assert_array_equal(si, self_intersections(res.points, tpl.surface_faces))
     assert res.min_det_ratio > 0
 
