@@ -14,6 +14,13 @@ Each step takes an Adam direction ``d`` and moves by ``alpha d`` with ``alpha <=
 for which *every* tet's det stays above ``keep_fraction`` x its current value along the whole
 segment (exact concave lower bound of the cubic det(alpha), :func:`kernels.barrier.eval_tet_step_bound`),
 so no tet ever flips, whatever the weights, the noise or the learning rate.
+
+How the steps run: on a CPU device each step's kernels are split over two threads (Warp's CPU kernels run
+single-threaded on the calling thread and release the GIL): half the tets and vertex rows and half the
+closest-point queries on a worker into a second gradient buffer, the rest on the main thread, then Adam on
+the sum and the step bound of the two tet halves into two slots (:func:`_parallel_step`).  On a CUDA
+device every per-step scalar is read from a device table so one step captured in a CUDA graph replays as
+every later one (:func:`_scheduled_loop`).  The final float64 det check runs as a float64 Warp kernel.
 """
 
 from __future__ import annotations
