@@ -256,6 +256,41 @@ def _boundary_faces(tets: np.ndarray) -> np.ndarray:
     return t[pos // 4][np.arange(len(pos))[:, None], TET_FACES[pos % 4]].astype(np.int32)
 
 
+def _kuhn_face_table() -> list[tuple[int, int, int, int, int]]:
+    # (axis, side, kuhn tet j, local face k) of every Kuhn tet face lying on a cube face: two per cube face
+    out = []
+    for j, tet in enumerate(KUHN_TETS):
+        for k, face in enumerate(TET_FACES):
+            c = CUBE_CORNERS[tet[face]]
+            for axis in range(3):
+                for side in (0, 1):
+                    if (c[:, axis] == side).all():
+                        out.append((axis, side, j, k))
+    return out
+
+
+_KUHN_CUBE_FACES = _kuhn_face_table()
+
+
+def _voxel_boundary_faces(occ: np.ndarray, vox: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Boundary faces of the Kuhn split of ``occ`` (voxel ``n`` = ``vox[n]`` owns tets ``6n .. 6n + 5``).
+
+    The split conforms, so a face is held once exactly when it lies on a cube face whose neighbour voxel is
+    empty: the same faces, in the same (tet, local face) order, as :func:`_boundary_faces`, without sorting
+    the 4T face keys (the boundary is ~1 % of them at 128^3).
+    """
+    p = np.pad(np.asarray(occ, dtype=bool), 1)
+    keys = []
+    for axis, side, j, k in _KUHN_CUBE_FACES:
+        nb = vox + 1  # index into the padded grid
+        nb[:, axis] += 1 if side else -1
+        empty = ~p[nb[:, 0], nb[:, 1], nb[:, 2]]
+        keys.append((np.flatnonzero(empty) * 6 + j) * 4 + k)
+    pos = np.sort(np.concatenate(keys)) if keys else np.zeros(0, dtype=np.int64)
+    t = np.asarray(tets)
+    return t[pos // 4][np.arange(len(pos))[:, None], TET_FACES[pos % 4]].astype(np.int32)
+
+
 def _compact_ids(lin: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
     """``np.unique(lin, return_inverse=True)`` for ids in ``[0, size)``, by a dense table instead of a sort."""
     mark = np.zeros(size, dtype=bool)
@@ -306,7 +341,7 @@ def voxels_to_tets(grid: VoxelGrid, *, clean: bool = True, peel: bool = False) -
     gi = np.stack(np.unravel_index(used, tuple(r + 1)), axis=1)
     points = origin + gi * grid.pitch
     voxel_index = np.repeat(vox, 6, axis=0).astype(np.int32)
-    faces = _boundary_faces(tets)
+    faces = _voxel_boundary_faces(occ, vox, tets)
     mesh = TetMesh(points, tets, faces)
     template = Template(
         mesh=mesh,
