@@ -144,26 +144,46 @@ def peel_surface_tets(tets: np.ndarray, *, allowed: np.ndarray | None = None, ma
     Returns:
         (T,) bool, True for the tets kept.
     """
+    return _peel(tets, allowed=allowed, max_rounds=max_rounds)[0]
+
+
+def _peel(tets: np.ndarray, *, allowed: np.ndarray | None = None, max_rounds: int = 64,
+          surface_vertices: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`peel_surface_tets`, also returning the peeled mesh's boundary as ``4 * tet + face`` positions.
+
+    ``surface_vertices`` (the boundary's vertices, when the caller knows them) saves computing the boundary
+    of ``tets``.  The boundary of the result is read off the shell (faces held once by the kept shell tets,
+    all three vertices on the surface; see the comment below), ascending: the order
+    :func:`_boundary_faces` gives, without sorting the whole mesh's faces again.
+    """
     t_all = np.asarray(tets, dtype=np.int64)
     keep_all = np.ones(len(t_all), dtype=bool)
     if len(t_all) == 0:
-        return keep_all
+        return keep_all, np.zeros(0, dtype=np.int64)
     nv = int(t_all.max()) + 1
     # Removal never changes which vertices are on the surface, so that set is computed once; a boundary
     # face has three surface vertices, and so do both tets that could hold it: working on the tets with
     # >= 3 surface vertices (the shell, ~10% of a template) gives every boundary face and edge exactly.
     surf = np.zeros(nv, dtype=bool)
-    surf[_boundary_faces(t_all).ravel()] = True
+    if surface_vertices is not None:
+        surf[np.asarray(surface_vertices, dtype=np.int64)] = True
+    else:
+        surf[_boundary_faces(t_all).ravel()] = True
     shell = np.flatnonzero(surf[t_all].sum(axis=1) >= 3)
     t = t_all[shell]
     may = np.ones(len(t), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)[shell]
     keep = np.ones(len(t), dtype=bool)
-    for _ in range(max_rounds):
+    def shell_boundary():
         live = np.flatnonzero(keep)
         tl = t[live]
         faces = tl[:, TET_FACES].reshape(-1, 3)  # face k of a tet is opposite its vertex k
-        _, inv, cnt = np.unique(row_keys(np.sort(faces, axis=1)), return_inverse=True, return_counts=True)
-        bnd = ((cnt[inv.ravel()] == 1) & surf[faces].all(axis=1)).reshape(-1, 4)
+        bnd = (_held_once(row_keys(np.sort(faces, axis=1))) & surf[faces].all(axis=1)).reshape(-1, 4)
+        return live, tl, faces, bnd
+
+    stale = True
+    for _ in range(max_rounds):
+        live, tl, faces, bnd = shell_boundary()
+        stale = False
         k = bnd.sum(axis=1)
         cand = np.flatnonzero(surf[tl].all(axis=1) & (k >= 2) & (k <= 3) & may[live])
         if len(cand) == 0:
@@ -198,8 +218,12 @@ def peel_surface_tets(tets: np.ndarray, *, allowed: np.ndarray | None = None, ma
             used.update((a, b_, c_, d))
             chosen.append(c)
         keep[live[np.asarray(chosen, dtype=np.int64)]] = False
+        stale = True
+    if stale:  # the last round removed tets (or none ran): the boundary of what is left
+        live, _, _, bnd = shell_boundary()
     keep_all[shell] = keep
-    return keep_all
+    rows, cols = np.nonzero(bnd)  # row-major: ascending tet, then face
+    return keep_all, shell[live[rows]] * 4 + cols
 
 
 @dataclass
@@ -291,6 +315,19 @@ def _voxel_boundary_faces(occ: np.ndarray, vox: np.ndarray, tets: np.ndarray) ->
     return t[pos // 4][np.arange(len(pos))[:, None], TET_FACES[pos % 4]].astype(np.int32)
 
 
+def _held_once(key: np.ndarray) -> np.ndarray:
+    """``counts[inverse] == 1`` of ``np.unique(key, return_inverse=True, return_counts=True)``, by one argsort."""
+    order = np.argsort(key)
+    sk = key[order]
+    single = np.ones(len(sk), dtype=bool)
+    same = sk[1:] == sk[:-1]
+    single[1:] &= ~same
+    single[:-1] &= ~same
+    out = np.zeros(len(key), dtype=bool)
+    out[order] = single
+    return out
+
+
 def _compact_ids(lin: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
     """``np.unique(lin, return_inverse=True)`` for ids in ``[0, size)``, by a dense table instead of a sort."""
     mark = np.zeros(size, dtype=bool)
@@ -365,12 +402,13 @@ def peel_template(template: Template, allowed: np.ndarray | None = None) -> tupl
         ``(template, old_to_new)``: the peeled template and, per old vertex, its new index or -1, (V,) int64.
     """
     mesh = template.mesh
-    kept = peel_surface_tets(mesh.tets, allowed=allowed)
-    alive, tets = np.unique(mesh.tets[kept], return_inverse=True)
+    kept, bpos = _peel(mesh.tets, allowed=allowed, surface_vertices=template.surface_vertices)
+    alive, tets = _compact_ids(np.asarray(mesh.tets, dtype=np.int64)[kept].ravel(), len(mesh.points))
     tets = tets.reshape(-1, 4)
     old_to_new = np.full(len(mesh.points), -1, dtype=np.int64)
     old_to_new[alive] = np.arange(len(alive))
-    faces = _boundary_faces(tets)
+    rank = np.cumsum(kept) - 1  # old tet -> new tet (order kept)
+    faces = tets[rank[bpos // 4]][np.arange(len(bpos))[:, None], TET_FACES[bpos % 4]].astype(np.int32)
     out = TetMesh(mesh.points[alive], tets, faces)
     return Template(mesh=out, surface_vertices=np.unique(faces).astype(np.int64), surface_faces=out.surface_faces,
                     cell_size=template.cell_size, voxel_index=template.voxel_index[kept],
