@@ -201,3 +201,20 @@ def test_fast_topology_matches_numpy_unique():
     used, inv = _compact_ids(ids, 50)
     ref_used, ref_inv = np.unique(ids, return_inverse=True)
     assert np.array_equal(used, ref_used) and np.array_equal(inv, ref_inv)
+
+
+def test_peeled_boundary_from_shell_matches_full_mesh():
+    """peel_template reads the peeled boundary off the shell: the same faces, same order, as the whole mesh's."""
+    from nvmg_warp.mesh import boundary_faces
+    from nvmg_warp.tetra import peel_surface_tets, peel_template
+
+    rng = np.random.default_rng(5)
+    occ = np.zeros((12, 11, 10), dtype=bool)
+    occ[2:10, 2:9, 2:8] = rng.random((8, 7, 6)) > 0.2
+    tpl = voxels_to_tets(VoxelGrid(occ, np.zeros(3), 1.0))
+    allowed = rng.random(len(tpl.mesh.tets)) > 0.3
+    peeled, old_to_new = peel_template(tpl, allowed)
+    kept = peel_surface_tets(tpl.mesh.tets, allowed=allowed)
+    assert 0 < (~kept).sum() and len(peeled.mesh.tets) == kept.sum()
+    assert np.array_equal(peeled.surface_faces, boundary_faces(peeled.mesh.tets))
+    assert np.array_equal(peeled.mesh.tets, old_to_new[tpl.mesh.tets[kept]])
