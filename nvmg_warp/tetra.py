@@ -370,8 +370,9 @@ def voxels_to_tets(grid: VoxelGrid, *, clean: bool = True, peel: bool = False) -
                                     f"contacts), first at grid vertex {tuple(int(x) for x in bad[0])}")
     r = np.array(occ.shape, dtype=np.int64)
     vox = np.argwhere(occ)  # (N, 3), C order
-    corners = vox[:, None, :] + CUBE_CORNERS[None, :, :]  # (N, 8, 3)
-    lin = (corners[..., 0] * (r[1] + 1) + corners[..., 1]) * (r[2] + 1) + corners[..., 2]
+    # linear grid-vertex id of each voxel's 8 corners: its corner 0 plus the corner's offset (no (N, 8, 3) temporary)
+    stride = np.array([(r[1] + 1) * (r[2] + 1), r[2] + 1, 1], dtype=np.int64)
+    lin = (vox @ stride)[:, None] + (CUBE_CORNERS @ stride)[None, :]
     used, inverse = _compact_ids(lin.ravel(), int(np.prod(r + 1)))
     local = inverse.reshape(-1, 8)
     tets = local[:, KUHN_TETS].reshape(-1, 4)
