@@ -580,6 +580,10 @@ def _quality_snap(prob: DeformProblem, dloc: np.ndarray, tets: np.ndarray, faces
         prob.x.assign(x_pre)
 
 
+#: Below this many tets ``deform(threads=None)`` runs one thread (16^3 bunny, 3.4k tets: 2.5 ms a step on two
+#: threads vs 2.1 on one, loaded machine).
+_MIN_TETS_FOR_THREADS = 10_000
+
 _POOL_LOCK = threading.Lock()
 _POOL = None
 
@@ -896,7 +900,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         threads: CPU threads of the step loop on a CPU device: 2 splits every step's kernels over two
             threads (the same steps up to float32 summation order of the gradient); 1 is the plain loop;
             ``None``: ``NVMG_DEFORM_THREADS`` or 2 (on any machine, so results do not depend on its
-            core count).  Ignored on a GPU.
+            core count), 1 below 10,000 tets.  Ignored on a GPU.
         graph: Run the steps from a device-side schedule (every per-step scalar read from device memory, the
             step counter advanced by a kernel) so that one step captured in a CUDA graph replays as every
             later step: the same launches and results as the plain loop, without a host launch per kernel.
@@ -929,6 +933,8 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
     history: list[IterLog] = []
     grad_report = None
     n_threads = _deform_threads(threads) if prob.device.is_cpu else 1
+    if threads is None and prob.tet_count < _MIN_TETS_FOR_THREADS:
+        n_threads = 1  # a small step costs less than handing half of it to a thread and back
     split_targets = on_device and _splittable_targets(closest_point)
     if n_threads >= 2:
         # the worker also takes half the closest-point queries when they split; else main runs them all
