@@ -466,11 +466,13 @@ QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 20, "main_steps": 5
 
 
 def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, seed: int = 0, callback=None,
-                retries: int = 1, fallback: bool = True, qef=QEF_STAGE, trim: bool = False):
+                retries: int = 1, fallback: bool = True, qef=QEF_STAGE, trim: bool = True):
     """Fit a flip-free tet mesh of ``grid`` to ``(vertices, faces)`` closely: the whole close-fit stage.
 
     With ``trim``, the distance band's dilation of solid parts is taken off the grid first
-    (:func:`nvmg_warp.thin.trim_band`).  :func:`fit_template` (peeled template, feature targets), then
+    (:func:`nvmg_warp.thin.trim_band`); if that fit self-intersects, the untrimmed fit runs too and the
+    one with fewer self-intersecting pairs is kept (the trimmed one on a tie).  :func:`fit_template`
+    (peeled template, feature targets), then
     :func:`deform_fitted` with ``config`` (default :func:`fit_config`).  With ``qef`` (default
     :data:`QEF_STAGE`; ``None``: off) that fit runs without its snap, then :func:`qef_stage` (``qef``
     holds its keyword arguments, plus ``main_steps``: the steps of the first run): the last steps again
@@ -507,7 +509,9 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
         res, si = qef_stage(template, r1, vertices, faces, config=cfg.replace(steps=main_steps), device=device,
                             seed=seed, callback=callback, closest=closest, relaxation_weights=rw, **qargs)
         runs += 1
-        if len(si):  # folded: the pin-releasing re-runs of the fit with its own snap, the better one kept
+        if len(si) and not (trim and grid is not plain_grid):
+            # folded: the pin-releasing re-runs of the fit with its own snap, the better one kept (a trimmed
+            # fit tries the untrimmed one instead, below)
             r2, si2, runs2 = deform_fitted(base_template, targets, config=cfg, device=device, seed=seed,
                                            callback=callback, retries=retries)
             runs += runs2
@@ -516,6 +520,12 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
     else:
         res, si, runs = deform_fitted(template, targets, config=cfg, device=device, seed=seed, callback=callback,
                                       retries=retries)
+    if len(si) and trim and grid is not plain_grid:  # the trimmed fit folded: the untrimmed fit too
+        t2, r2, si2, info2 = fit_surface(plain_grid, vertices, faces, config=config, device=device, seed=seed,
+                                         callback=callback, retries=retries, fallback=fallback, qef=qef, trim=False)
+        if len(si2) < len(si):
+            return t2, r2, si2, {"runs": runs + info2["runs"], "fallback": info2["fallback"]}
+        runs += info2["runs"]
     if len(si) and fallback:
         plain = voxels_to_tets(plain_grid)
         r0 = deform(plain, SurfaceClosestPoint(vertices, faces, device=device), config=DeformConfig(), device=device,
