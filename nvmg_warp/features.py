@@ -11,7 +11,8 @@ of the points it claimed are smallest: the quadric error function of dual contou
 
 solved by a truncated eigen-decomposition around the vertex's closest point ``c`` (eigenvalues below
 ``cutoff`` x the largest are dropped, so on a flat region the pull is point-to-plane and the vertex keeps
-its tangential place; two planes put it on their edge, three on their corner).  The move from ``c`` is
+its tangential place; two planes put it on their edge, three on their corner; the truncation is smooth,
+``lam / (lam^2 + (cutoff top)^2)``, so the targets are continuous in the input).  The move from ``c`` is
 capped at ``max_move`` cells.  numpy + scipy's KD-tree + the Warp BVH; lengths in the input's units.
 """
 
@@ -59,6 +60,7 @@ class QEFTargets:
         closest: A ``SurfaceClosestPoint`` of the input to reuse (else one is built).
         device: Warp device of the BVH.
         seed: Seed of the sample.
+        blend: Width [cells] around the bisector of two vertices where a sample is shared between them.
         refresh: Re-solve only when the points moved by more than this many cells (mean) since the
             last solve; otherwise the last targets are returned (a late optimisation step moves them by
             hundredths of a cell, and a solve costs a KD-tree query of the whole sample).
@@ -66,7 +68,7 @@ class QEFTargets:
 
     def __init__(self, vertices, faces, *, cell_size: float, samples_per_vertex: int = 40, radius: float = 1.0,
                  cutoff: float = 0.02, self_weight: float = 0.25, max_move: float = 0.75, closest=None,
-                 device=None, seed: int = 3, refresh: float = 0.05):
+                 device=None, seed: int = 3, refresh: float = 0.05, blend: float = 0.1):
         from .surface import orient_consistently
         from .targets import weld
 
@@ -79,6 +81,7 @@ class QEFTargets:
         self.self_weight, self.max_move = float(self_weight), float(max_move)
         self.seed = int(seed)
         self.refresh = float(refresh)
+        self.blend = float(blend)
         self._last = None  # (points, targets) of the last solve
         self.solves = 0
         self.surface_faces = None
@@ -120,17 +123,31 @@ class QEFTargets:
 
         S = len(x)
         vn = vertex_normals(x, self.surface_faces, np.arange(S))
-        d, own = cKDTree(x).query(self.samples, distance_upper_bound=self.radius * self.cell)
+        R = self.radius * self.cell
+        # soft Voronoi assignment: a sample goes to its nearest vertex, shared with the second nearest
+        # near their bisector (within ``blend`` cells), with weights that fall off smoothly to 0 at the
+        # radius and for vertices facing away: the targets are continuous in the vertex positions
+        # (a hard assignment flips on round-off, and the fit then differs from frame to frame)
+        d, own = cKDTree(x).query(self.samples, k=2, distance_upper_bound=R)
+        d2 = np.where(np.isfinite(d[:, 1]), d[:, 1], R)
+        t = np.clip((d2 - d[:, 0]) / (self.blend * self.cell), 0.0, 1.0)
+        w_pair = np.stack([0.5 + 0.5 * t, 0.5 - 0.5 * t], axis=1)
         ok = np.isfinite(d)
         own = np.where(ok, own, 0)
-        ok &= np.einsum("ij,ij->i", self.sample_normals, vn[own]) > 0  # not across a thin wall
-        ps, ns, own = self.samples[ok], self.sample_normals[ok], own[ok]
-        # quadric A = sum n n^T, b = sum n n^T p per vertex (bincount sums: np.add.at is slow)
-        nn = (ns[:, :, None] * ns[:, None, :]).reshape(-1, 9)
-        npd = np.einsum("ij,ij->i", ns, ps)[:, None] * ns  # n (n . p)
+        dd = np.where(ok, d, R)
+        w = w_pair * np.clip((R - dd) / (0.25 * R), 0.0, 1.0)  # radius falloff over its last quarter
+        facing = np.einsum("ij,kij->ki", self.sample_normals, vn[own].transpose(1, 0, 2)).T  # (N, 2)
+        w = w * np.clip(facing / 0.2, 0.0, 1.0) * ok  # not across a thin wall
+        keep = w > 0
+        own, w = own[keep], w[keep]
+        ps = np.broadcast_to(self.samples[:, None], (len(self.samples), 2, 3))[keep]
+        ns = np.broadcast_to(self.sample_normals[:, None], (len(self.samples), 2, 3))[keep]
+        # quadric A = sum w n n^T, b = sum w n n^T p per vertex (bincount sums: np.add.at is slow)
+        nn = (ns[:, :, None] * ns[:, None, :]).reshape(-1, 9) * w[:, None]
+        npd = (w * np.einsum("ij,ij->i", ns, ps))[:, None] * ns  # w n (n . p)
         A = np.stack([np.bincount(own, nn[:, k], minlength=S) for k in range(9)], axis=1).reshape(S, 3, 3)
         b = np.stack([np.bincount(own, npd[:, k], minlength=S) for k in range(3)], axis=1)
-        cnt = np.bincount(own, minlength=S).astype(np.float64)
+        cnt = np.bincount(own, w, minlength=S)
         if self.self_weight > 0:  # the closest point's plane (normal: towards the vertex, else its normal)
             off = x - c
             nc = _unit(off)
@@ -141,7 +158,10 @@ class QEFTargets:
             b += (w * np.einsum("ij,ij->i", nc, c))[:, None] * nc
         lam, U = np.linalg.eigh(A)
         top = lam[:, -1:]
-        inv = np.where((lam > self.cutoff * top) & (top > 0), 1.0 / np.maximum(lam, 1e-300), 0.0)
+        # a smooth truncation (Tikhonov): ~1/lam above the cutoff, ~0 below, continuous in between (a hard
+        # cutoff flips on a sphere, where the tangential eigenvalues sit near it, and amplifies round-off)
+        eps = self.cutoff * np.maximum(top, 1e-300)
+        inv = np.where(top > 0, lam / (lam * lam + eps * eps), 0.0)
         r = b - np.einsum("kij,kj->ki", A, c)
         move = np.einsum("kij,kj->ki", U, inv * np.einsum("kji,kj->ki", U, r))
         ln = np.linalg.norm(move, axis=1)

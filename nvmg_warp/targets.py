@@ -320,7 +320,8 @@ def flat_tets(template: Template, targets: np.ndarray, *, det_ratio: float = 0.2
 
 
 def fit_template(grid: VoxelGrid, vertices, faces, *, device=None, features: bool = True,
-                 angle_deg: float = 40.0, **feature_args) -> tuple[Template, FeatureTargets | SurfaceClosestPoint]:
+                 angle_deg: float = 40.0, trim: bool = False,
+                 **feature_args) -> tuple[Template, FeatureTargets | SurfaceClosestPoint]:
     """Template and targets for fitting ``(vertices, faces)`` closely (in place of ``voxels_to_tets``).
 
     Builds the Kuhn template of ``grid``, computes the targets of its surface vertices, peels the
@@ -334,12 +335,19 @@ def fit_template(grid: VoxelGrid, vertices, faces, *, device=None, features: boo
         features: Keep sharp edges (:class:`FeatureTargets`); False: plain closest points, every
             four-surface-vertex tet whose targets are flat peeled.
         angle_deg: Sharp-edge threshold of :func:`feature_lines`.
+        trim: Take the distance band's dilation of solid parts off ``grid`` first
+            (:func:`nvmg_warp.thin.trim_band`), as :func:`fit_surface` does by default (so a tet budget
+            counted here holds for it).
         **feature_args: Further keyword arguments of :class:`FeatureTargets` (``feature_radius``,
             ``claim_radius``).
 
     Returns:
         ``(template, targets)``: pass both to ``nvmg_warp.optim.deform`` (with ``DeformConfig.relaxation``).
     """
+    if trim:
+        from .thin import trim_band
+
+        grid = trim_band(grid, vertices, faces, device=device)
     tpl = voxels_to_tets(grid)
     if features:
         tg = FeatureTargets(vertices, faces, cell_size=tpl.cell_size, angle_deg=angle_deg, device=device,
@@ -462,11 +470,11 @@ def qef_stage(template: Template, result, vertices, faces, *, config, device=Non
 
 
 #: QEF stage of :func:`fit_surface` (``None``: off); keyword arguments of :func:`qef_stage`.
-QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 20, "main_steps": 50}
+QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 20}
 
 
 def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, seed: int = 0, callback=None,
-                retries: int = 1, fallback: bool = True, qef=QEF_STAGE, trim: bool = True):
+                retries: int = 1, fallback: bool = True, qef=QEF_STAGE, trim: bool = False):
     """Fit a flip-free tet mesh of ``grid`` to ``(vertices, faces)`` closely: the whole close-fit stage.
 
     With ``trim``, the distance band's dilation of solid parts is taken off the grid first
@@ -475,7 +483,8 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
     (peeled template, feature targets), then
     :func:`deform_fitted` with ``config`` (default :func:`fit_config`).  With ``qef`` (default
     :data:`QEF_STAGE`; ``None``: off) that fit runs without its snap, then :func:`qef_stage` (``qef``
-    holds its keyword arguments, plus ``main_steps``: the steps of the first run): the last steps again
+    holds its keyword arguments, plus ``main_steps``: the steps of the first run, by default ``config.steps``
+    less the stage's, at most a sixth of them): the last steps again
     toward the input's tangent planes, then the snap; if that surface self-intersects,
     :func:`deform_fitted` with the snap runs too and the one with fewer pairs is kept.  If the surface
     still self-intersects and ``fallback`` is set, the plain stage (``voxels_to_tets`` of the untrimmed
@@ -484,23 +493,26 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
 
     Returns:
         ``(template, DeformResult, self_intersecting_pairs (k, 2) int64, info)``; ``info`` has ``runs``
-        (deformations run) and ``fallback`` (True when the plain result was kept).
+        (deformations run), ``fallback`` (True when the plain result was kept) and ``untrimmed`` (True
+        when the kept result is of the untrimmed grid although the trim emptied voxels: its tet count is
+        that of ``fit_template(trim=False)``).
     """
     from .config import DeformConfig
     from .optim import deform
     from .quality import self_intersections
+    from .thin import trim_band
 
-    plain_grid = grid
-    if trim:  # the distance band's dilation of solid parts off (thin parts keep theirs): thin.trim_band
-        from .thin import trim_band
-
-        grid = trim_band(grid, vertices, faces, device=device)
-    template, targets = fit_template(grid, vertices, faces, device=device)
+    fit_grid = trim_band(grid, vertices, faces, device=device) if trim else grid
+    trimmed = fit_grid is not grid  # trim_band returns the grid itself when it empties nothing
+    template, targets = fit_template(fit_grid, vertices, faces, device=device, trim=False)
     cfg = config if config is not None else fit_config()
     if qef is not None:
         # the fit without its snap, then the QEF stage (a few more steps toward the tangent planes, the snap)
         qargs = dict(qef)
-        main_steps = int(qargs.pop("main_steps", cfg.steps))
+        # the QEF stage's steps come out of the schedule: 60 -> 50 + 10 (the last 10 of 50 again)
+        k = min(int(qargs.get("steps", 10)), cfg.steps // 6)
+        qargs["steps"] = k
+        main_steps = int(qargs.pop("main_steps", cfg.steps - k))
         r1, _, runs = deform_fitted(template, targets, config=cfg.replace(snap_final=False, steps=main_steps),
                                     device=device, seed=seed, callback=callback, retries=retries)
         base_template = template
@@ -509,7 +521,7 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
         res, si = qef_stage(template, r1, vertices, faces, config=cfg.replace(steps=main_steps), device=device,
                             seed=seed, callback=callback, closest=closest, relaxation_weights=rw, **qargs)
         runs += 1
-        if len(si) and not (trim and grid is not plain_grid):
+        if len(si) and not trimmed:
             # folded: the pin-releasing re-runs of the fit with its own snap, the better one kept (a trimmed
             # fit tries the untrimmed one instead, below)
             r2, si2, runs2 = deform_fitted(base_template, targets, config=cfg, device=device, seed=seed,
@@ -520,18 +532,18 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
     else:
         res, si, runs = deform_fitted(template, targets, config=cfg, device=device, seed=seed, callback=callback,
                                       retries=retries)
-    if len(si) and trim and grid is not plain_grid:  # the trimmed fit folded: the untrimmed fit too
-        t2, r2, si2, info2 = fit_surface(plain_grid, vertices, faces, config=config, device=device, seed=seed,
+    if len(si) and trimmed:  # the trimmed fit folded: the untrimmed fit too
+        t2, r2, si2, info2 = fit_surface(grid, vertices, faces, config=config, device=device, seed=seed,
                                          callback=callback, retries=retries, fallback=fallback, qef=qef, trim=False)
         if len(si2) < len(si):
-            return t2, r2, si2, {"runs": runs + info2["runs"], "fallback": info2["fallback"]}
+            return t2, r2, si2, {"runs": runs + info2["runs"], "fallback": info2["fallback"], "untrimmed": True}
         runs += info2["runs"]
     if len(si) and fallback:
-        plain = voxels_to_tets(plain_grid)
+        plain = voxels_to_tets(grid)
         r0 = deform(plain, SurfaceClosestPoint(vertices, faces, device=device), config=DeformConfig(), device=device,
                     seed=seed, callback=callback)
         si0 = self_intersections(r0.points, plain.surface_faces)
         if len(si0) < len(si):
-            return plain, r0, si0, {"runs": runs + 1, "fallback": True}
+            return plain, r0, si0, {"runs": runs + 1, "fallback": True, "untrimmed": trimmed}
         runs += 1
-    return template, res, si, {"runs": runs, "fallback": False}
+    return template, res, si, {"runs": runs, "fallback": False, "untrimmed": False}

@@ -95,9 +95,9 @@ def fitted():
     grid = voxelize_mesh(v, f, 16, device="cpu")
     from nvmg_warp.targets import fit_config
 
-    cfg = fit_config(steps=30)
+    cfg = fit_config()  # the stage takes its 10 steps out of the 60 (a 30-step schedule leaves too few)
     return v, f, grid, cfg, fit_surface(grid, v, f, config=cfg, device="cpu", qef=None), \
-        fit_surface(grid, v, f, config=cfg, device="cpu", qef={"steps": 8, "samples_per_vertex": 20})
+        fit_surface(grid, v, f, config=cfg, device="cpu", qef={"steps": 10, "samples_per_vertex": 20})
 
 
 def test_qef_stage_fits_closer_without_flips(fitted):
@@ -110,7 +110,7 @@ def test_qef_stage_fits_closer_without_flips(fitted):
     np.testing.assert_array_equal(si1, self_intersections(r1.points, t1.surface_faces))
     c0 = chamfer_distance((r0.points, t0.surface_faces), (v, f), samples=4000)
     c1 = chamfer_distance((r1.points, t1.surface_faces), (v, f), samples=4000)
-    assert c1 < 0.9 * c0, (c0, c1)
+    assert c1 < 0.7 * c0, (c0, c1)
     ar0 = tet_aspect_ratio(r0.points, t0.mesh.tets).max()
     ar1 = tet_aspect_ratio(r1.points, t1.mesh.tets).max()
     assert ar1 <= max(cfg.snap_max_aspect, ar0) + 0.5, (ar0, ar1)
@@ -126,3 +126,20 @@ def test_release_gives_the_plain_closest_point():
     assert q.release(np.array([0])) == 0  # nothing new
     t = q(xs)
     np.testing.assert_allclose(t[:, 2], 0.0, atol=1e-6)
+
+
+def test_targets_are_continuous_in_the_vertex_positions():
+    """Soft assignment and smooth truncation: a round-off-sized move of the vertices moves the targets by
+    round-off too (a hard Voronoi split or eigenvalue cutoff would jump), here on a sphere's cap."""
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    cell = 0.15
+    xs, sf = _grid_sheet(8, cell, 1.05)
+    xs[:, :2] -= 3.5 * cell  # a sheet over the north pole
+    q = QEFTargets(s.vertices, s.faces, cell_size=cell, device="cpu", refresh=0.0).bind(_Sheet(xs, sf, cell))
+    t0 = q(xs)
+    rng = np.random.default_rng(1)
+    t1 = q(xs + 1e-9 * cell * rng.standard_normal(xs.shape))
+    assert np.abs(t1 - t0).max() < 1e-5 * cell
+    assert np.abs(t0 - xs).max() > 0.01 * cell  # the targets are not the points themselves
