@@ -5,10 +5,12 @@ scene), steps it with MuJoCo C on one CPU thread and with MuJoCo Warp (``mujoco_
 world counts, the step captured in a CUDA graph, and prints worlds x steps per second, the speed-up
 over MuJoCo C, and whether every world stays finite and above the floor.
 
-Without a CUDA device or without ``mujoco_warp`` it says so and exits 0 (CI is CPU-only).
+Without ``mujoco_warp`` it says so and exits 0. Without a CUDA device (``--device cpu``, the default
+there) it runs MuJoCo Warp on Warp's CPU backend instead: not for speed (about a second a step, after
+~90 s of kernel compilation), but as the check that our body file loads into MuJoCo Warp unedited and
+steps the same as MuJoCo C: ``--compare-steps`` steps of 2 worlds from the same state, the largest
+vertex distance to MuJoCo C's after them (relative to the body's size), every tet's orientation.
 
-Status: the MuJoCo C part runs here; the MuJoCo Warp part has not been run yet (the GPU machine lacks
-warp-lang, mujoco and mujoco-warp, and warp-lang's 150 MB wheel needs four device calls to carry).
 MuJoCo Warp 4.0 refuses ``dof="quadratic"`` flexes (``put_model``: NotImplementedError), hence no
 quadratic choice here.
 
@@ -51,6 +53,8 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--c-steps", type=int, default=200)
     ap.add_argument("--nconmax", type=int, default=None, help="contacts per world (default: from the C run)")
+    ap.add_argument("--device", default=None, help="Warp device of MuJoCo Warp (default: cuda:0 if present, else cpu)")
+    ap.add_argument("--compare-steps", type=int, default=10, help="steps of the MuJoCo C vs MuJoCo Warp comparison")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     if args.make:
@@ -70,15 +74,72 @@ def main() -> int:
              "finite": bool(np.isfinite(mjd.qpos).all()), "max_contacts": ncon}]
     print(json.dumps(rows[-1]), flush=True)
     try:
-        import mujoco_warp as mjw
         import warp as wp
 
+        wp.config.quiet = True  # before mujoco_warp's import loads its modules
+        import mujoco_warp as mjw
+
         wp.init()
-        if not wp.is_cuda_available():
-            raise RuntimeError("no CUDA device")
-    except Exception as exc:  # noqa: BLE001 - CPU-only machines skip the GPU part cleanly
+    except ImportError as exc:  # an optional package: the C part above is the whole run then
         print(f"MuJoCo Warp part skipped: {type(exc).__name__}: {exc}")
         return 0
+    device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
+    with wp.ScopedDevice(device):
+        rows.append(compare_with_c(mjm, mjw, wp, args.compare_steps))
+        print(json.dumps(rows[-1]), flush=True)
+        if device.startswith("cuda"):
+            rows += batched_rate(mjm, mjw, wp, args, ncon, c_rate)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+def _tet_dets(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    a, b, c, d = (points[tets[:, i]] for i in range(4))
+    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a)
+
+
+def compare_with_c(mjm, mjw, wp, steps: int) -> dict:
+    """Step 2 MuJoCo Warp worlds and MuJoCo C ``steps`` times from the same state; compare vertices."""
+    import mujoco
+
+    ref = mujoco.MjData(mjm)
+    mujoco.mj_forward(mjm, ref)
+    x0 = ref.flexvert_xpos.copy()
+    t0 = time.perf_counter()
+    m = mjw.put_model(mjm)
+    d = mjw.put_data(mjm, ref, nworld=2, nconmax=4096, njmax=4 * 4096 * 3)
+    mjw.step(m, d)  # kernel compilation (minutes on the CPU backend the first time)
+    wp.synchronize()
+    compile_s = time.perf_counter() - t0
+    d = mjw.put_data(mjm, ref, nworld=2, nconmax=4096, njmax=4 * 4096 * 3)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mjw.step(m, d)
+    wp.synchronize()
+    warp_s = time.perf_counter() - t0
+    for _ in range(steps):
+        mujoco.mj_step(mjm, ref)
+    xw = d.flexvert_xpos.numpy()  # (worlds, nflexvert, 3)
+    xc = ref.flexvert_xpos.copy()
+    size = float(np.ptp(xc, axis=0).max())
+    tets = mjm.flex_elem.reshape(-1, 4)[: int(mjm.flex_elemnum[0])] + int(mjm.flex_vertadr[0])
+    dets = [_tet_dets(x, tets) for x in (xc, *xw)]
+    sign = np.sign(np.median(_tet_dets(x0, tets)))  # the flex's own element orientation at rest
+    return {"engine": f"MuJoCo Warp ({wp.get_device()}) vs MuJoCo C", "worlds": 2, "steps": steps,
+            "compile_s": compile_s, "warp_s_per_step": warp_s / steps,
+            "max_vertex_diff_rel": float(np.abs(xw - xc[None]).max() / size),
+            "worlds_identical": bool(np.array_equal(xw[0], xw[1])),
+            "inverted_tets_c": int((sign * dets[0] <= 0).sum()),
+            "inverted_tets_warp": int(sum((sign * q <= 0).sum() for q in dets[1:])),
+            "finite": bool(np.isfinite(xw).all())}
+
+
+def batched_rate(mjm, mjw, wp, args, ncon: int, c_rate: float) -> list[dict]:
+    """Worlds x steps per second of MuJoCo Warp, one step captured in a CUDA graph, per world count."""
+    import mujoco
+
+    rows = []
     mjd = mujoco.MjData(mjm)
     mujoco.mj_forward(mjm, mjd)
     m = mjw.put_model(mjm)
@@ -105,9 +166,7 @@ def main() -> int:
             row = {"engine": "MuJoCo Warp", "worlds": n, "error": f"{type(exc).__name__}: {exc}"[:300]}
         rows.append(row)
         print(json.dumps(row), flush=True)
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
-    return 0
+    return rows
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ EXAMPLES = sorted(p.name for p in (ROOT / "examples").glob("*.py") if not p.name
 #: The shortened command line of each example (besides --device cpu --headless --test --output-dir).
 CI_ARGS = {
     "example_gripper_lift.py": ["--iters", "60", "--target-tets", "400"],  # close, lift, 0.75 s hold
+    "example_newton_softbody.py": ["--iters", "60", "--target-tets", "800"],  # Newton VBD: lands, rests (1 s)
     "example_soft_drop.py": ["--iters", "15", "--target-tets", "300"],  # 0.3 s: falls 5 cm and lands
     "example_soft_press.py": ["--iters", "40", "--target-tets", "300"],  # plate down, squeeze, back up
     "example_soft_stack.py": ["--iters", "20", "--target-tets", "400"],  # the cube lands on the slab
@@ -39,6 +40,8 @@ def test_example_runs(name, tmp_path):
     pytest.importorskip("mujoco")
     if name.startswith("fem"):
         pytest.importorskip("skfem")
+    if "newton" in name:
+        pytest.importorskip("newton")  # a dev dependency: installed in CI
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "osmesa"), PYTHONUNBUFFERED="1")
     cmd = [sys.executable, str(ROOT / "examples" / name), "--device", "cpu", "--headless", "--test",
            *CI_ARGS.get(name, []), "--output-dir", str(tmp_path)]
