@@ -17,8 +17,10 @@ Parts (each printed as a markdown table, all of them written to ``--out`` as JSO
 3. ``deform()`` of the bunny's plain template at R: the plain loop (``graph=False``: one launch per kernel
    from the host) against the device-scheduled step captured once in a CUDA graph and replayed
    (``graph=True``; on the CPU the same scheduled launches run without capture), ``--repeat`` runs each,
-   best loop time, and the largest difference of their points (float32 round-off: on the CPU the plain loop
-   runs on two threads, which sums the gradient in another order; on a GPU atomics sum in any order).
+   best loop time, and the largest difference of their points (0 where the plain loop runs on one thread:
+   the same arithmetic; float32 round-off where it runs on two CPU threads, which sum the gradient in
+   another order, or on a GPU, whose atomics sum in any order).  Each part that fails leaves its error in
+   the JSON and the others' figures; the exit code is then 1.
 
 Timings are wall times of this machine; say which card and how loaded it was when you quote them.
 """
@@ -207,9 +209,21 @@ def main(argv=None) -> int:
     res = {"device": args.device, "card": device_name(args.device), "resolution": args.resolution,
            "warp": wp.__version__, "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
            "loadavg": os.getloadavg()}
-    res["process"] = process_runs(args.device, args.resolution, args.process_runs)
-    res["in_process"] = in_process(args.device, args.resolution)
-    res["graph"] = graph_vs_plain(args.device, args.resolution, args.repeat)
+    for key, fn in (("process", lambda: process_runs(args.device, args.resolution, args.process_runs)),
+                    ("in_process", lambda: in_process(args.device, args.resolution)),
+                    ("graph", lambda: graph_vs_plain(args.device, args.resolution, args.repeat))):
+        try:  # one part failing still leaves the others' figures (and the error) in the JSON
+            res[key] = fn()
+        except Exception as exc:  # noqa: BLE001 - reported, not hidden
+            import traceback
+
+            res[key] = {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()[-4000:]}
+            print(f"{key}: FAILED {type(exc).__name__}: {exc}", file=sys.stderr)
+        Path(args.out).write_text(json.dumps(res, indent=1, default=str))
+    if any("error" in res[k] for k in ("process", "in_process", "graph") if isinstance(res[k], dict)):
+        print(json.dumps({k: res[k].get("error") for k in ("process", "in_process", "graph")
+                          if isinstance(res[k], dict)}, indent=1))
+        return 1
 
     r, d = args.resolution, res["card"]
     print(f"### `mesh` of the bunny at {r}^3 on {args.device} ({d})\n")
