@@ -905,8 +905,9 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
             step counter advanced by a kernel) so that one step captured in a CUDA graph replays as every
             later step: the same launches and results as the plain loop, without a host launch per kernel.
             ``None``: on a CUDA device when the targets answer there and neither ``callback`` nor
-            ``check_gradients`` asks for host work per step; ``True`` also on the CPU (the scheduled
-            launches run directly; what tests compare); ``False``: the plain loop.
+            ``check_gradients`` asks for host work per step (``NVMG_DEFORM_GRAPH=0`` turns that off);
+            ``True`` also on the CPU (the scheduled launches run directly; what tests compare);
+            ``False``: the plain loop.
 
     Returns:
         :class:`DeformResult` with the deformed points [input frame], float64, every tet det > 0.
@@ -939,6 +940,8 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
     if n_threads >= 2:
         # the worker also takes half the closest-point queries when they split; else main runs them all
         prob.split_blocks(0.5 if split_targets or not on_device else 0.75)
+    if graph is None and os.environ.get("NVMG_DEFORM_GRAPH", "").strip() == "0":
+        graph = False  # escape hatch: the plain loop on a GPU too
     scheduled = (graph is not False and on_device and callback is None and not check_gradients
                  and cfg.steps > first_step and (graph or prob.device.is_cuda))
     mode = "threads" if n_threads >= 2 else "serial"
