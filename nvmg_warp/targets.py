@@ -470,7 +470,7 @@ def qef_stage(template: Template, result, vertices, faces, *, config, device=Non
 
 
 #: QEF stage of :func:`fit_surface` (``None``: off); keyword arguments of :func:`qef_stage`.
-QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 20}
+QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 12}
 
 
 def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, seed: int = 0, callback=None,
@@ -513,8 +513,11 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
         k = min(int(qargs.get("steps", 10)), cfg.steps // 6)
         qargs["steps"] = k
         main_steps = int(qargs.pop("main_steps", cfg.steps - k))
-        r1, _, runs = deform_fitted(template, targets, config=cfg.replace(snap_final=False, steps=main_steps),
-                                    device=device, seed=seed, callback=callback, retries=retries)
+        # (no self-intersection test of this unsnapped surface: the stage tests its own result, and a fold
+        # there re-runs the fit with its pin and relaxation release below)
+        r1 = deform(template, targets, config=cfg.replace(snap_final=False, steps=main_steps), device=device,
+                    seed=seed, callback=callback)
+        runs = 1
         base_template = template
         closest = getattr(targets, "closest", targets)
         rw = getattr(targets, "relaxation_weights", None)
