@@ -391,23 +391,36 @@ def deform_fitted(template: Template, targets, *, config=None, device=None, seed
             best = (res, si)
         if len(si) == 0 or runs > retries:
             return best[0], best[1], runs
-        released = False
-        if isinstance(targets, FeatureTargets) and targets.fixed is not None and targets.fixed.any():
-            row = np.full(len(template.mesh.points), -1, dtype=np.int64)
-            row[template.surface_vertices] = np.arange(len(template.surface_vertices))
-            bad = np.unique(template.surface_faces[si.ravel()])
-            ring = np.isin(template.surface_faces, bad).any(axis=1)
-            release = row[np.unique(template.surface_faces[ring])]
-            if targets.fixed[release].any():
-                targets.fixed[release] = False
-                targets._pinned_key = None
-                released = True
-            rw = targets.relaxation_weights
-            if rw is not None and (rw[release] > 0).any():  # the tangential relaxation folds fans too
-                rw[release] = 0.0
-                released = True
+        released = release_fold(template, targets, si)
         if not released:
             run_seed = int(seed) + runs
+
+
+def release_fold(template: Template, targets, si: np.ndarray) -> bool:
+    """Release the pins and the tangential relaxation of the vertices around self-intersecting triangles.
+
+    ``si`` (k, 2) are pairs of rows of ``template.surface_faces``; the vertices of those triangles and
+    of the triangles around them lose their pin (:class:`FeatureTargets`) and their relaxation weight
+    (a pin pulls a vertex past its neighbours; the relaxation folds fans in tight concave spots too).
+    Returns True when anything was released.
+    """
+    if not isinstance(targets, FeatureTargets) or targets.fixed is None or len(si) == 0:
+        return False
+    row = np.full(len(template.mesh.points), -1, dtype=np.int64)
+    row[template.surface_vertices] = np.arange(len(template.surface_vertices))
+    bad = np.unique(template.surface_faces[np.asarray(si).ravel()])
+    ring = np.isin(template.surface_faces, bad).any(axis=1)
+    release = row[np.unique(template.surface_faces[ring])]
+    released = False
+    if targets.fixed[release].any():
+        targets.fixed[release] = False
+        targets._pinned_key = None
+        released = True
+    rw = targets.relaxation_weights
+    if rw is not None and (rw[release] > 0).any():
+        rw[release] = 0.0
+        released = True
+    return released
 
 
 def fit_config(base=None, **changes):
@@ -524,6 +537,15 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
         res, si = qef_stage(template, r1, vertices, faces, config=cfg.replace(steps=main_steps), device=device,
                             seed=seed, callback=callback, closest=closest, relaxation_weights=rw, **qargs)
         runs += 1
+        if len(si) and release_fold(template, targets, si):  # a fold: the fit again without its pins there
+            r1, _, runs1 = deform_fitted(template, targets, config=cfg.replace(snap_final=False, steps=main_steps),
+                                         device=device, seed=seed, callback=callback, retries=retries)
+            rq, siq = qef_stage(template, r1, vertices, faces, config=cfg.replace(steps=main_steps), device=device,
+                                seed=seed, callback=callback, closest=closest,
+                                relaxation_weights=getattr(targets, "relaxation_weights", None), **qargs)
+            runs += runs1 + 1
+            if len(siq) < len(si):
+                res, si = rq, siq
         if len(si) and not trimmed:
             # folded: the pin-releasing re-runs of the fit with its own snap, the better one kept (a trimmed
             # fit tries the untrimmed one instead, below)
