@@ -4,8 +4,14 @@ Composes the stages as ``pipeline.mesh_surface`` does (voxelize -> [thin-part fi
 [feature-aware targets] -> deform -> measure), so the levers can be switched from the command line
 before the pipeline wires them.  Prints one row per mesh and the median and worst of each figure.
 
-    python benchmarks/fidelity.py [--meshes DIR_OR_FILES ...] [--cad] [--resolution 32]
-        [--targets closest|feature] [--thin] [--set key=value ...] [--json out.json]
+    python benchmarks/fidelity.py [--meshes DIR_OR_FILES ...] [--cad] [--corpus] [--only NAME ...]
+        [--resolution 32] [--targets closest|flat|feature|fit] [--thin] [--set key=value ...]
+        [--qef key=value ... | --no-qef] [--trim 0|1] [--json out.json]
+
+With ``--targets fit`` the whole close-fit stage runs (``targets.fit_surface``); ``--no-qef`` turns its
+tangent-plane (QEF) stage off, ``--qef`` sets that stage's arguments (``targets.qef_stage``: steps,
+samples_per_vertex, cutoff, radius, ...), ``--trim 1`` takes the distance band's dilation of solid parts
+off the grid first (``thin.trim_band``).
 
 ``--cad`` adds the sharp-edged parts made here with manifold3d (a rotated cube, a gear, a lego-like
 brick, a thin rod, a plate and a sheet); for those the sharp-feature figure (the largest distance from a
