@@ -11,9 +11,17 @@ inverts. The contact and the time step are those of :func:`nvmg_warp.export.mjcf
 Meshes: tests/data/*.obj, nvmg_warp/assets/meshes/bunny.obj, and with ``--corpus DIR`` every mesh
 listed there.
 
+Levers (issue 11, item 3): ``--dof``, ``--young``, ``--damping``, ``--timestep``, ``--solver``,
+``--tolerance`` and ``--elastic3d`` (MuJoCo's Stable Neo-Hookean model, mjSpec only) change one thing
+at a time in the same scene; ms/step is this process's CPU time (the machine may be shared).
+
 Run:
     python benchmarks/press.py [--target-tets 3000] [--sizes 0.02,0.08,0.3,1.0] [--dof full]
         [--young 1e6] [--old-contact] [--markdown press.md]
+    # the 6 thin-part failures of the sim table, one lever:
+    python benchmarks/press.py --sizes 0.08 --corpus ~/.cache/nvmg_warp/corpus \
+        --only cad_thin_rod,dm_dog_femur,dm_dog_skin,dm_fly_antenna,dm_fly_wing,gr_kitchen_hingehandle \
+        --dof trilinear
 """
 
 from __future__ import annotations
@@ -42,6 +50,11 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=0.4, help="simulated time [s]")
     ap.add_argument("--young", type=float, default=None, help="Young's modulus [Pa] (default FlexMaterial's)")
     ap.add_argument("--dof", default="full", choices=("full", "trilinear", "quadratic"))
+    ap.add_argument("--damping", type=float, default=None, help="Rayleigh damping [s] (default FlexMaterial's)")
+    ap.add_argument("--timestep", type=float, default=None, help="time step [s] (default: contact_for_body's)")
+    ap.add_argument("--solver", default="CG", choices=("CG", "Newton"))
+    ap.add_argument("--tolerance", type=float, default=None, help="solver tolerance (default MuJoCo's 1e-8)")
+    ap.add_argument("--elastic3d", type=int, default=0, help="1: MuJoCo's Stable Neo-Hookean (mjSpec only)")
     ap.add_argument("--old-contact", action="store_true", help="solref 0.01 1, default solimp, 2 ms (before)")
     ap.add_argument("--corpus", default=None, help="folder of more meshes")
     ap.add_argument("--only", default=None, help="comma-separated mesh stems")
@@ -57,11 +70,12 @@ def main() -> int:
         from nvmg_warp.sim import generate_sim_body
 
     sizes = [float(s) for s in args.sizes.split(",")]
-    mat = FlexMaterial(dof=args.dof).with_(young=args.young)
-    options = None
+    mat = FlexMaterial(dof=args.dof).with_(young=args.young, damping=args.damping)
+    timestep = args.timestep
     if args.old_contact:
         mat = mat.with_(solref=(0.01, 1.0), solimp=(0.9, 0.95, 0.001, 0.5, 2.0), solmix=1.0)
-        options = SceneOptions(timestep=0.002)
+        timestep = 0.002
+    plain = timestep is None and args.solver == "CG" and args.tolerance is None
     rows = []
     for path in meshes(args.corpus):
         if args.only and path.stem not in args.only.split(","):
@@ -71,32 +85,41 @@ def main() -> int:
             try:
                 body = generate_sim_body(path, target_tets=args.target_tets, size=size, device="cpu", check=False,
                                          material=mat)
+                options = None
+                if not plain:
+                    from nvmg_warp.export.mjcf import contact_for_body
+
+                    dt = timestep or contact_for_body(body.points, body.tets, mat).timestep
+                    options = SceneOptions(timestep=dt, solver=args.solver, tolerance=args.tolerance)
                 t0 = time.perf_counter()
-                rep = run_press(body.points, body.tets, material=mat, options=options, duration=args.duration)
+                rep = run_press(body.points, body.tets, material=mat, options=options, duration=args.duration,
+                                elastic3d=args.elastic3d)
                 row.update(tets=body.tet_count, wall_s=time.perf_counter() - t0,
                            **{k: rep[k] for k in ("passes", "above_plate_frac", "floor_sink_frac", "squeeze",
                                                   "min_volume_ratio", "inverted_tets_max", "finite", "force_n",
-                                                  "mass_kg", "timestep_s", "ms_per_step", "radius_m",
+                                                  "mass_kg", "timestep_s", "ms_per_step", "cpu_ms_per_step", "radius_m",
                                                   "solver_iterations_mean")})
             except Exception as exc:  # noqa: BLE001 - a benchmark row records the failure
                 row.update(passes=False, error=f"{type(exc).__name__}: {exc}")
             rows.append(row)
             print(json.dumps(row, default=str), flush=True)
     hdr = ("| mesh | size | tets | passes | above plate (h) | floor sink (h) | squeeze | min tet vol ratio | "
-           "force N | dt ms | ms/step |")
+           "force N | dt ms | solver it. | CPU ms/step |")
     lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
     for r in rows:
         if "tets" not in r:
-            lines.append(f"| {r['mesh']} | {r['size_m']:g} m | - | no | {r.get('error', '')[:60]} | | | | | | |")
+            lines.append(f"| {r['mesh']} | {r['size_m']:g} m | - | no | {r.get('error', '')[:60]} | | | | | | | |")
             continue
         lines.append(f"| {r['mesh']} | {r['size_m']:g} m | {r['tets']} | {'yes' if r['passes'] else 'no'} | "
                      f"{r['above_plate_frac']:+.4f} | {r['floor_sink_frac']:+.4f} | {r['squeeze']:.3f} | "
                      f"{r['min_volume_ratio']:.3f} | {r['force_n']:.1f} | {1e3 * r['timestep_s']:g} | "
-                     f"{r['ms_per_step']:.1f} |")
+                     f"{r['solver_iterations_mean']:.0f} | {r['cpu_ms_per_step']:.1f} |")
     ok = sum(bool(r.get("passes")) for r in rows)
     contact = "old contact (solref 0.01 1)" if args.old_contact else "contact_for_body"
-    lines.append(f"\n{ok}/{len(rows)} pass; {contact}, dof {args.dof}, young {mat.young:g} Pa, "
-                 f"target {args.target_tets} tets, {args.duration} s.")
+    inv = sum(r.get("inverted_tets_max", 1) > 0 for r in rows)
+    lines.append(f"\n{ok}/{len(rows)} pass, {inv} invert a tet; {contact}, dof {args.dof}, young {mat.young:g} Pa, "
+                 f"damping {mat.damping:g} s, solver {args.solver}, tolerance {args.tolerance or 1e-8:g}, "
+                 f"elastic3d {args.elastic3d}, target {args.target_tets} tets, {args.duration} s.")
     table = "\n".join(lines)
     print(table)
     if args.markdown:

@@ -6,7 +6,8 @@ For every corpus mesh (benchmarks/corpus.py, ``load_corpus()``: robotics asset p
 no tet inverted, above the floor) and (2) the press of :func:`nvmg_warp.export.physics_check.run_press`
 (plate with force limit max(3 body weights, 5 N); passes = no vertex past the plate by 2 % of the
 height, < 2 % into the floor, no tet inverted). ms/step is the drop's wall time per ``mj_step``
-(MuJoCo steps on one thread).
+(MuJoCo steps on one thread); the JSON rows also carry ``cpu_ms`` (this process's CPU time per step,
+what to compare on a shared machine).
 
 ``--peer N``: for the first N meshes, also fTetWild's tets (benchmarks/peers.py, ideal edge length
 searched for the same tet budget) through the same scene (same material, contact rule and time step
@@ -123,10 +124,12 @@ def main() -> int:
             drop = check_in_mujoco(body, steps=args.steps)
             row.update(drop_ok=bool(drop["ok"]), drop_inverted=int(drop["inverted_tets_max"]),
                        drop_min_vr=float(drop["min_volume_ratio"]), ms=float(drop["time_per_step_ms"]),
+                       cpu_ms=float(drop.get("cpu_per_step_ms", float("nan"))),
                        dt_ms=None, warnings={k: v for k, v in drop["warnings"].items() if v})
             if peer is not None:
                 pd = time_drop(peer[0], peer[1], mat, args.steps)
-                row.update(peer_ms=float(pd["time_per_step_ms"]), peer_drop_ok=bool(pd["ok"]))
+                row.update(peer_ms=float(pd["time_per_step_ms"]), peer_cpu_ms=float(pd.get("cpu_per_step_ms", 0.0)),
+                           peer_drop_ok=bool(pd["ok"]), peer_drop_inverted=int(pd["inverted_tets_max"]))
                 # time ours again right after the peer: the machine's load drifts
                 row["ms_again"] = float(check_in_mujoco(body, steps=min(args.steps, 500))["time_per_step_ms"])
             if args.press > 0:

@@ -85,7 +85,12 @@ class FlexMaterial:
             bounding box's corners, vertices interpolated) or ``"quadratic"`` (81 dofs). The reduced
             ones are 10-100x faster per step and invert a tet only when the whole smooth map of the box
             folds (thin parts cannot collapse on their own), at the cost of local detail; collisions
-            still use the full mesh.
+            still use the full mesh. Measured (MuJoCo 4.0.1, issue 11): trilinear inverts no tet in the
+            press or the 2000-step drop on 56/56 corpus bodies at 8 cm (0.3-2 ms/step), but it does not
+            carry the stated material: a 4-cell cube pressed with 100 N (1 % strain for E = 1 MPa)
+            compresses 0.04 % and bounces, under 1000 N its lattice expands; quadratic blows up
+            (``mjWARN_BADQACC``) on 2 of 6 thin bodies at any step tried (2, 1, 0.5 ms). So ``full`` stays
+            the default: the only one whose stiffness matches Young's modulus (cube 1.02x, 4 cells).
     """
 
     young: float = 1e6
@@ -164,6 +169,11 @@ class SceneOptions:
             enough at 500 tets but not for a 3000-tet thin part (a1 calf) at 5e5-1e6 Pa, which 2000
             fixes (measured, same time per step: CG stops at its tolerance, so the cap costs nothing
             when not needed).
+        tolerance: Solver tolerance (MuJoCo's ``tolerance``; the discrete integrator's M+K solve shares
+            it); ``None``: MuJoCo's default 1e-8. The flex elasticity's M+K solve is most of a step
+            (measured, 3000-tet 8 cm cube, 2 ms: 2.4 ms/step without elasticity and contact, 8.4 ms with
+            elasticity, 10 ms with both); 1e-5 saves 15-20 % of a drop step (10.1 -> 8.4 ms CPU, loaded
+            machine) with the same drop and press outcome on the 3 bodies checked; not the default.
     """
 
     timestep: float | None = None
@@ -173,6 +183,7 @@ class SceneOptions:
     drop_height: float = 0.05
     floor_size: float | None = None
     iterations: int = 2000
+    tolerance: float | None = None
 
 
 def _fmt(x: float) -> str:
@@ -436,9 +447,11 @@ def scene_root(name: str, timestep: float, options: SceneOptions, *, compiler: d
     root = ET.Element("mujoco", {"model": name})
     if compiler:
         ET.SubElement(root, "compiler", compiler)
-    ET.SubElement(root, "option", {"timestep": _fmt(timestep), "integrator": options.integrator,
-                                   "solver": options.solver, "iterations": str(int(options.iterations)),
-                                   "gravity": _vec(options.gravity)})
+    opt = {"timestep": _fmt(timestep), "integrator": options.integrator, "solver": options.solver,
+           "iterations": str(int(options.iterations)), "gravity": _vec(options.gravity)}
+    if options.tolerance is not None:
+        opt["tolerance"] = _fmt(options.tolerance)
+    ET.SubElement(root, "option", opt)
     ET.SubElement(root, "visual").append(ET.Element("global", {"offwidth": "1280", "offheight": "960"}))
     asset = ET.SubElement(root, "asset")
     ET.SubElement(asset, "texture", {"name": "grid", "type": "2d", "builtin": "checker", "width": "512",

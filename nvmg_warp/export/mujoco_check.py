@@ -53,7 +53,8 @@ def check_in_mujoco(body, *, steps: int = 1000, xml: str | None = None, xml_path
         ``min_volume_ratio`` (min over samples and tets of current / rest signed volume),
         ``inverted_tets_max``, ``volume_ratio`` (final total / exported volume),
         ``rest_volume_ratio`` (t=0 total MuJoCo volume / exported volume), ``final_speed_m_s``
-        (max vertex speed at the end), ``time_per_step_ms``, ``tet_count`` and ``ok`` (all of: loaded,
+        (max vertex speed at the end), ``time_per_step_ms`` (wall), ``cpu_per_step_ms`` (this process's CPU
+        time, includes the volume sampling), ``tet_count`` and ``ok`` (all of: loaded,
         finite, stiffness finite, no warnings, above floor, no inversion).
     """
     mujoco = _mujoco()
@@ -81,7 +82,7 @@ def check_in_mujoco(body, *, steps: int = 1000, xml: str | None = None, xml_path
     out["rest_volume_ratio"] = float(sign * vol0.sum() / exported) if exported > 0 else float("nan")
     radius = float(model.flex_radius[flex_id])
     min_ratio, inv_max, finite = 1.0, 0, True
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in range(int(steps)):
         mujoco.mj_step(model, data)
         last = i == steps - 1
@@ -96,7 +97,7 @@ def check_in_mujoco(body, *, steps: int = 1000, xml: str | None = None, xml_path
             inv_max = max(inv_max, int((ratio <= 0).sum()))
     else:
         out["steps"] = int(steps)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     names = [n for n in dir(mujoco.mjtWarning) if n.startswith("mjWARN_")]
     warnings = {n[7:].lower(): int(data.warning[int(getattr(mujoco.mjtWarning, n))].number) for n in names}
     x = data.flexvert_xpos
@@ -122,6 +123,8 @@ def check_in_mujoco(body, *, steps: int = 1000, xml: str | None = None, xml_path
         "volume_ratio": float(sign * signed_volumes(x, elems).sum() / exported) if finite else float("nan"),
         "final_speed_m_s": float(np.linalg.norm(vel, axis=1).max()) if finite else float("nan"),
         "time_per_step_ms": 1e3 * dt / max(out["steps"], 1),
+        # CPU time of this process: on a shared machine wall time counts other processes' load
+        "cpu_per_step_ms": 1e3 * cpu / max(out["steps"], 1),
     })
     out["ok"] = bool(out["loaded"] and out["stiffness_finite"] and finite and not any(warnings.values())
                      and out["above_floor"] and inv_max == 0)

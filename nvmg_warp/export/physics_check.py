@@ -139,7 +139,8 @@ def run_press(points: np.ndarray, tets: np.ndarray, *, material: FlexMaterial | 
         ``above_plate_frac`` (max over time of (highest vertex - plate face) / height; < 0 means
         below the plate), ``floor_sink_frac`` (max over time of -lowest vertex z / height),
         ``squeeze`` (1 - final vertical extent / rest extent), ``min_volume_ratio``,
-        ``inverted_tets_max``, ``finite``, ``steps``, ``ms_per_step``, ``plate_force_n`` (final
+        ``inverted_tets_max``, ``finite``, ``steps``, ``ms_per_step`` (wall), ``cpu_ms_per_step`` (this
+        process's CPU time), ``solver_iterations_mean``, ``plate_force_n`` (final
         actuator force), ``warnings`` plus the :func:`press_mjcf` info.
     """
     mujoco = _mujoco()
@@ -157,7 +158,7 @@ def run_press(points: np.ndarray, tets: np.ndarray, *, material: FlexMaterial | 
     steps = int(round(duration / model.opt.timestep))
     v = info["travel_m"] / info["approach_time_s"]
     above, sink, min_ratio, inv_max, finite = -np.inf, -np.inf, 1.0, 0, True
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     niter = 0
     for i in range(steps):
@@ -177,13 +178,14 @@ def run_press(points: np.ndarray, tets: np.ndarray, *, material: FlexMaterial | 
                 ratio = signed_volumes(x, elems) / vol0
             min_ratio = min(min_ratio, float(ratio.min()))
             inv_max = max(inv_max, int((ratio <= 0).sum()))
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     names = [k for k in dir(mujoco.mjtWarning) if k.startswith("mjWARN_")]
     warnings = {k[7:].lower(): int(data.warning[int(getattr(mujoco.mjtWarning, k))].number) for k in names}
     x = data.flexvert_xpos
     out = dict(info)
     out.update({
         "finite": bool(finite), "steps": n, "ms_per_step": 1e3 * dt / max(n, 1),
+        "cpu_ms_per_step": 1e3 * cpu / max(n, 1),
         "solver_iterations_mean": niter / max(n, 1), "contacts_final": int(data.ncon),
         "above_plate_frac": float(above), "floor_sink_frac": float(sink),
         "squeeze": float(1.0 - np.ptp(x[:, 2]) / ext0) if finite else float("nan"),
