@@ -179,3 +179,18 @@ def test_material_validation():
         FlexMaterial(solref=(0.01, -1.0)).validate()
     with pytest.raises(ValueError, match="solimp"):
         FlexMaterial(solimp=(0.9, 1.5, 0.001, 0.5, 2)).validate()
+
+
+def test_scene_tolerance_and_cpu_time():
+    """SceneOptions.tolerance reaches MuJoCo's option (default: MuJoCo's 1e-8); the drop check reports the
+    CPU time per step beside the wall time (what benchmarks compare on a shared machine)."""
+    from nvmg_warp.export.mujoco_check import check_in_mujoco
+    from nvmg_warp.export.physics_check import box_tets
+
+    p, t = box_tets((2, 2, 2), 0.02)
+    xml = scene_mjcf("b", p, t, options=SceneOptions(tolerance=1e-5))
+    assert mujoco.MjModel.from_xml_string(xml).opt.tolerance == pytest.approx(1e-5)
+    assert mujoco.MjModel.from_xml_string(scene_mjcf("b", p, t)).opt.tolerance == pytest.approx(1e-8)
+    rep = check_in_mujoco(None, xml=xml, steps=20)
+    assert rep["ok"], rep
+    assert rep["cpu_per_step_ms"] > 0 and rep["time_per_step_ms"] > 0
