@@ -135,18 +135,7 @@ def _dilate6(a: np.ndarray) -> np.ndarray:
     return _shift_or(a, 0) | _shift_or(a, 1) | _shift_or(a, 2)
 
 
-def _box_count(a: np.ndarray, r: int) -> np.ndarray:
-    """Number of set voxels in each voxel's (2r+1)^3 neighbourhood, int32 (separable sums, zero outside)."""
-    c = a.astype(np.int32)
-    for ax in range(3):
-        p = np.pad(c, [(r, r) if k == ax else (0, 0) for k in range(3)])
-        n = c.shape[ax]
-        c = sum(np.take(p, np.arange(k, k + n), axis=ax) for k in range(2 * r + 1))
-    return c
-
-
-def trim_band(grid: VoxelGrid, vertices, faces, *, device=None, keep_thickness: int = 26,
-              concave: float = 0.0) -> VoxelGrid:
+def trim_band(grid: VoxelGrid, vertices, faces, *, device=None, keep_thickness: int = 26) -> VoxelGrid:
     """Empty the band voxels next to inside voxels, keeping those of thin parts and their junctions.
 
     The distance band of :func:`~nvmg_warp.voxelize.voxelize_mesh` fills a voxel whose centre is outside
@@ -167,8 +156,6 @@ def trim_band(grid: VoxelGrid, vertices, faces, *, device=None, keep_thickness: 
     near = _dilate26(inside)
     drop = band & near
     keep = band & ~near
-    if concave > 0:  # only band voxels in a concavity: more than ``concave`` of their 5^3 box is inside
-        drop &= _box_count(inside, 2) > concave * 125
     drop &= ~_dilate26(keep)
     if not drop.any():
         return grid
