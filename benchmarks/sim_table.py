@@ -16,6 +16,7 @@ as ours), with the two drops timed alternately in one process.
 Run:
     python benchmarks/sim_table.py [--target-tets 3000] [--size 0.08] [--steps 2000] [--limit 40]
         [--peer 10] [--dof full] [--markdown sim_table.md] [--json rows.json]
+    python benchmarks/sim_table.py --render rows_a.json run_b.log   # the table of saved rows / logs
 """
 
 from __future__ import annotations
@@ -79,6 +80,51 @@ def time_drop(points, tets, material, steps: int) -> dict:
     return check_in_mujoco(body, steps=steps)
 
 
+def render(rows: list[dict], note: str) -> str:
+    """Markdown table of the rows (ms/step: CPU time of the drop, wall in brackets when both are known)."""
+    hdr = ("| mesh | tets / target | drop stable (inverted) | press passes | squeeze | press min tet vol | "
+           "dt ms | CPU ms/step (wall) | fTetWild tets | fTetWild CPU ms/step (wall) |")
+    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
+
+    def ms(cpu, wall):
+        return f"{cpu:.1f} ({wall:.0f})" if cpu == cpu and cpu is not None else f"- ({wall:.0f})"
+
+    for r in rows:
+        if "drop_ok" not in r:
+            lines.append(f"| {r['mesh']} | {r.get('tets', '-')} | no: {r.get('error', '')[:50]} | | | | | | | |")
+            continue
+        press = (f"{'yes' if r['press_ok'] else 'no'} | {r['squeeze']:.3f} | {r['press_min_vr']:.2f}"
+                 if "press_ok" in r else "- | - | -")
+        peer = (f"{r['peer_tets']} | {ms(r.get('peer_cpu_ms', float('nan')), r['peer_ms'])}"
+                f"{'' if r['peer_drop_ok'] else ' (unstable)'}" if "peer_ms" in r else "- | -")
+        lines.append(f"| {r['mesh']} | {r['tets']} / {r['target']} ({r['tets_err']:+.0%}) | "
+                     f"{'yes' if r['drop_ok'] else 'no'} ({r['drop_inverted']}) | {press} | "
+                     f"{r['dt_ms'] if r['dt_ms'] is not None else '-'} | "
+                     f"{ms(r.get('cpu_ms', float('nan')), r['ms'])} | {peer} |")
+    ok_drop = sum(bool(r.get("drop_ok")) for r in rows)
+    ok_press = sum(bool(r.get("press_ok")) for r in rows)
+    inv = sum(r.get("drop_inverted", 0) > 0 or r.get("press_min_vr", 1.0) <= 0 for r in rows)
+    within = sum(abs(r.get("tets_err", 9)) <= 0.1 for r in rows)
+    lines.append(f"\n{len(rows)} meshes: tets within 10 % {within}, drop stable {ok_drop}, press passes {ok_press}, "
+                 f"a tet inverted (drop or press) {inv}; {note}.")
+    return "\n".join(lines)
+
+
+def read_rows(paths: list[str]) -> list[dict]:
+    """Rows from ``--json`` files or from the logs (one JSON row per line), later duplicates win."""
+    rows: dict[str, dict] = {}
+    for p in paths:
+        text = Path(p).read_text()
+        try:
+            found = json.loads(text)
+        except json.JSONDecodeError:
+            found = [json.loads(line) for line in text.splitlines() if line.startswith("{")]
+        if isinstance(found, dict):
+            found = [found]
+        rows.update({r["mesh"]: r for r in found})
+    return [rows[k] for k in sorted(rows)]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--target-tets", type=int, default=3000)
@@ -92,7 +138,11 @@ def main() -> int:
     ap.add_argument("--dev", action="store_true", help="also the 15 pybullet dev meshes")
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--render", nargs="+", default=None, help="only print the table of these --json files / logs")
     args = ap.parse_args()
+    if args.render:
+        print(render(read_rows(args.render), f"size {args.size} m, {args.steps} drop steps, dof {args.dof}"))
+        return 0
 
     from corpus import load_corpus
 
@@ -142,26 +192,7 @@ def main() -> int:
             traceback.print_exc()
         rows.append(row)
         print(json.dumps(row, default=str), flush=True)
-    hdr = ("| mesh | tets / target | drop stable (inverted) | press passes | squeeze | press min tet vol | "
-           "dt ms | ms/step | fTetWild tets | fTetWild ms/step |")
-    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
-    for r in rows:
-        if "drop_ok" not in r:
-            lines.append(f"| {r['mesh']} | {r.get('tets', '-')} | no: {r.get('error', '')[:50]} | | | | | | | |")
-            continue
-        press = (f"{'yes' if r['press_ok'] else 'no'} | {r['squeeze']:.3f} | {r['press_min_vr']:.2f}"
-                 if "press_ok" in r else "- | - | -")
-        peer = (f"{r['peer_tets']} | {r['peer_ms']:.1f}{'' if r['peer_drop_ok'] else ' (unstable)'}"
-                if "peer_ms" in r else "- | -")
-        lines.append(f"| {r['mesh']} | {r['tets']} / {r['target']} ({r['tets_err']:+.0%}) | "
-                     f"{'yes' if r['drop_ok'] else 'no'} ({r['drop_inverted']}) | {press} | "
-                     f"{r['dt_ms'] if r['dt_ms'] is not None else '-'} | {r['ms']:.1f} | {peer} |")
-    ok_drop = sum(bool(r.get("drop_ok")) for r in rows)
-    ok_press = sum(bool(r.get("press_ok")) for r in rows)
-    within = sum(abs(r.get("tets_err", 9)) <= 0.1 for r in rows)
-    lines.append(f"\n{len(rows)} meshes: tets within 10 % {within}, drop stable {ok_drop}, press passes {ok_press}; "
-                 f"target {args.target_tets}, size {args.size} m, {args.steps} drop steps, dof {args.dof}.")
-    table = "\n".join(lines)
+    table = render(rows, f"target {args.target_tets}, size {args.size} m, {args.steps} drop steps, dof {args.dof}")
     print(table)
     if args.markdown:
         Path(args.markdown).write_text(table + "\n")
