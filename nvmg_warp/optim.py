@@ -797,6 +797,18 @@ def _scheduled_loop(prob: DeformProblem, cfg: DeformConfig, closest_point, first
     return "cuda-graph"
 
 
+def _report(history, callback, step, terms, xs, h, min_det, alpha, noise, lr, t_start) -> None:
+    """Append one step's :class:`IterLog` (surface points ``xs`` vs targets ``h``, (S,3) [m]) and call back."""
+    dist = np.linalg.norm(xs - h, axis=1)
+    log = IterLog(step=step, energy=float(sum(terms.values())), terms=terms,
+                  max_distance=float(dist.max()) if len(dist) else 0.0,
+                  mean_distance=float(dist.mean()) if len(dist) else 0.0,
+                  min_det_ratio=min_det, step_size=alpha, noise_scale=noise, learning_rate=lr,
+                  seconds=time.perf_counter() - t_start)
+    history.append(log)
+    callback(log)
+
+
 def _step_seed(seed: int, step: int) -> int:
     """Noise stream of one step: distinct per (seed, step), reproducible, int32."""
     return (int(seed) * 1_000_003 + int(step) * 7919 + 12345) % 2_147_483_647
@@ -954,14 +966,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
             alpha, terms, k_cells, lr, min_det, xs, h = _parallel_step(prob, cfg, closest_point, step, first_step, seed,
                                                                       on_device, split_targets, callback is not None)
             if callback is not None:
-                dist = np.linalg.norm(xs - h, axis=1)
-                log = IterLog(step=step, energy=float(sum(terms.values())), terms=terms,
-                              max_distance=float(dist.max()) if S else 0.0,
-                              mean_distance=float(dist.mean()) if S else 0.0,
-                              min_det_ratio=min_det, step_size=alpha, noise_scale=k_cells * prob.cell_size,
-                              learning_rate=lr, seconds=time.perf_counter() - t_start)
-                history.append(log)
-                callback(log)
+                _report(history, callback, step, terms, xs, h, min_det, alpha, k_cells * prob.cell_size, lr, t_start)
             continue
         if cfg.relaxation > 0 and S:  # targets = closest points of the tangentially relaxed positions
             projection.launch_relaxed_queries(prob.x, prob.surface_vertices, prob.off_s, prob.nb_s, cfg.relaxation,
@@ -994,14 +999,7 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
             h = prob.to_world(prob.targets.numpy())
         alpha = prob.flip_free_step(prob.direction, sync=callback is not None)
         if callback is not None:
-            dist = np.linalg.norm(xs - h, axis=1)
-            log = IterLog(step=step, energy=float(sum(terms.values())), terms=terms,
-                          max_distance=float(dist.max()) if S else 0.0,
-                          mean_distance=float(dist.mean()) if S else 0.0,
-                          min_det_ratio=min_det, step_size=alpha, noise_scale=k_cells * prob.cell_size,
-                          learning_rate=lr, seconds=time.perf_counter() - t_start)
-            history.append(log)
-            callback(log)
+            _report(history, callback, step, terms, xs, h, min_det, alpha, k_cells * prob.cell_size, lr, t_start)
     wp.synchronize_device(prob.device)
     loop_s = time.perf_counter() - t_loop
     prob.final_self_intersections = None

@@ -269,14 +269,7 @@ def _boundary_faces(tets: np.ndarray) -> np.ndarray:
         lo = np.minimum(np.minimum(a, b), c)
         hi = np.maximum(np.maximum(a, b), c)
         key[:, k] = (lo * base + (a + b + c - lo - hi)) * base + hi
-    key = key.ravel()
-    order = np.argsort(key)
-    sk = key[order]
-    single = np.ones(len(sk), dtype=bool)
-    same = sk[1:] == sk[:-1]
-    single[1:] &= ~same
-    single[:-1] &= ~same
-    pos = np.sort(order[single])
+    pos = np.flatnonzero(_held_once(key.ravel()))  # faces of one tet only, in tet order
     return t[pos // 4][np.arange(len(pos))[:, None], TET_FACES[pos % 4]].astype(np.int32)
 
 
