@@ -92,6 +92,8 @@ def ours_once(path: str, resolution: int, timeout: float, *, importtime: bool = 
             if reps:
                 q = json.loads(reps[0].read_text())
                 r["stages"] = dict(q.get("extra", {}).get("timings", {}))
+                if "template+deform" in r["stages"]:  # the close fit builds its template inside the fit
+                    r["stages"]["deform"] = r["stages"].pop("template+deform")
                 r["job_s"] = float(q.get("wall_time_s", float("nan")))
                 r["startup_s"] = r["wall_s"] - r["job_s"]
                 r["tets"] = q.get("tet_count")
