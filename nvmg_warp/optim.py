@@ -675,10 +675,8 @@ def _parallel_step(prob: DeformProblem, cfg: DeformConfig, closest_point, step: 
         elif on_device:
             q_ids = prob.query_ids if q_block else prob.surface_vertices
             closest_point.device_targets(q_points, q_ids, prob.cell_size, prob.center, prob.targets, hinted=hinted)
-        elif cfg.relaxation > 0 and S:
-            prob.set_targets(np.asarray(closest_point(prob.to_world(prob.queries.numpy())), dtype=np.float64))
         else:
-            prob.set_targets(np.asarray(closest_point(prob.surface_points_world()), dtype=np.float64))
+            _host_targets(prob, closest_point, relaxed=cfg.relaxation > 0 and S > 0)
         k_cells = cfg.noise_scale(step) * prob.extent
         prob.draw_noise(_step_seed(seed, step), k_cells)
         prob.grad.zero_()
@@ -795,6 +793,12 @@ def _scheduled_loop(prob: DeformProblem, cfg: DeformConfig, closest_point, first
     for _ in range(rest):
         wp.capture_launch(cap.graph)
     return "cuda-graph"
+
+
+def _host_targets(prob, closest_point, *, relaxed: bool) -> None:
+    """Targets from a host ``closest_point`` callable: of the relaxed query points, else of the surface vertices."""
+    queries = prob.to_world(prob.queries.numpy()) if relaxed else prob.surface_points_world()
+    prob.set_targets(np.asarray(closest_point(queries), dtype=np.float64))
 
 
 def _report(history, callback, step, terms, xs, h, min_det, alpha, noise, lr, t_start) -> None:
@@ -977,10 +981,8 @@ def deform(template, closest_point: Callable[[np.ndarray], np.ndarray], *, confi
         if on_device:
             closest_point.device_targets(q_points, q_ids, prob.cell_size, prob.center, prob.targets,
                                          hinted=step > first_step)
-        elif cfg.relaxation > 0 and S:
-            prob.set_targets(np.asarray(closest_point(prob.to_world(prob.queries.numpy())), dtype=np.float64))
         else:
-            prob.set_targets(np.asarray(closest_point(prob.surface_points_world()), dtype=np.float64))
+            _host_targets(prob, closest_point, relaxed=cfg.relaxation > 0 and S > 0)
         k_cells = cfg.noise_scale(step) * prob.extent
         prob.draw_noise(_step_seed(seed, step), k_cells)
         if check_gradients and step == first_step:
