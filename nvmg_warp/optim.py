@@ -233,6 +233,14 @@ class DeformProblem:
         x = (p - self.center) / self.cell_size
         if t.min() < 0 or t.max() >= len(p):
             raise InvalidMeshError(f"tets: vertex indices must be in [0, {len(p)}), got [{t.min()}, {t.max()}]")
+        self._build(x, t, f, s, config)
+
+    def _build(self, x: np.ndarray, t: np.ndarray, f: np.ndarray, s: np.ndarray, config: DeformConfig) -> None:
+        """Upload the topology and state of positions ``x`` [cells] (float64 (V, 3)); checks every det > 0.
+
+        Shared with :class:`nvmg_warp.batch.BatchProblem`, which passes the concatenation of many templates.
+        """
+        p = x
         self.tets = wp.array(np.ascontiguousarray(t, dtype=np.int32), dtype=wp.int32, device=self.device)
         d0 = self.dets64(x)
         if not (d0 > 0).all():

@@ -1,0 +1,466 @@
+"""Batched meshing (issue 16, goal 2): the templates of many shapes deformed in one set of launches.
+
+The B templates are concatenated into one disconnected problem (vertex, tet, face and edge indices offset),
+each in its own frame (centred on its own template, in units of its own cell size, exactly as
+:func:`nvmg_warp.optim.deform` frames one shape).  Every per-tet and per-vertex kernel of the single-shape
+loop works on the disjoint union unchanged; what is per shape is carried by per-shape arrays
+(:mod:`nvmg_warp.kernels.batch`): the flip-free step bound (one ``alpha`` per shape, so each shape takes
+the step it would take alone), the closest-point query (each surface vertex queries its own shape's BVH
+in its own frame), the noise stream (each shape's seed, each vertex at its index within its shape) and
+noise scale (each shape's extent), the float64 final check and the final snap.  Each step runs the same
+launches as the device-scheduled single-shape loop (:func:`nvmg_warp.optim._scheduled_loop`); on a CUDA
+device one step is captured in a CUDA graph and replayed.
+
+On the CPU backend the per-shape arithmetic is the same as meshing each shape alone with the plain
+(one-thread) or scheduled loop, in the same order, so the points agree bit for bit; on a GPU the atomics
+sum the gradient in any order (as they do for one shape), so they agree to float32 round-off.
+
+    >>> from nvmg_warp.batch import mesh_surfaces_batch              # doctest: +SKIP
+    >>> results = mesh_surfaces_batch([(v1, f1), (v2, f2)], resolution=32, device="cuda:0")
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import warp as wp
+
+from .config import DeformConfig
+from .errors import ConfigError, InvalidMeshError, InvertedTetError
+from .kernels import barrier, distortion, projection, smoothness, update
+from .kernels import batch as kb
+from .optim import (
+    _ADAM_BETA1,
+    _ADAM_BETA2,
+    _SCHED_BIAS1,
+    _SCHED_BIAS2,
+    _SCHED_LR,
+    _SCHED_V0,
+    _SCHED_W_PROJ,
+    DeformProblem,
+    DeformResult,
+    _quality_snap,
+    _step_seed,
+    _template_arrays,
+)
+
+__all__ = ["BatchProblem", "deform_batch", "mesh_surfaces_batch"]
+
+
+class BatchProblem(DeformProblem):
+    """The concatenation of many templates as one :class:`~nvmg_warp.optim.DeformProblem`.
+
+    Args:
+        templates: ``nvmg_warp.tetra.Template`` objects (or anything with their attributes), B >= 1.
+        config: Weights and schedule, shared by every shape.
+        device: Warp device.
+
+    Attributes (beyond the single problem's):
+        shape_count: B.
+        vertex_offsets, tet_offsets, surface_offsets: (B + 1,) int64 segment bounds of the rows of each shape.
+        centers: (B, 3) float64 frame origin of each shape [input frame]; ``cell_sizes`` (B,), ``extents`` (B,)
+            [cells] likewise.
+        alpha: (B,) float32 step bound of each shape (device).
+    """
+
+    def __init__(self, templates: Sequence, config: DeformConfig, device=None):
+        wp.init()
+        self.device = wp.get_device(device)
+        self.config = config
+        if len(templates) == 0:
+            raise InvalidMeshError("deform_batch: no templates")
+        xs, ts, fs, ss = [], [], [], []
+        centers, cells, extents = [], [], []
+        nv = nt = ns = 0
+        voff, toff, soff = [0], [0], [0]
+        for b, tpl in enumerate(templates):
+            points, tets, sfaces, svert, cell = _template_arrays(tpl)
+            p = np.asarray(points, dtype=np.float64)
+            t = np.asarray(tets, dtype=np.int64)
+            f = np.asarray(sfaces, dtype=np.int64).reshape(-1, 3)
+            s = np.asarray(svert, dtype=np.int64)
+            if p.ndim != 2 or p.shape[1] != 3:
+                raise InvalidMeshError(f"shape {b}: points: expected (V, 3), got {p.shape}")
+            if t.ndim != 2 or t.shape[1] != 4 or len(t) == 0:
+                raise InvalidMeshError(f"shape {b}: tets: expected (T, 4) with T > 0, got {t.shape}")
+            if not (cell > 0 and math.isfinite(cell)):
+                raise InvalidMeshError(f"shape {b}: cell_size must be > 0, got {cell}")
+            if t.min() < 0 or t.max() >= len(p):
+                raise InvalidMeshError(f"shape {b}: tets: vertex indices must be in [0, {len(p)})")
+            center = 0.5 * (p.min(axis=0) + p.max(axis=0))
+            centers.append(center)
+            cells.append(float(cell))
+            extents.append(float(np.max(p.max(axis=0) - p.min(axis=0))) / float(cell))
+            xs.append((p - center) / float(cell))
+            ts.append(t + nv)
+            fs.append(f + nv)
+            ss.append(s + nv)
+            nv += len(p)
+            nt += len(t)
+            ns += len(s)
+            voff.append(nv)
+            toff.append(nt)
+            soff.append(ns)
+        B = len(templates)
+        self.shape_count = B
+        self.vertex_offsets = np.asarray(voff, dtype=np.int64)
+        self.tet_offsets = np.asarray(toff, dtype=np.int64)
+        self.surface_offsets = np.asarray(soff, dtype=np.int64)
+        self.centers = np.asarray(centers, dtype=np.float64)
+        self.cell_sizes = np.asarray(cells, dtype=np.float64)
+        self.extents = np.asarray(extents, dtype=np.float64)
+        # the single problem's frame attributes (used only by its host helpers, which this class overrides)
+        self.cell_size, self.center, self.extent = 1.0, np.zeros(3), float(self.extents.max())
+        x = np.concatenate(xs)
+        try:
+            self._build(x, np.concatenate(ts), np.concatenate(fs), np.concatenate(ss), config)
+        except InvertedTetError as e:
+            bad = np.asarray(e.indices if getattr(e, "indices", None) is not None else [], dtype=np.int64)
+            shapes = np.unique(np.searchsorted(self.tet_offsets, bad, side="right") - 1) if len(bad) else []
+            raise InvertedTetError(f"{e} (shapes {list(map(int, shapes))})", indices=bad) from None
+        dev = self.device
+        seg = lambda off: np.repeat(np.arange(B, dtype=np.int32), np.diff(off))  # noqa: E731
+        self.shape_of_vertex_np = seg(self.vertex_offsets)
+        self.shape_of_surface_np = seg(self.surface_offsets)
+        self.shape_of_vertex = wp.array(self.shape_of_vertex_np, dtype=wp.int32, device=dev)
+        self.shape_of_tet = wp.array(seg(self.tet_offsets), dtype=wp.int32, device=dev)
+        self.shape_of_surface = wp.array(self.shape_of_surface_np, dtype=wp.int32, device=dev)
+        local = np.arange(ns, dtype=np.int64) - self.surface_offsets[self.shape_of_surface_np]
+        self.local_surface_index = wp.array(local.astype(np.int32), dtype=wp.int32, device=dev)
+        self.alpha = wp.zeros(B, dtype=float, device=dev)
+
+    # -- frames (per shape) -------------------------------------------------------------------------
+    def to_world_all(self, x_local: np.ndarray) -> np.ndarray:
+        """(V, 3) positions [cells, each shape's frame] -> input frames, float64 (the single problem's arithmetic)."""
+        x = np.asarray(x_local, dtype=np.float64)
+        out = np.empty_like(x)
+        for b in range(self.shape_count):
+            a, c = self.vertex_offsets[b], self.vertex_offsets[b + 1]
+            out[a:c] = x[a:c] * self.cell_sizes[b] + self.centers[b]
+        return out
+
+    def shape_rows(self, b: int) -> slice:
+        """Rows of shape ``b`` in the vertex arrays."""
+        return slice(int(self.vertex_offsets[b]), int(self.vertex_offsets[b + 1]))
+
+    def surface_rows(self, b: int) -> slice:
+        """Rows of shape ``b`` in the surface arrays."""
+        return slice(int(self.surface_offsets[b]), int(self.surface_offsets[b + 1]))
+
+    def points_world(self) -> np.ndarray:
+        return self.to_world_all(self.x.numpy())
+
+    def surface_points_world(self) -> np.ndarray:
+        return self.points_world()[self.surface_vertices_np]
+
+    def set_targets(self, targets_world: np.ndarray) -> None:  # pragma: no cover - the batch is device-only
+        raise NotImplementedError("BatchProblem takes its targets from the shapes' BVHs on the device")
+
+    # -- per-shape step -----------------------------------------------------------------------------
+    def flip_free_step(self, direction: wp.array, alpha_max: float = 1.0, *, sync: bool = True) -> float:
+        """Move each shape by its own flip-free fraction of ``direction``; returns the smallest (or NaN)."""
+        if self.config.flip_guard:
+            kb.launch_tet_step_bound_seg(self.x, direction, self.tets, self.shape_of_tet, self.config.keep_fraction,
+                                         alpha_max, self.alpha, det_floor=self.config.min_det_ratio)
+        else:
+            self.alpha.fill_(float(alpha_max))
+        return self._apply_step(direction, sync)
+
+    def _apply_step(self, direction: wp.array, sync: bool) -> float:
+        kb.launch_axpy_seg(self.x, direction, self.alpha, self.shape_of_vertex, self.x_trial)
+        self.x, self.x_trial = self.x_trial, self.x
+        return float(self.alpha.numpy().min()) if sync else float("nan")
+
+
+def _as_closest(cp, device):
+    """A :class:`~nvmg_warp.closest.SurfaceClosestPoint` on ``device`` from one, or from ``(vertices, faces)``."""
+    from .closest import SurfaceClosestPoint
+
+    if isinstance(cp, SurfaceClosestPoint):
+        if cp.device != device:
+            raise ConfigError(f"deform_batch: closest point on {cp.device}, problem on {device}")
+        return cp
+    if isinstance(cp, (tuple, list)) and len(cp) == 2:
+        return SurfaceClosestPoint(cp[0], cp[1], device=device)
+    raise ConfigError("deform_batch: each closest point must be a SurfaceClosestPoint or (vertices, faces) "
+                      f"(device BVH targets), got {type(cp).__name__}")
+
+
+def _batch_loop(prob: BatchProblem, cfg: DeformConfig, seeds: Sequence[int], closest, *, capture: bool) -> str:
+    """All ``cfg.steps`` steps of every shape, every per-step scalar read from device tables.
+
+    The same launches, in the same order and with the same scalars, as
+    :func:`nvmg_warp.optim._scheduled_loop` of each shape alone; the per-shape scalars (noise seed and
+    scale) are (steps, B) tables.  Returns ``"cuda-graph"`` or ``"scheduled"``.
+    """
+    c = cfg
+    B, dev = prob.shape_count, prob.device
+    steps = list(range(cfg.steps))
+    table = np.zeros((len(steps), 6), dtype=np.float32)
+    k_tab = np.zeros((len(steps), B), dtype=np.float32)
+    seed_tab = np.zeros((len(steps), B), dtype=np.int32)
+    for i, step in enumerate(steps):
+        j = step + 1
+        table[i] = (cfg.weight_projection_at(step), 0.0, cfg.barrier_v0_ratio_at(step), cfg.learning_rate_at(step),
+                    1.0 - _ADAM_BETA1**j, 1.0 - _ADAM_BETA2**j)
+        for b in range(B):
+            k_tab[i, b] = cfg.noise_scale(step) * prob.extents[b]
+            seed_tab[i, b] = _step_seed(seeds[b], step) & 0x7FFFFFFF
+    sched = wp.array(table, dtype=float, device=dev)
+    k_sched = wp.array(k_tab, dtype=float, device=dev)
+    seed_sched = wp.array(seed_tab, dtype=wp.int32, device=dev)
+    counter = wp.zeros(1, dtype=wp.int32, device=dev)
+    # each shape's BVH and frame: q = scale * x + shift in the BVH's centred frame (as device_targets computes)
+    mesh_ids = wp.array(np.array([cp.mesh.id for cp in closest], dtype=np.uint64), dtype=wp.uint64, device=dev)
+    scales = wp.array(prob.cell_sizes.astype(np.float32), dtype=float, device=dev)
+    shifts = wp.array(np.array([prob.centers[b] - closest[b].center for b in range(B)], dtype=np.float32),
+                      dtype=wp.vec3, device=dev)
+    margins = wp.array(np.array([1e-5 * cp.extent for cp in closest], dtype=np.float32), dtype=float, device=dev)
+    S = len(prob.surface_vertices_np)
+    relax = cfg.relaxation > 0 and S > 0
+    q_points, q_ids = (prob.queries, prob.query_ids) if relax else (prob.x, prob.surface_vertices)
+
+    def one_step(hinted: bool) -> None:
+        x = prob.x
+        if relax:
+            projection.launch_relaxed_queries(x, prob.surface_vertices, prob.off_s, prob.nb_s, cfg.relaxation,
+                                              prob.relaxation_weights, prob.queries)
+        kb.launch_surface_targets_seg(mesh_ids, q_points, q_ids, prob.shape_of_surface, scales, shifts, margins,
+                                      hinted, prob.targets)
+        prob.grad.zero_()
+        if S:
+            wp.launch(kb.eval_gaussian_noise_seg, dim=S,
+                      inputs=[seed_sched, counter, prob.shape_of_surface, prob.local_surface_index],
+                      outputs=[prob.noise], device=dev)
+            wp.launch(kb.eval_projection_energy_grad_seg, dim=S,
+                      inputs=[x, prob.surface_vertices, prob.targets, prob.noise, sched, k_sched, prob.shape_of_surface,
+                              counter, _SCHED_W_PROJ, float(c.projection_eps)],
+                      outputs=[prob.e["projection"], prob.grad], device=dev)
+        smoothness.launch_laplacian_edge_energy_grad(x, prob.off_v, prob.nb_v, c.weight_laplacian * c.laplacian_alpha,
+                                                     c.weight_edge, prob.e["laplacian_volume"], prob.e["edge_rows"],
+                                                     prob.grad)
+        prob.surface_terms(x, prob.grad, projection_term=False)
+        wp.launch(distortion.eval_tet_barrier_distortion_energy_grad_sched, dim=prob.tet_count,
+                  inputs=[x, prob.tets, prob.rest_inverse, sched, counter, _SCHED_V0, float(c.weight_orientation),
+                          float(c.weight_distortion)],
+                  outputs=[prob.e["orientation"], prob.e["distortion"], prob.grad], device=dev)
+        wp.launch(update.eval_adam_direction_sched, dim=prob.vertex_count,
+                  inputs=[prob.grad, sched, counter, _SCHED_LR, _SCHED_BIAS1, _SCHED_BIAS2, _ADAM_BETA1, _ADAM_BETA2,
+                          1e-8],
+                  outputs=[prob.m, prob.v, prob.direction], device=dev)
+        if c.flip_guard:
+            kb.launch_tet_step_bound_seg(x, prob.direction, prob.tets, prob.shape_of_tet, c.keep_fraction, 1.0,
+                                         prob.alpha, det_floor=c.min_det_ratio)
+        else:
+            prob.alpha.fill_(1.0)
+        kb.launch_axpy_seg(x, prob.direction, prob.alpha, prob.shape_of_vertex, prob.x_trial)
+        wp.copy(x, prob.x_trial)
+        wp.launch(update.eval_advance_step, dim=1, inputs=[], outputs=[counter], device=dev)
+
+    if not steps:
+        return "scheduled"
+    one_step(False)
+    rest = len(steps) - 1
+    if not capture or rest == 0:
+        for _ in range(rest):
+            one_step(True)
+        return "scheduled"
+    try:
+        with wp.ScopedCapture(device=dev) as cap:
+            one_step(True)
+    except Exception:  # pragma: no cover - nothing here reads back to the host
+        wp.synchronize_device(dev)
+        for _ in range(rest):
+            one_step(True)
+        return "scheduled"
+    for _ in range(rest):
+        wp.capture_launch(cap.graph)
+    return "cuda-graph"
+
+
+def _snap(prob: BatchProblem, templates, closest, cfg: DeformConfig) -> list:
+    """The final snap of every shape (what :func:`nvmg_warp.optim.deform` does after its steps).
+
+    The plain guarded snap runs batched (per-vertex fractions, then each shape's own flip-free bound); the
+    quality-kept snap (``snap_max_aspect > 0``, host rounds per shape) runs shape by shape on a one-shape
+    problem started from the batch's positions.  Returns each shape's self-intersections (or None).
+    """
+    B = prob.shape_count
+    x_all = prob.x.numpy()
+    dloc = np.zeros((prob.vertex_count, 3), dtype=np.float32)
+    for b in range(B):
+        rows = prob.shape_rows(b)
+        sv = np.asarray(templates[b].surface_vertices, dtype=np.int64)
+        xs = np.asarray(x_all[rows][sv], dtype=np.float64) * prob.cell_sizes[b] + prob.centers[b]
+        h = np.asarray(closest[b](xs), dtype=np.float64)
+        to_local = lambda w: (np.asarray(w, dtype=np.float64) - prob.centers[b]) / prob.cell_sizes[b]  # noqa: E731
+        d = np.zeros((rows.stop - rows.start, 3), dtype=np.float32)
+        d[sv] = (to_local(h) - to_local(xs)).astype(np.float32)
+        dloc[rows] = d
+    si = [None] * B
+    if cfg.snap_max_aspect > 0:
+        for b in range(B):
+            points, tets, sfaces, svert, cell = _template_arrays(templates[b])
+            one = DeformProblem(points, tets, sfaces, svert, cell, cfg, prob.device)
+            rows = prob.shape_rows(b)
+            one.x.assign(x_all[rows])
+            _quality_snap(one, dloc[rows], np.asarray(tets, dtype=np.int64), np.asarray(sfaces, dtype=np.int64), cfg)
+            x_all[rows] = one.x.numpy()
+            si[b] = one.final_self_intersections
+        prob.x.assign(x_all)
+    else:
+        prob.direction.assign(dloc)
+        prob.snap(prob.direction, rounds=cfg.snap_rounds)
+    return si
+
+
+def deform_batch(templates: Sequence, closest_points: Sequence, *, config: DeformConfig | None = None, device=None,
+                 seeds: Sequence[int] | int = 0, graph: bool | None = None, timings: dict | None = None
+                 ) -> list[DeformResult]:
+    """Deform many templates at once: one problem, one set of launches per step, each shape as if alone.
+
+    Args:
+        templates: B templates (``nvmg_warp.tetra.Template`` or anything with its attributes).
+        closest_points: B targets: :class:`~nvmg_warp.closest.SurfaceClosestPoint` on ``device`` or
+            ``(vertices, faces)`` surfaces (a BVH is built for each); the exact closest point only (a
+            neural predictor or a host callable has no batched form).
+        config: Weights and schedule shared by every shape.
+        device: Warp device.
+        seeds: Noise seed of each shape (a sequence of B ints) or one int for all.
+        graph: Capture one step in a CUDA graph and replay it (``None``: on a CUDA device); ``False``: the
+            same scheduled launches from the host every step.
+        timings: If a dict, filled with the batch's phases [s]: ``setup`` (host topology, upload, BVHs),
+            ``loop`` (all steps, synchronised), ``snap``, ``check`` (read-back and float64 dets).
+
+    Returns:
+        One :class:`~nvmg_warp.optim.DeformResult` per shape (``points`` [input frame] float64, ``min_det_ratio``
+        > 0, ``graph``; ``seconds``/``setup_seconds``/``loop_seconds`` are the whole batch's); no per-step
+        ``history`` (no per-step host work in a batch).
+
+    Raises:
+        InvertedTetError: a template with a non-positive tet (the message names the shapes), or (never
+            expected) a tet inverted after the deformation.
+    """
+    cfg = config if config is not None else DeformConfig()
+    t0 = time.perf_counter()
+    B = len(templates)
+    if len(closest_points) != B:
+        raise ConfigError(f"deform_batch: {B} templates but {len(closest_points)} closest points")
+    seeds = [int(seeds)] * B if isinstance(seeds, (int, np.integer)) else [int(s) for s in seeds]
+    if len(seeds) != B:
+        raise ConfigError(f"deform_batch: {B} templates but {len(seeds)} seeds")
+    prob = BatchProblem(templates, cfg, device)
+    closest = [_as_closest(cp, prob.device) for cp in closest_points]
+    rw = []
+    for b, cp in enumerate(closest):
+        w = getattr(cp, "relaxation_weights", None)
+        n = int(prob.surface_offsets[b + 1] - prob.surface_offsets[b])
+        rw.append(np.asarray(w, dtype=np.float32) if w is not None and len(w) == n else np.ones(n, np.float32))
+    if rw and any((w != 1).any() for w in rw):
+        prob.relaxation_weights.assign(np.concatenate(rw))
+    capture = prob.device.is_cuda if graph is None else bool(graph) and prob.device.is_cuda
+    wp.synchronize_device(prob.device)
+    t_loop = time.perf_counter()
+    mode = _batch_loop(prob, cfg, seeds, closest, capture=capture)
+    wp.synchronize_device(prob.device)
+    t_snap = time.perf_counter()
+    S = len(prob.surface_vertices_np)
+    si = [None] * B
+    if cfg.snap_final and S:
+        si = _snap(prob, templates, closest, cfg)
+    t_check = time.perf_counter()
+    out = prob.points_world()
+    local = np.empty_like(out)
+    for b in range(B):  # float64, on the final (input-frame) points, as the single check computes it
+        rows = prob.shape_rows(b)
+        local[rows] = (out[rows] - prob.centers[b]) / prob.cell_sizes[b]
+    d = prob.dets64(local)
+    mins = np.minimum.reduceat(d, prob.tet_offsets[:-1])
+    if cfg.flip_guard and not (mins > 0).all():  # pragma: no cover - guarded by the step bound
+        bad = np.flatnonzero(~(d > 0))
+        shapes = np.unique(np.searchsorted(prob.tet_offsets, bad, side="right") - 1)
+        raise InvertedTetError(f"{bad.size} tets inverted after deformation (shapes {list(map(int, shapes))})",
+                               indices=bad)
+    t_end = time.perf_counter()
+    if timings is not None:
+        timings.update(setup=t_loop - t0, loop=t_snap - t_loop, snap=t_check - t_snap, check=t_end - t_check)
+    return [DeformResult(points=out[prob.shape_rows(b)].copy(), min_det_ratio=float(mins[b]), seconds=t_end - t0,
+                         setup_seconds=t_loop - t0, loop_seconds=t_snap - t_loop, self_intersections=si[b], graph=mode,
+                         snap_seconds=t_check - t_snap, check_seconds=t_end - t_check) for b in range(B)]
+
+
+def mesh_surfaces_batch(surfaces: Sequence, *, resolution: int | None = 32, pitch: float | None = None,
+                        config: DeformConfig | None = None, device: str | None = None, seeds: Sequence[int] | int = 0,
+                        padding: int = 1, quality: bool = False, thin_parts: bool = False, graph: bool | None = None,
+                        timings: dict | None = None) -> list:
+    """Mesh many triangle surfaces with one batched deformation; each as ``mesh_surface(..., fit=False)`` would.
+
+    Per shape on the host: validation, the local frame (bounding-box centre subtracted in float64), the
+    voxelization, the Kuhn template and its BVH; then :func:`deform_batch` for all; then each
+    :class:`~nvmg_warp.pipeline.MeshResult` (mesh back in the input frame, optional quality report).  The
+    close-fit stage (``fit=True``, :func:`nvmg_warp.targets.fit_surface`: peeling, pins, the QEF stage) has
+    no batched form: this is the plain deformation of the paper.
+
+    Args:
+        surfaces: ``(vertices, faces)`` pairs.
+        resolution, pitch, padding, thin_parts: As :func:`nvmg_warp.pipeline.mesh_surface` (the same for all).
+        config: Deformation settings (the same for all).
+        device: Warp device.
+        seeds: Noise seed per shape, or one for all.
+        quality: Compute each quality report (Chamfer to the input; host work per shape).
+        graph: See :func:`deform_batch`.
+        timings: If a dict, filled with ``prepare`` (validate, voxelize, template, BVH), ``deform_setup``,
+            ``loop``, ``snap``, ``check``, ``results`` (mesh assembly and quality) [s].
+
+    Returns:
+        One ``MeshResult`` per surface, in order.
+    """
+    from ._warp import init_warp
+    from .closest import SurfaceClosestPoint
+    from .pipeline import _deform_template, _voxelize
+    from .surface import validate_surface
+    from .tetra import voxels_to_tets
+
+    init_warp()
+    B = len(surfaces)
+    seeds = [int(seeds)] * B if isinstance(seeds, (int, np.integer)) else [int(s) for s in seeds]
+    if len(seeds) != B:
+        raise ConfigError(f"mesh_surfaces_batch: {B} surfaces but {len(seeds)} seeds")
+    t0 = time.perf_counter()
+    prepared = []
+    for vertices, faces in surfaces:
+        ts = time.perf_counter()
+        v, f = validate_surface(vertices, faces)
+        used = v[np.unique(f)]
+        offset = 0.5 * (used.min(0) + used.max(0))
+        v = v - offset
+        grid = _voxelize(v, f, resolution=resolution, pitch=pitch, padding=padding, device=device)
+        if thin_parts:
+            from .thin import thicken_thin_parts
+
+            grid = thicken_thin_parts(grid, v, f, device=device)
+        tv = time.perf_counter()
+        template = voxels_to_tets(grid)
+        tt = time.perf_counter()
+        prepared.append((v, f, offset, template, SurfaceClosestPoint(v, f, device=device),
+                         {"voxelize": tv - ts, "template": tt - tv}))
+    t1 = time.perf_counter()
+    dt: dict = {}
+    results = deform_batch([p[3] for p in prepared], [p[4] for p in prepared], config=config, device=device,
+                           seeds=seeds, graph=graph, timings=dt)
+    t2 = time.perf_counter()
+    out = []
+    for b, (v, f, offset, template, _, tim) in enumerate(prepared):
+        tim = dict(tim)
+        tim["deform"] = results[b].seconds / B  # the batch's share
+        tim["batch_size"] = B
+        out.append(_deform_template(template, None, (v, f), config=config, device=device, seed=seeds[b],
+                                    callback=None, quality=quality, timings=tim, t0=t0, offset=offset,
+                                    result=results[b]))
+    if timings is not None:
+        timings.update(prepare=t1 - t0, deform_setup=dt["setup"], loop=dt["loop"], snap=dt["snap"],
+                       check=dt["check"], results=time.perf_counter() - t2)
+    return out
