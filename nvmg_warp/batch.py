@@ -45,6 +45,7 @@ from .optim import (
     _quality_snap,
     _step_seed,
     _template_arrays,
+    problem_topology,
 )
 
 __all__ = ["BatchProblem", "deform_batch", "mesh_surfaces_batch"]
@@ -72,7 +73,7 @@ class BatchProblem(DeformProblem):
         self.config = config
         if len(templates) == 0:
             raise InvalidMeshError("deform_batch: no templates")
-        xs, ts, fs, ss = [], [], [], []
+        xs, ts, fs, ss, topo = [], [], [], [], []
         centers, cells, extents = [], [], []
         nv = nt = ns = 0
         voff, toff, soff = [0], [0], [0]
@@ -95,6 +96,7 @@ class BatchProblem(DeformProblem):
             cells.append(float(cell))
             extents.append(float(np.max(p.max(axis=0) - p.min(axis=0))) / float(cell))
             xs.append((p - center) / float(cell))
+            topo.append(_topology(tpl, t, f, s, len(p)))
             ts.append(t + nv)
             fs.append(f + nv)
             ss.append(s + nv)
@@ -116,7 +118,8 @@ class BatchProblem(DeformProblem):
         self.cell_size, self.center, self.extent = 1.0, np.zeros(3), float(self.extents.max())
         x = np.concatenate(xs)
         try:
-            self._build(x, np.concatenate(ts), np.concatenate(fs), np.concatenate(ss), config)
+            self._build(x, np.concatenate(ts), np.concatenate(fs), np.concatenate(ss), config,
+                        topology=_concat_topology(topo, self.vertex_offsets, np.cumsum([0] + [len(f) for f in fs])))
         except InvertedTetError as e:
             bad = np.asarray(e.indices if getattr(e, "indices", None) is not None else [], dtype=np.int64)
             shapes = np.unique(np.searchsorted(self.tet_offsets, bad, side="right") - 1) if len(bad) else []
@@ -173,6 +176,30 @@ class BatchProblem(DeformProblem):
         kb.launch_axpy_seg(self.x, direction, self.alpha, self.shape_of_vertex, self.x_trial)
         self.x, self.x_trial = self.x_trial, self.x
         return float(self.alpha.numpy().min()) if sync else float("nan")
+
+
+def _topology(tpl, t, f, s, vertex_count: int) -> tuple:
+    """:func:`~nvmg_warp.optim.problem_topology` of one template (its own indices)."""
+    return problem_topology(t, f, s, vertex_count)
+
+
+def _concat_topology(parts: list, vertex_offsets: np.ndarray, face_offsets: np.ndarray) -> tuple:
+    """The topology of the disjoint union: each part's arrays with vertex / face / CSR offsets, concatenated."""
+    edges, off_v, nb_v, off_s, nb_s, pairs = [], [], [], [], [], []
+    nnz_v = nnz_s = 0
+    last = len(parts) - 1
+    for b, (e, ov, nv, os_, ns, pr) in enumerate(parts):
+        vo, fo = int(vertex_offsets[b]), int(face_offsets[b])
+        edges.append(np.asarray(e, dtype=np.int64).reshape(-1, 2) + vo)
+        off_v.append(np.asarray(ov if b == last else ov[:-1], dtype=np.int64) + nnz_v)
+        nb_v.append(np.asarray(nv, dtype=np.int64) + vo)
+        off_s.append(np.asarray(os_ if b == last else os_[:-1], dtype=np.int64) + nnz_s)
+        nb_s.append(np.asarray(ns, dtype=np.int64) + vo)
+        pairs.append(np.asarray(pr, dtype=np.int64).reshape(-1, 2) + fo)
+        nnz_v += int(ov[-1])
+        nnz_s += int(os_[-1])
+    cat = np.concatenate
+    return cat(edges), cat(off_v), cat(nb_v), cat(off_s), cat(nb_s), cat(pairs)
 
 
 def _as_closest(cp, device):
@@ -413,7 +440,7 @@ def mesh_surfaces_batch(surfaces: Sequence, *, resolution: int | None = 32, pitc
         quality: Compute each quality report (Chamfer to the input; host work per shape).
         graph: See :func:`deform_batch`.
         timings: If a dict, filled with ``prepare`` (validate, voxelize, template, BVH), ``deform_setup``,
-            ``loop``, ``snap``, ``check``, ``results`` (mesh assembly and quality) [s].
+            ``loop``, ``snap``, ``check``, ``results`` (mesh assembly and quality) [s], and ``graph`` (the loop's mode).
 
     Returns:
         One ``MeshResult`` per surface, in order.
@@ -462,5 +489,5 @@ def mesh_surfaces_batch(surfaces: Sequence, *, resolution: int | None = 32, pitc
                                     result=results[b]))
     if timings is not None:
         timings.update(prepare=t1 - t0, deform_setup=dt["setup"], loop=dt["loop"], snap=dt["snap"],
-                       check=dt["check"], results=time.perf_counter() - t2)
+                       check=dt["check"], results=time.perf_counter() - t2, graph=results[0].graph if B else None)
     return out

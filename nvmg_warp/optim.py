@@ -199,6 +199,23 @@ def adjacent_face_pairs(faces: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------
 
 
+def problem_topology(tets: np.ndarray, faces: np.ndarray, surface_vertices: np.ndarray, vertex_count: int) -> tuple:
+    """Host topology of one problem: ``(edges, off_v, nb_v, off_s, nb_s, pairs)``.
+
+    Edges of the tets, the vertex CSR over them, the surface-row CSR over the face edges, adjacent face pairs
+    (:func:`tet_edges`, :func:`neighbor_csr`, :func:`face_edges`, :func:`adjacent_face_pairs`).  Every array
+    is sorted by its lowest vertex / face index, so that of a disjoint union of templates (indices offset)
+    is the concatenation of theirs, indices offset (what :class:`nvmg_warp.batch.BatchProblem` builds).
+    """
+    t, f, s = tets, faces, surface_vertices
+    edges = tet_edges(t, vertex_count)
+    off_v, nb_v = neighbor_csr(edges, np.arange(vertex_count), vertex_count)
+    off_s, nb_s = neighbor_csr(face_edges(f), s, vertex_count) if len(f) else (np.zeros(len(s) + 1, np.int32),
+                                                                             np.zeros(0, np.int32))
+    pairs = adjacent_face_pairs(f)
+    return edges, off_v, nb_v, off_s, nb_s, pairs
+
+
 class DeformProblem:
     """Warp arrays of one template and the energy/gradient evaluation (topology uploaded once).
 
@@ -235,10 +252,12 @@ class DeformProblem:
             raise InvalidMeshError(f"tets: vertex indices must be in [0, {len(p)}), got [{t.min()}, {t.max()}]")
         self._build(x, t, f, s, config)
 
-    def _build(self, x: np.ndarray, t: np.ndarray, f: np.ndarray, s: np.ndarray, config: DeformConfig) -> None:
+    def _build(self, x: np.ndarray, t: np.ndarray, f: np.ndarray, s: np.ndarray, config: DeformConfig,
+               topology: tuple | None = None) -> None:
         """Upload the topology and state of positions ``x`` [cells] (float64 (V, 3)); checks every det > 0.
 
-        Shared with :class:`nvmg_warp.batch.BatchProblem`, which passes the concatenation of many templates.
+        Shared with :class:`nvmg_warp.batch.BatchProblem`, which passes the concatenation of many templates
+        and their ``topology`` (:func:`problem_topology` of each, concatenated: the same arrays).
         """
         p = x
         self.tets = wp.array(np.ascontiguousarray(t, dtype=np.int32), dtype=wp.int32, device=self.device)
@@ -248,11 +267,7 @@ class DeformProblem:
             raise InvertedTetError(f"template has {bad.size} non-positive tets (first {int(bad[0])})", indices=bad)
         self.vertex_count, self.tet_count = len(p), len(t)
         self.surface_vertices_np = s
-        edges = tet_edges(t, len(p))
-        off_v, nb_v = neighbor_csr(edges, np.arange(len(p)), len(p))
-        off_s, nb_s = neighbor_csr(face_edges(f), s, len(p)) if len(f) else (np.zeros(len(s) + 1, np.int32),
-                                                                           np.zeros(0, np.int32))
-        pairs = adjacent_face_pairs(f)
+        edges, off_v, nb_v, off_s, nb_s, pairs = topology if topology is not None else problem_topology(t, f, s, len(p))
         dev = self.device
         i32 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=wp.int32, device=dev)  # noqa: E731
         i32_2d = lambda a: wp.array(  # noqa: E731
