@@ -35,6 +35,28 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+def _kernels_from_checkout() -> None:
+    """``nvmg_warp.kernels`` is the checkout's ``kernels/`` (pyproject's package-dir): map it when not installed."""
+    import importlib.util
+
+    try:
+        import nvmg_warp.kernels  # noqa: F401  (installed, or an editable install)
+        return
+    except ImportError:
+        pass
+    spec = importlib.util.spec_from_file_location("nvmg_warp.kernels", ROOT / "kernels" / "__init__.py",
+                                                  submodule_search_locations=[str(ROOT / "kernels")])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["nvmg_warp.kernels"] = mod
+    spec.loader.exec_module(mod)
+    import nvmg_warp
+
+    nvmg_warp.kernels = mod
+
+
+_kernels_from_checkout()
+
+
 def _rotation(rng) -> np.ndarray:
     q = rng.standard_normal(4)
     q /= np.linalg.norm(q)

@@ -419,6 +419,26 @@ def deform_batch(templates: Sequence, closest_points: Sequence, *, config: Defor
                          snap_seconds=t_check - t_snap, check_seconds=t_end - t_check) for b in range(B)]
 
 
+def _mesh_result(template, result, target, offset, timings: dict, t0: float):
+    """The ``MeshResult`` that :func:`nvmg_warp.pipeline._deform_template` assembles (same arrays), without
+    ``TetMesh.validate``: its topological checks hold for every ``voxels_to_tets`` template (the tets are the
+    template's) and the float64 det of every tet was checked > 0 by :func:`deform_batch`."""
+    import dataclasses
+
+    from .mesh import TetMesh
+    from .pipeline import MeshResult
+    from .voxelize import VoxelGrid
+
+    grid = template.grid
+    template = dataclasses.replace(
+        template, mesh=TetMesh(template.mesh.points + offset, template.mesh.tets, template.mesh.surface_faces),
+        grid=VoxelGrid(grid.occupancy, np.asarray(grid.origin, dtype=np.float64) + offset, grid.pitch))
+    mesh = TetMesh(result.points + offset, template.mesh.tets, template.surface_faces)
+    timings["total"] = time.perf_counter() - t0
+    return MeshResult(mesh=mesh, template=template, report=None, timings=timings,
+                      target=(target[0] + offset, target[1]))
+
+
 def mesh_surfaces_batch(surfaces: Sequence, *, resolution: int | None = 32, pitch: float | None = None,
                         config: DeformConfig | None = None, device: str | None = None, seeds: Sequence[int] | int = 0,
                         padding: int = 1, quality: bool = False, thin_parts: bool = False, graph: bool | None = None,
@@ -437,7 +457,8 @@ def mesh_surfaces_batch(surfaces: Sequence, *, resolution: int | None = 32, pitc
         config: Deformation settings (the same for all).
         device: Warp device.
         seeds: Noise seed per shape, or one for all.
-        quality: Compute each quality report (Chamfer to the input; host work per shape).
+        quality: Compute each quality report (Chamfer to the input; host work per shape) and validate each
+            mesh as the pipeline does; without it the results skip ``TetMesh.validate`` (see :func:`_mesh_result`).
         graph: See :func:`deform_batch`.
         timings: If a dict, filled with ``prepare`` (validate, voxelize, template, BVH), ``deform_setup``,
             ``loop``, ``snap``, ``check``, ``results`` (mesh assembly and quality) [s], and ``graph`` (the loop's mode).
@@ -484,9 +505,12 @@ def mesh_surfaces_batch(surfaces: Sequence, *, resolution: int | None = 32, pitc
         tim = dict(tim)
         tim["deform"] = results[b].seconds / B  # the batch's share
         tim["batch_size"] = B
-        out.append(_deform_template(template, None, (v, f), config=config, device=device, seed=seeds[b],
-                                    callback=None, quality=quality, timings=tim, t0=t0, offset=offset,
-                                    result=results[b]))
+        if quality:  # the pipeline's own assembly: validation, quality report
+            out.append(_deform_template(template, None, (v, f), config=config, device=device, seed=seeds[b],
+                                        callback=None, quality=True, timings=tim, t0=t0, offset=offset,
+                                        result=results[b]))
+        else:
+            out.append(_mesh_result(template, results[b], (v, f), offset, tim, t0))
     if timings is not None:
         timings.update(prepare=t1 - t0, deform_setup=dt["setup"], loop=dt["loop"], snap=dt["snap"],
                        check=dt["check"], results=time.perf_counter() - t2, graph=results[0].graph if B else None)
