@@ -111,10 +111,13 @@ def _pool_high_mb(device: str) -> float | None:
 def _device_used_mb(device: str) -> float | None:
     import warp as wp
 
-    d = wp.get_device(device)
-    if not d.is_cuda:
+    try:
+        d = wp.get_device(device)
+        if not d.is_cuda:
+            return None
+        return (d.total_memory - d.free_memory) / 2**20
+    except Exception:  # noqa: BLE001 - an older Warp: not reported
         return None
-    return (d.total_memory - d.free_memory) / 2**20
 
 
 def child(args) -> dict:
@@ -166,7 +169,8 @@ def child(args) -> dict:
         tpl = voxels_to_tets(_voxelize(v - off, f, resolution=res, pitch=None, padding=1, device=dev))
         alone = deform(tpl, SurfaceClosestPoint(v - off, f, device=dev), config=cfg, device=dev, seed=b, threads=1)
         diffs.append(float(np.abs((out[b].mesh.points - off) - alone.points).max() / tpl.cell_size))
-    return {"B": B, "device": dev, "resolution": res, "steps": cfg.steps, "runs": runs, "best": best,
+    return {"B": B, "device": dev, "card": wp.get_device(dev).name if wp.get_device(dev).is_cuda else "cpu",
+            "warp": wp.__version__, "resolution": res, "steps": cfg.steps, "runs": runs, "best": best,
             "tets_total": tets, "vertices_total": verts, "tets_per_shape": tets / B, "inverted_tets": inverted,
             "max_diff_vs_alone_cells": max(diffs) if diffs else None, "checked_shapes": len(diffs),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "rss_before_runs_mb": rss0,
@@ -236,21 +240,13 @@ def main(argv=None) -> int:
     res = {"device": args.device, "resolution": args.resolution, "steps": args.steps,
            "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()), "loadavg_start": os.getloadavg(),
            "cpu_count": os.cpu_count(), "batches": []}
-    if args.device.startswith("cuda"):
-        try:
-            import warp as wp
-
-            wp.config.log_level = 30
-            wp.init()
-            res["card"] = wp.get_device(args.device).name
-            res["warp"] = wp.__version__
-        except Exception as exc:  # noqa: BLE001
-            res["card"] = f"? ({exc})"
     if args.single:
         res["single"] = run(["--single", str(args.single), "--single-child"])
         Path(args.out).write_text(json.dumps(res, indent=1, default=str))
     for B in args.batches:
         res["batches"].append(run(["--child", str(B)]))
+        if "card" in res["batches"][-1]:  # the parent never touches the device (its context would count)
+            res["card"], res["warp"] = res["batches"][-1]["card"], res["batches"][-1]["warp"]
         Path(args.out).write_text(json.dumps(res, indent=1, default=str))
     res["loadavg_end"] = os.getloadavg()
     Path(args.out).write_text(json.dumps(res, indent=1, default=str))
