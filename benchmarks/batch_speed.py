@@ -12,6 +12,8 @@ call (host voxelization, template topology and BVH of every shape, the batched d
 float64 check, mesh assembly).  The same child checks the batch against meshing alone: the first shapes'
 points against ``nvmg_warp.optim.deform`` of the same template on the same device (largest difference in
 cells; 0 on the CPU, float32 round-off on a GPU), and counts inverted tets (float64) over every shape.
+With ``--workers W`` each batch is also timed with the templates and their host topology built in W
+worker processes (``mesh_surfaces_batch(workers=W)``; the same meshes).
 ``--single N`` also times N shapes one at a time through ``nvmg_warp.pipeline.mesh_surface(fit=False,
 quality=False)``, the path a one-shape-per-call ``mesh`` takes.
 
@@ -136,21 +138,26 @@ def child(args) -> dict:
 
     B, dev, res = args.child, args.device, args.resolution
     cfg = DeformConfig(steps=args.steps)
+    modes = [0] + ([args.workers] if args.workers > 0 and B > 1 else [])
     warm = [make_shape(10_000 + i) for i in range(2)]
-    mesh_surfaces_batch(warm, resolution=res, config=cfg, device=dev, seeds=[1, 2])
+    for w in modes:  # kernels loaded, the worker pool spawned
+        mesh_surfaces_batch(warm, resolution=res, config=cfg, device=dev, seeds=[1, 2], workers=w)
     surfaces = [make_shape(i) for i in range(B)]
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     runs = []
     out = None
     for _ in range(args.repeat):
-        wp.synchronize_device(dev)
-        tim: dict = {}
-        t0, c0 = time.perf_counter(), time.process_time()
-        out = mesh_surfaces_batch(surfaces, resolution=res, config=cfg, device=dev, seeds=list(range(B)), timings=tim)
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        runs.append({"wall_s": wall, "cpu_s": cpu, "shapes_per_min": 60.0 * B / wall, "phases_s": tim,
-                     "graph": tim.get("graph")})
-    best = min(runs, key=lambda r: r["wall_s"])
+        for w in modes:
+            wp.synchronize_device(dev)
+            tim: dict = {}
+            t0, c0 = time.perf_counter(), time.process_time()
+            out = mesh_surfaces_batch(surfaces, resolution=res, config=cfg, device=dev, seeds=list(range(B)),
+                                      timings=tim, workers=w)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            runs.append({"workers": w, "wall_s": wall, "cpu_s": cpu, "shapes_per_min": 60.0 * B / wall,
+                         "phases_s": tim, "graph": tim.get("graph")})
+    best_by = {w: min((r for r in runs if r["workers"] == w), key=lambda r: r["wall_s"]) for w in modes}
+    best = min(best_by.values(), key=lambda r: r["wall_s"])
     # inverted tets (float64, input frame) over every shape, and the batch against one at a time
     inverted = 0
     tets = verts = 0
@@ -169,7 +176,8 @@ def child(args) -> dict:
         tpl = voxels_to_tets(_voxelize(v - off, f, resolution=res, pitch=None, padding=1, device=dev))
         alone = deform(tpl, SurfaceClosestPoint(v - off, f, device=dev), config=cfg, device=dev, seed=b, threads=1)
         diffs.append(float(np.abs((out[b].mesh.points - off) - alone.points).max() / tpl.cell_size))
-    return {"B": B, "device": dev, "card": wp.get_device(dev).name if wp.get_device(dev).is_cuda else "cpu",
+    card = wp.get_device(dev).name if wp.get_device(dev).is_cuda else "cpu"
+    return {"B": B, "best_by_workers": {str(w): r for w, r in best_by.items()}, "device": dev, "card": card,
             "warp": wp.__version__, "resolution": res, "steps": cfg.steps, "runs": runs, "best": best,
             "tets_total": tets, "vertices_total": verts, "tets_per_shape": tets / B, "inverted_tets": inverted,
             "max_diff_vs_alone_cells": max(diffs) if diffs else None, "checked_shapes": len(diffs),
@@ -209,6 +217,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=60, help="deformation steps (DeformConfig default 60)")
     ap.add_argument("--repeat", type=int, default=2, help="timed runs per batch size (best kept)")
     ap.add_argument("--check", type=int, default=2, help="shapes per batch compared with deform() alone")
+    ap.add_argument("--workers", type=int, default=max(0, min(8, (os.cpu_count() or 1) - 2)),
+                    help="also time each batch with the templates built in this many worker processes (0: no)")
     ap.add_argument("--single", type=int, default=16, help="shapes meshed one at a time as the baseline (0: skip)")
     ap.add_argument("--timeout", type=float, default=480.0, help="seconds per child process")
     ap.add_argument("--out", default="batch_speed.json")
@@ -225,7 +235,8 @@ def main(argv=None) -> int:
     env = dict(os.environ)
     env.setdefault("WARP_CACHE_PATH", str(ROOT / ".warp_cache"))
     base = [sys.executable, str(Path(__file__).resolve()), "--device", args.device, "--resolution",
-            str(args.resolution), "--steps", str(args.steps), "--repeat", str(args.repeat), "--check", str(args.check)]
+            str(args.resolution), "--steps", str(args.steps), "--repeat", str(args.repeat), "--check", str(args.check),
+            "--workers", str(args.workers)]
 
     def run(extra):
         try:
@@ -260,10 +271,10 @@ def main(argv=None) -> int:
         else:
             print(f"one at a time (`mesh_surface(fit=False)`, {s['N']} shapes): {s['shapes_per_min']:.0f} shapes/min "
                   f"(wall {s['wall_s']:.2f} s, CPU {s['cpu_s']:.2f} s), peak RSS {s['peak_rss_mb']:.0f} MB\n")
-    print("| B | shapes/min | wall [s] | CPU [s] | prepare (host, per shape) [ms] | deform setup [s] | steps [s] | "
-          "check [s] | results [s] | tets/shape | inverted | max diff vs alone [cells] | peak RSS [MB] | "
+    print("| B | workers | shapes/min | wall [s] | CPU [s] | prepare (host, per shape) [ms] | deform setup [s] | "
+          "steps [s] | check [s] | results [s] | tets/shape | inverted | max diff vs alone [cells] | peak RSS [MB] | "
           "device pool peak [MB] |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     bad = 0
     for r in res["batches"]:
         if "error" in r:
@@ -271,14 +282,15 @@ def main(argv=None) -> int:
             print(r.get("stderr", ""), file=sys.stderr)
             bad += 1
             continue
-        b, ph = r["best"], r["best"]["phases_s"]
         pool = r["device_pool_high_mb"]
         dd = r["max_diff_vs_alone_cells"]
-        print(f"| {r['B']} | **{b['shapes_per_min']:.0f}** | {b['wall_s']:.3f} | {b['cpu_s']:.2f} | "
-              f"{1e3 * ph['prepare'] / r['B']:.1f} | {ph['deform_setup']:.3f} | {ph['loop']:.3f} | {ph['check']:.3f} | "
-              f"{ph['results']:.3f} | {r['tets_per_shape']:.0f} | {r['inverted_tets']} | "
-              f"{'-' if dd is None else f'{dd:.1e}'} | {r['peak_rss_mb']:.0f} | "
-              f"{'-' if pool is None else f'{pool:.0f}'} |")
+        for w, b in sorted(r["best_by_workers"].items(), key=lambda kv: int(kv[0])):
+            ph = b["phases_s"]
+            print(f"| {r['B']} | {w} | **{b['shapes_per_min']:.0f}** | {b['wall_s']:.3f} | {b['cpu_s']:.2f} | "
+                  f"{1e3 * ph['prepare'] / r['B']:.1f} | {ph['deform_setup']:.3f} | {ph['loop']:.3f} | "
+                  f"{ph['check']:.3f} | {ph['results']:.3f} | {r['tets_per_shape']:.0f} | {r['inverted_tets']} | "
+                  f"{'-' if dd is None else f'{dd:.1e}'} | {r['peak_rss_mb']:.0f} | "
+                  f"{'-' if pool is None else f'{pool:.0f}'} |")
         bad += r["inverted_tets"] > 0
     print(f"\nwrote {args.out}")
     return 1 if bad else 0

@@ -165,7 +165,7 @@ def eval_surface_targets_seg(
 def launch_surface_targets_seg(meshes: wp.array, points: wp.array, surface_vertices: wp.array,
                                shape_of_surface: wp.array, scales: wp.array, shifts: wp.array, margins: wp.array,
                                hinted: bool, targets_out: wp.array, *, device=None) -> None:
-    """Launch :func:`eval_surface_targets_seg` (per-shape arrays ``meshes`` uint64, ``scales``, ``shifts``, ``margins``)."""
+    """Launch :func:`eval_surface_targets_seg` (per-shape ``meshes`` uint64, ``scales``, ``shifts``, ``margins``)."""
     if surface_vertices.shape[0]:
         wp.launch(eval_surface_targets_seg, dim=surface_vertices.shape[0],
                   inputs=[meshes, points, surface_vertices, shape_of_surface, scales, shifts, margins,

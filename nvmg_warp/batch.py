@@ -30,8 +30,8 @@ import warp as wp
 
 from .config import DeformConfig
 from .errors import ConfigError, InvalidMeshError, InvertedTetError
-from .kernels import barrier, distortion, projection, smoothness, update
 from .kernels import batch as kb
+from .kernels import distortion, projection, smoothness, update
 from .optim import (
     _ADAM_BETA1,
     _ADAM_BETA2,
@@ -58,6 +58,8 @@ class BatchProblem(DeformProblem):
         templates: ``nvmg_warp.tetra.Template`` objects (or anything with their attributes), B >= 1.
         config: Weights and schedule, shared by every shape.
         device: Warp device.
+        topologies: Each template's :func:`~nvmg_warp.optim.problem_topology`, if already computed (e.g. by
+            worker processes); else computed here.
 
     Attributes (beyond the single problem's):
         shape_count: B.
@@ -67,7 +69,7 @@ class BatchProblem(DeformProblem):
         alpha: (B,) float32 step bound of each shape (device).
     """
 
-    def __init__(self, templates: Sequence, config: DeformConfig, device=None):
+    def __init__(self, templates: Sequence, config: DeformConfig, device=None, *, topologies: Sequence | None = None):
         wp.init()
         self.device = wp.get_device(device)
         self.config = config
@@ -96,7 +98,7 @@ class BatchProblem(DeformProblem):
             cells.append(float(cell))
             extents.append(float(np.max(p.max(axis=0) - p.min(axis=0))) / float(cell))
             xs.append((p - center) / float(cell))
-            topo.append(_topology(tpl, t, f, s, len(p)))
+            topo.append(topologies[b] if topologies is not None else _topology(tpl, t, f, s, len(p)))
             ts.append(t + nv)
             fs.append(f + nv)
             ss.append(s + nv)
@@ -154,12 +156,15 @@ class BatchProblem(DeformProblem):
         return slice(int(self.surface_offsets[b]), int(self.surface_offsets[b + 1]))
 
     def points_world(self) -> np.ndarray:
+        """Current positions of every shape in its input frame, (V, 3) float64."""
         return self.to_world_all(self.x.numpy())
 
     def surface_points_world(self) -> np.ndarray:
+        """Current surface positions in the input frames, (S, 3) float64."""
         return self.points_world()[self.surface_vertices_np]
 
     def set_targets(self, targets_world: np.ndarray) -> None:  # pragma: no cover - the batch is device-only
+        """Not available: the batch's targets come from the shapes' BVHs on the device."""
         raise NotImplementedError("BatchProblem takes its targets from the shapes' BVHs on the device")
 
     # -- per-shape step -----------------------------------------------------------------------------
@@ -200,6 +205,36 @@ def _concat_topology(parts: list, vertex_offsets: np.ndarray, face_offsets: np.n
         nnz_s += int(os_[-1])
     cat = np.concatenate
     return cat(edges), cat(off_v), cat(nb_v), cat(off_s), cat(nb_s), cat(pairs)
+
+
+def _template_job(grid) -> tuple:
+    """Worker: the Kuhn template of ``grid`` and its :func:`~nvmg_warp.optim.problem_topology`."""
+    from .tetra import voxels_to_tets
+
+    tpl = voxels_to_tets(grid)
+    m = tpl.mesh
+    faces = np.asarray(tpl.surface_faces, dtype=np.int64).reshape(-1, 3)
+    topo = problem_topology(np.asarray(m.tets, dtype=np.int64), faces, np.asarray(tpl.surface_vertices, dtype=np.int64),
+                            len(m.points))
+    return tpl, topo
+
+
+_PROCESS_POOL = None
+
+
+def _process_pool(workers: int):
+    """One process pool (spawned: no device context is inherited) of ``workers`` processes, kept for reuse."""
+    global _PROCESS_POOL
+    if _PROCESS_POOL is not None and _PROCESS_POOL[0] != workers:
+        _PROCESS_POOL[1].shutdown(wait=False, cancel_futures=True)
+        _PROCESS_POOL = None
+    if _PROCESS_POOL is None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        _PROCESS_POOL = (workers, ProcessPoolExecutor(max_workers=workers,
+                                                      mp_context=multiprocessing.get_context("spawn")))
+    return _PROCESS_POOL[1]
 
 
 def _as_closest(cp, device):
@@ -345,8 +380,8 @@ def _snap(prob: BatchProblem, templates, closest, cfg: DeformConfig) -> list:
 
 
 def deform_batch(templates: Sequence, closest_points: Sequence, *, config: DeformConfig | None = None, device=None,
-                 seeds: Sequence[int] | int = 0, graph: bool | None = None, timings: dict | None = None
-                 ) -> list[DeformResult]:
+                 seeds: Sequence[int] | int = 0, graph: bool | None = None, timings: dict | None = None,
+                 topologies: Sequence | None = None) -> list[DeformResult]:
     """Deform many templates at once: one problem, one set of launches per step, each shape as if alone.
 
     Args:
@@ -361,6 +396,7 @@ def deform_batch(templates: Sequence, closest_points: Sequence, *, config: Defor
             same scheduled launches from the host every step.
         timings: If a dict, filled with the batch's phases [s]: ``setup`` (host topology, upload, BVHs),
             ``loop`` (all steps, synchronised), ``snap``, ``check`` (read-back and float64 dets).
+        topologies: Each template's :func:`~nvmg_warp.optim.problem_topology`, if already computed.
 
     Returns:
         One :class:`~nvmg_warp.optim.DeformResult` per shape (``points`` [input frame] float64, ``min_det_ratio``
@@ -379,7 +415,7 @@ def deform_batch(templates: Sequence, closest_points: Sequence, *, config: Defor
     seeds = [int(seeds)] * B if isinstance(seeds, (int, np.integer)) else [int(s) for s in seeds]
     if len(seeds) != B:
         raise ConfigError(f"deform_batch: {B} templates but {len(seeds)} seeds")
-    prob = BatchProblem(templates, cfg, device)
+    prob = BatchProblem(templates, cfg, device, topologies=topologies)
     closest = [_as_closest(cp, prob.device) for cp in closest_points]
     rw = []
     for b, cp in enumerate(closest):
@@ -420,9 +456,11 @@ def deform_batch(templates: Sequence, closest_points: Sequence, *, config: Defor
 
 
 def _mesh_result(template, result, target, offset, timings: dict, t0: float):
-    """The ``MeshResult`` that :func:`nvmg_warp.pipeline._deform_template` assembles (same arrays), without
-    ``TetMesh.validate``: its topological checks hold for every ``voxels_to_tets`` template (the tets are the
-    template's) and the float64 det of every tet was checked > 0 by :func:`deform_batch`."""
+    """The ``MeshResult`` that :func:`nvmg_warp.pipeline._deform_template` assembles (same arrays).
+
+    Without ``TetMesh.validate``: its topological checks hold for every ``voxels_to_tets`` template (the tets
+    are the template's) and the float64 det of every tet was checked > 0 by :func:`deform_batch`.
+    """
     import dataclasses
 
     from .mesh import TetMesh
@@ -442,7 +480,7 @@ def _mesh_result(template, result, target, offset, timings: dict, t0: float):
 def mesh_surfaces_batch(surfaces: Sequence, *, resolution: int | None = 32, pitch: float | None = None,
                         config: DeformConfig | None = None, device: str | None = None, seeds: Sequence[int] | int = 0,
                         padding: int = 1, quality: bool = False, thin_parts: bool = False, graph: bool | None = None,
-                        timings: dict | None = None) -> list:
+                        timings: dict | None = None, workers: int = 0) -> list:
     """Mesh many triangle surfaces with one batched deformation; each as ``mesh_surface(..., fit=False)`` would.
 
     Per shape on the host: validation, the local frame (bounding-box centre subtracted in float64), the
@@ -453,13 +491,19 @@ def mesh_surfaces_batch(surfaces: Sequence, *, resolution: int | None = 32, pitc
 
     Args:
         surfaces: ``(vertices, faces)`` pairs.
-        resolution, pitch, padding, thin_parts: As :func:`nvmg_warp.pipeline.mesh_surface` (the same for all).
+        resolution: As :func:`nvmg_warp.pipeline.mesh_surface` (the same for all).
+        pitch: Likewise.
+        padding: Likewise.
+        thin_parts: Likewise.
         config: Deformation settings (the same for all).
         device: Warp device.
         seeds: Noise seed per shape, or one for all.
         quality: Compute each quality report (Chamfer to the input; host work per shape) and validate each
             mesh as the pipeline does; without it the results skip ``TetMesh.validate`` (see :func:`_mesh_result`).
         graph: See :func:`deform_batch`.
+        workers: With ``workers > 0``, the Kuhn templates and their host topology are built in that many worker
+            processes (one pool per process, kept; numpy holds the GIL for most of that work) while this
+            process voxelizes the next shapes and builds their BVHs; the same arrays either way.
         timings: If a dict, filled with ``prepare`` (validate, voxelize, template, BVH), ``deform_setup``,
             ``loop``, ``snap``, ``check``, ``results`` (mesh assembly and quality) [s], and ``graph`` (the loop's mode).
 
@@ -478,7 +522,8 @@ def mesh_surfaces_batch(surfaces: Sequence, *, resolution: int | None = 32, pitc
     if len(seeds) != B:
         raise ConfigError(f"mesh_surfaces_batch: {B} surfaces but {len(seeds)} seeds")
     t0 = time.perf_counter()
-    prepared = []
+    pool = _process_pool(int(workers)) if workers and B > 1 else None
+    prepared, futures = [], []
     for vertices, faces in surfaces:
         ts = time.perf_counter()
         v, f = validate_surface(vertices, faces)
@@ -491,14 +536,24 @@ def mesh_surfaces_batch(surfaces: Sequence, *, resolution: int | None = 32, pitc
 
             grid = thicken_thin_parts(grid, v, f, device=device)
         tv = time.perf_counter()
-        template = voxels_to_tets(grid)
+        if pool is not None:
+            futures.append(pool.submit(_template_job, grid))
+            template = None
+        else:
+            template = voxels_to_tets(grid)
         tt = time.perf_counter()
-        prepared.append((v, f, offset, template, SurfaceClosestPoint(v, f, device=device),
-                         {"voxelize": tv - ts, "template": tt - tv}))
+        prepared.append([v, f, offset, template, SurfaceClosestPoint(v, f, device=device),
+                         {"voxelize": tv - ts, "template": tt - tv}])
+    topologies = None
+    if pool is not None:
+        topologies = []
+        for p, fut in zip(prepared, futures):
+            p[3], topo = fut.result()
+            topologies.append(topo)
     t1 = time.perf_counter()
     dt: dict = {}
     results = deform_batch([p[3] for p in prepared], [p[4] for p in prepared], config=config, device=device,
-                           seeds=seeds, graph=graph, timings=dt)
+                           seeds=seeds, graph=graph, timings=dt, topologies=topologies)
     t2 = time.perf_counter()
     out = []
     for b, (v, f, offset, template, _, tim) in enumerate(prepared):

@@ -129,6 +129,16 @@ def test_mesh_surfaces_batch_equals_mesh_surface():
         assert rb.report is None and rb.timings["batch_size"] == 3
 
 
+def test_mesh_surfaces_batch_worker_processes_give_the_same_meshes():
+    surfaces = _surfaces()[:2]
+    cfg = DeformConfig(steps=3)
+    a = mesh_surfaces_batch(surfaces, resolution=10, config=cfg, device="cpu", seeds=[1, 2])
+    b = mesh_surfaces_batch(surfaces, resolution=10, config=cfg, device="cpu", seeds=[1, 2], workers=2)
+    for ra, rb in zip(a, b):
+        np.testing.assert_array_equal(ra.mesh.tets, rb.mesh.tets)
+        np.testing.assert_array_equal(ra.mesh.points, rb.mesh.points)
+
+
 def test_batch_errors(shapes):
     tpl = shapes[0][2]
     cp = (shapes[0][0], shapes[0][1])
