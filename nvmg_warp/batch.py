@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import warp as wp
@@ -48,7 +49,7 @@ from .optim import (
     problem_topology,
 )
 
-__all__ = ["BatchProblem", "deform_batch", "mesh_surfaces_batch"]
+__all__ = ["BatchProblem", "batch_eligible", "deform_batch", "mesh_files_batch", "mesh_surfaces_batch"]
 
 
 class BatchProblem(DeformProblem):
@@ -223,7 +224,7 @@ _PROCESS_POOL = None
 
 
 def _process_pool(workers: int):
-    """One process pool (spawned: no device context is inherited) of ``workers`` processes, kept for reuse."""
+    """One pool of ``workers`` spawned processes (host work only, see :func:`_worker_init`), kept for reuse."""
     global _PROCESS_POOL
     if _PROCESS_POOL is not None and _PROCESS_POOL[0] != workers:
         _PROCESS_POOL[1].shutdown(wait=False, cancel_futures=True)
@@ -232,9 +233,19 @@ def _process_pool(workers: int):
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        _PROCESS_POOL = (workers, ProcessPoolExecutor(max_workers=workers,
+        _PROCESS_POOL = (workers, ProcessPoolExecutor(max_workers=workers, initializer=_worker_init,
                                                       mp_context=multiprocessing.get_context("spawn")))
     return _PROCESS_POOL[1]
+
+
+def _worker_init() -> None:
+    """A pool worker does host work only: no GPU (no device context, no device memory), Warp quiet on the CPU."""
+    import os
+
+    os.environ["CUDA_VISIBLE_DEVICES"] = ""  # before Warp initialises in this process
+    from ._warp import init_warp
+
+    init_warp()
 
 
 def _as_closest(cp, device):
@@ -570,3 +581,156 @@ def mesh_surfaces_batch(surfaces: Sequence, *, resolution: int | None = 32, pitc
         timings.update(prepare=t1 - t0, deform_setup=dt["setup"], loop=dt["loop"], snap=dt["snap"],
                        check=dt["check"], results=time.perf_counter() - t2, graph=results[0].graph if B else None)
     return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# `mesh DIR` with the deformations batched (what jobs.run_batch can hand the eligible items to)
+
+
+def batch_eligible(path, opts, *, require_cuda: bool = True) -> bool:
+    """Whether ``mesh`` of the file ``path`` under ``opts`` can run in a batch.
+
+    A surface file, the plain deformation (``fit=False``), no tet budget, not the simulation set, and (unless
+    ``require_cuda`` is off) a CUDA device: on a CPU the one-shape loop on two threads is as fast.
+    """
+    from .pipeline import VOXEL_SUFFIXES
+
+    return ((not require_cuda or str(opts.device or "").startswith("cuda")) and not opts.fit and not opts.for_sim
+            and opts.target_tets is None and Path(path).suffix.lower() not in VOXEL_SUFFIXES)
+
+
+def _finish_item(path: str, outdir: str, opts, res, wall: float, job: dict) -> dict:
+    """Quality report, frame and files of one batched result: the tail of :func:`nvmg_warp.jobs.mesh_job`."""
+    from .export.bundle import write_mesh_outputs
+    from .mesh import TetMesh
+    from .pipeline import frame_transform
+    from .quality import quality_report
+
+    t0 = time.perf_counter()
+    mesh, template = res.mesh, res.template
+    mesh.validate()
+    rep = quality_report(mesh, reference=res.target, template_points=template.mesh.points, seed=opts.seed)
+    rep.extra["timings"] = dict(res.timings)
+    rep.extra["resolution"] = list(template.grid.resolution)
+    info = {"resolution": int(max(template.grid.occupancy.shape))}
+    a, b = frame_transform(mesh.points, opts, sim=False)
+    if not (np.array_equal(a, np.eye(3)) and not b.any()):
+        mesh = TetMesh(mesh.points @ a.T + b, mesh.tets, mesh.surface_faces)
+        mesh.validate()
+    report = rep.to_dict()
+    frame = np.eye(4)
+    frame[:3, :3], frame[:3, 3] = a, b
+    wall = wall + time.perf_counter() - t0
+    report.update(frame=frame.tolist(), input=str(path), wall_time_s=wall, **info)
+    name = Path(path).stem
+    files = write_mesh_outputs(mesh, report, outdir, name, formats=opts.formats or ("vtu",), job=job)
+    return {"input": str(path), "name": name, "tet_count": mesh.tet_count, "target_tets": opts.target_tets,
+            "files": {k: str(v) for k, v in files.items()}, "wall_time_s": report["wall_time_s"],
+            "inverted_tets": report["inverted_tets"], "chamfer": report["chamfer"],
+            "tet_aspect_ratio_max": report["tet_aspect_ratio"]["max"],
+            "dihedral_min_deg": report["dihedral_deg"]["min"],
+            "tri_aspect_ratio_mean": report["tri_aspect_ratio"]["mean"], "batch_size": res.timings.get("batch_size")}
+
+
+def _finish_job(args) -> tuple[str, object]:
+    """Worker wrapper of :func:`_finish_item`: ``("ok", summary)`` or ``("error", message)``."""
+    from .errors import NvmgError
+
+    try:
+        return "ok", _finish_item(*args)
+    except NvmgError as exc:
+        return "error", str(exc)
+    except Exception as exc:  # noqa: BLE001 - one item's crash must not lose the others
+        return "error", f"{type(exc).__name__}: {exc}"
+
+
+def mesh_files_batch(inputs: Sequence, outdir, opts, *, batch_size: int = 64, workers: int | None = None,
+                     progress=None, require_cuda: bool = True) -> tuple[list, list]:
+    """``mesh`` of many surface files with the deformations batched, ``batch_size`` shapes a batch.
+
+    Every input must pass :func:`batch_eligible`.  Per batch: each file read
+    (:func:`~nvmg_warp.pipeline.load_source`), :func:`mesh_surfaces_batch` (the same meshes as ``mesh_job`` of
+    each file under ``opts``), then each mesh's quality report, frame and files as
+    :func:`nvmg_warp.jobs.mesh_job` writes them (the same files, up to the wall times in the reports), in
+    ``workers`` processes while the next batch meshes.  A batch that
+    fails as a whole (a bad template) is redone one file at a time through ``mesh_job``, so one bad file
+    fails alone.  Items whose outputs are current are skipped unless ``opts.force``.
+
+    Args:
+        inputs: Surface files.
+        outdir: Output folder.
+        opts: :class:`~nvmg_warp.options.MeshOptions`.
+        batch_size: Shapes per batched deformation.
+        workers: Worker processes for templates and the per-file reports/exports (``None``: up to 8, one
+            core left for this process; 0: everything here).
+        progress: Called once per finished item.
+        require_cuda: See :func:`batch_eligible` (off: the CPU too, e.g. tests).
+
+    Returns:
+        ``(summaries, failures)`` as :func:`nvmg_warp.jobs.run_batch` returns them.
+    """
+    import os
+
+    from .jobs import _batch_item, is_done, job_record
+    from .pipeline import load_source
+
+    outdir = Path(outdir)
+    if workers is None:
+        workers = max(0, min(8, (os.cpu_count() or 1) - 1))
+    summaries, failures, todo = [], [], []
+    for p in map(Path, inputs):
+        if not batch_eligible(p, opts, require_cuda=require_cuda):
+            raise ConfigError(f"{p}: not a batchable job (surface, --no-fit, no tet budget, CUDA device)")
+        if not opts.force and is_done(p, outdir, opts):
+            summaries.append({"input": str(p), "name": p.stem, "skipped": True})
+            if progress:
+                progress()
+        else:
+            todo.append(p)
+    pool = _process_pool(workers) if workers > 0 else None
+    pending = []
+
+    def collect(item):
+        p, out = item
+        status, value = out.result() if pool is not None else out
+        (summaries if status == "ok" else failures).append(
+            value if status == "ok" else {"input": str(p), "error": value, "attempts": 1})
+        if progress:
+            progress()
+
+    for k in range(0, len(todo), max(int(batch_size), 1)):
+        chunk = todo[k:k + max(int(batch_size), 1)]
+        t0 = time.perf_counter()
+        ok, surfaces = [], []
+        for p in chunk:
+            try:
+                src = load_source(p, seed=opts.seed, device=opts.device)
+                if src.kind != "surface":
+                    raise ConfigError(f"{p}: not a surface")
+                ok.append(p)
+                surfaces.append(src.surface)
+            except Exception as exc:  # noqa: BLE001 - reported with the item
+                failures.append({"input": str(p), "error": str(exc), "attempts": 1})
+                if progress:
+                    progress()
+        if not ok:
+            continue
+        try:
+            results = mesh_surfaces_batch(surfaces, resolution=opts.resolution, config=opts.deform,
+                                          device=opts.device, seeds=opts.seed, thin_parts=opts.thin_parts,
+                                          workers=workers)
+        except Exception:  # noqa: BLE001 - one bad shape: each file alone, so it fails alone
+            for p in ok:
+                pending.append((p, _batch_item(str(p), str(outdir), opts)))
+                collect(pending.pop())
+            continue
+        share = (time.perf_counter() - t0) / len(ok)
+        for p, res in zip(ok, results):
+            args = (str(p), str(outdir), opts, res, share, job_record(p, opts))
+            pending.append((p, pool.submit(_finish_job, args) if pool is not None else _finish_job(args)))
+        while pending and (pool is None or len(pending) > 2 * max(int(batch_size), 1)):
+            collect(pending.pop(0))
+    while pending:
+        collect(pending.pop(0))
+    summaries.sort(key=lambda s: s["input"])
+    return summaries, failures

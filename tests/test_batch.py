@@ -152,3 +152,34 @@ def test_batch_errors(shapes):
     bad = dataclasses.replace(tpl, mesh=bad_mesh)
     with pytest.raises(InvertedTetError, match=r"shapes \[1\]"):
         deform_batch([tpl, bad], [cp, cp], device="cpu")
+
+
+def test_mesh_files_batch_writes_what_mesh_job_writes(tmp_path):
+    import meshio
+
+    from nvmg_warp.batch import batch_eligible, mesh_files_batch
+    from nvmg_warp.jobs import mesh_job
+    from nvmg_warp.options import MeshOptions
+
+    inp = tmp_path / "in"
+    inp.mkdir()
+    for i, (v, f) in enumerate(_surfaces()[:2]):
+        trimesh.Trimesh(v, f, process=False).export(inp / f"s{i}.obj")
+    (inp / "bad.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 2\n")
+    base = MeshOptions(resolution=10, device="cpu", fit=False, force=True)
+    opts = dataclasses.replace(base, deform=base.deform.replace(steps=5))
+    files = sorted(inp.iterdir())
+    assert not batch_eligible(files[1], opts) and batch_eligible(files[1], opts, require_cuda=False)
+    assert not batch_eligible(files[1], dataclasses.replace(opts, fit=True), require_cuda=False)
+    done = []
+    summaries, failures = mesh_files_batch(files, tmp_path / "batch", opts, batch_size=2, workers=0,
+                                           require_cuda=False, progress=lambda: done.append(1))
+    assert len(done) == 3 and [f["input"] for f in failures] == [str(files[0])]  # the bad file fails alone
+    assert [s["name"] for s in summaries] == ["s0", "s1"]
+    for s in summaries:
+        alone = mesh_job(s["input"], tmp_path / "alone", opts)
+        assert s["tet_count"] == alone["tet_count"] and s["chamfer"] == alone["chamfer"]
+        a = meshio.read(tmp_path / "batch" / f"{s['name']}.vtu")
+        b = meshio.read(tmp_path / "alone" / f"{s['name']}.vtu")
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.cells[0].data, b.cells[0].data)
