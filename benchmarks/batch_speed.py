@@ -14,6 +14,8 @@ points against ``nvmg_warp.optim.deform`` of the same template on the same devic
 cells; 0 on the CPU, float32 round-off on a GPU), and counts inverted tets (float64) over every shape.
 With ``--workers W`` each batch is also timed with the templates and their host topology built in W
 worker processes (``mesh_surfaces_batch(workers=W)``; the same meshes).
+``--files N`` runs ``mesh DIR`` end to end on N OBJ files (read, batched meshing, quality report, export:
+``nvmg_warp.batch.mesh_files_batch``, what the CLI would call) against ``jobs.run_batch`` on a few of them.
 ``--single N`` also times N shapes one at a time through ``nvmg_warp.pipeline.mesh_surface(fit=False,
 quality=False)``, the path a one-shape-per-call ``mesh`` takes.
 
@@ -209,6 +211,57 @@ def single(args) -> dict:
             "device_pool_high_mb": _pool_high_mb(dev)}
 
 
+def _write_obj(path: Path, v: np.ndarray, f: np.ndarray) -> None:
+    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in v] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def files_child(args) -> dict:
+    """``mesh DIR`` end to end (read, batched meshing, quality report, export): batched vs ``run_batch``."""
+    import dataclasses
+    import tempfile
+
+    import warp as wp
+
+    wp.config.log_level = 30
+    wp.init()
+    from nvmg_warp.batch import mesh_files_batch
+    from nvmg_warp.jobs import run_batch
+    from nvmg_warp.options import MeshOptions
+
+    dev, res, n = args.device, args.resolution, args.files
+    base = MeshOptions(resolution=res, device=dev, fit=False, force=True)
+    opts = dataclasses.replace(base, deform=base.deform.replace(steps=args.steps))
+    out: dict = {"N": n, "batch_size": args.files_batch, "workers": args.workers}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        (tmp / "in").mkdir()
+        files = []
+        for i in range(n + 2):
+            files.append(tmp / "in" / f"shape{i:05d}.obj")
+            _write_obj(files[-1], *make_shape(20_000 + i))
+        warm, files = files[:2], files[2:]
+        mesh_files_batch(warm, tmp / "warm", opts, batch_size=2, workers=args.workers, require_cuda=False)
+        t0, c0 = time.perf_counter(), time.process_time()
+        summ, fail = mesh_files_batch(files, tmp / "out", opts, batch_size=args.files_batch, workers=args.workers,
+                                      require_cuda=False)
+        wall = time.perf_counter() - t0
+        out["batched"] = {"wall_s": wall, "cpu_s_main": time.process_time() - c0, "shapes_per_min": 60.0 * n / wall,
+                          "failures": len(fail), "inverted_tets": int(sum(s.get("inverted_tets") or 0 for s in summ)),
+                          "chamfer_median": float(np.median([s["chamfer"] for s in summ])) if summ else None,
+                          "failure_examples": fail[:3]}
+        nb = min(args.files_baseline, n)
+        if nb:
+            t0 = time.perf_counter()
+            summ, fail = run_batch(files[:nb], tmp / "base", dataclasses.replace(opts, workers=max(args.workers, 1)))
+            wall = time.perf_counter() - t0
+            out["run_batch"] = {"N": nb, "wall_s": wall, "shapes_per_min": 60.0 * nb / wall, "failures": len(fail),
+                                "workers": max(args.workers, 1)}
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["device_pool_high_mb"] = _pool_high_mb(dev)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda:0")
@@ -220,16 +273,24 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=max(0, min(8, (os.cpu_count() or 1) - 2)),
                     help="also time each batch with the templates built in this many worker processes (0: no)")
     ap.add_argument("--single", type=int, default=16, help="shapes meshed one at a time as the baseline (0: skip)")
+    ap.add_argument("--files", type=int, default=256, help="`mesh DIR` end to end on this many OBJ files (0: skip)")
+    ap.add_argument("--files-batch", type=int, default=64, help="shapes per batch of that run")
+    ap.add_argument("--files-baseline", type=int, default=32,
+                    help="of those files, how many also go through jobs.run_batch (one mesh_job per file)")
     ap.add_argument("--timeout", type=float, default=480.0, help="seconds per child process")
     ap.add_argument("--out", default="batch_speed.json")
     ap.add_argument("--child", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--single-child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--files-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
         print("RESULT " + json.dumps(child(args), default=float))
         return 0
     if args.single_child:
         print("RESULT " + json.dumps(single(args), default=float))
+        return 0
+    if args.files_child:
+        print("RESULT " + json.dumps(files_child(args), default=str))
         return 0
 
     env = dict(os.environ)
@@ -259,6 +320,9 @@ def main(argv=None) -> int:
         if "card" in res["batches"][-1]:  # the parent never touches the device (its context would count)
             res["card"], res["warp"] = res["batches"][-1]["card"], res["batches"][-1]["warp"]
         Path(args.out).write_text(json.dumps(res, indent=1, default=str))
+    if args.files:
+        res["files"] = run(["--files", str(args.files), "--files-batch", str(args.files_batch), "--files-baseline",
+                            str(args.files_baseline), "--files-child"])
     res["loadavg_end"] = os.getloadavg()
     Path(args.out).write_text(json.dumps(res, indent=1, default=str))
 
@@ -292,6 +356,22 @@ def main(argv=None) -> int:
                   f"{'-' if dd is None else f'{dd:.1e}'} | {r['peak_rss_mb']:.0f} | "
                   f"{'-' if pool is None else f'{pool:.0f}'} |")
         bad += r["inverted_tets"] > 0
+    if args.files:
+        fr = res["files"]
+        if "error" in fr:
+            print(f"\n`mesh DIR` end to end: FAILED {fr['error']}\n{fr.get('stderr', '')}")
+            bad += 1
+        else:
+            b = fr["batched"]
+            print(f"\n`mesh DIR` end to end ({fr['N']} OBJ files: read, mesh, quality report, vtu + quality.json): "
+                  f"batched ({fr['batch_size']} a batch, {fr['workers']} workers) **{b['shapes_per_min']:.0f} "
+                  f"shapes/min** (wall {b['wall_s']:.1f} s, {b['failures']} failures, {b['inverted_tets']} inverted, "
+                  f"Chamfer median {b['chamfer_median']})")
+            if "run_batch" in fr:
+                rb = fr["run_batch"]
+                print(f"one `mesh_job` per file (jobs.run_batch, {rb['workers']} processes, {rb['N']} files): "
+                      f"{rb['shapes_per_min']:.0f} shapes/min (wall {rb['wall_s']:.1f} s, {rb['failures']} failures)")
+            bad += b["failures"] > 0 or b["inverted_tets"] > 0
     print(f"\nwrote {args.out}")
     return 1 if bad else 0
 
