@@ -73,7 +73,7 @@ def main() -> int:
     mat = FlexMaterial(dof=args.dof).with_(young=args.young, damping=args.damping)
     timestep = args.timestep
     if args.old_contact:
-        mat = mat.with_(solref=(0.01, 1.0), solimp=(0.9, 0.95, 0.001, 0.5, 2.0), solmix=1.0)
+        mat = mat.with_(solref=(0.01, 1.0), solimp=(0.9, 0.95, 0.001, 0.5, 2.0), priority=0)
         timestep = 0.002
     plain = timestep is None and args.solver == "CG" and args.tolerance is None
     rows = []

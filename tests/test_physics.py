@@ -23,7 +23,7 @@ mujoco = pytest.importorskip("mujoco")
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNNY = ROOT / "nvmg_warp" / "assets" / "meshes" / "bunny.obj"
-OLD_CONTACT = {"solref": (0.01, 1.0), "solimp": (0.9, 0.95, 0.001, 0.5, 2.0), "solmix": 1.0}
+OLD_CONTACT = {"solref": (0.01, 1.0), "solimp": (0.9, 0.95, 0.001, 0.5, 2.0), "priority": 0}
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +38,42 @@ def bunny():
 def _scaled(body, size):
     p, t = body
     return p * (size / float(np.ptp(p, axis=0).max())), t
+
+
+def test_flex_contact_wins_by_priority_on_this_mujoco(tmp_path):
+    """The body file carries ``priority`` (every MuJoCo accepts it), no ``solmix`` (MuJoCo 4.1 rejects it);
+    against a geom with MuJoCo's default contact (a user's floor or finger) the flex's solref/solimp
+    are used unmixed; an explicit solmix is refused where MuJoCo has none."""
+    import xml.etree.ElementTree as ET
+
+    from nvmg_warp.errors import ExportError
+    from nvmg_warp.export.mjcf import flex_solmix_supported
+    from nvmg_warp.export.physics_check import box_tets
+
+    p, t = box_tets((2, 2, 2), 0.02)
+    body = body_mjcf("cube", p, t, pos=(0.0, 0.0, 0.001))
+    contact = ET.fromstring(body).find(".//flexcomp/contact")
+    assert contact.get("priority") == "1" and contact.get("solmix") is None
+    (tmp_path / "cube.body.xml").write_text(body)
+    user = ('<mujoco><include file="cube.body.xml"/><worldbody>'
+            '<geom name="floor" type="plane" size="1 1 0.1"/></worldbody></mujoco>')
+    (tmp_path / "user.xml").write_text(user)
+    model = mujoco.MjModel.from_xml_path(str(tmp_path / "user.xml"))
+    data = mujoco.MjData(model)
+    for _ in range(20):
+        mujoco.mj_step(model, data)
+    assert data.ncon > 0
+    c = contact_for_body(p, t)
+    for i in range(data.ncon):
+        np.testing.assert_allclose(data.contact[i].solref, c.solref, rtol=1e-9)
+        np.testing.assert_allclose(data.contact[i].solimp, c.solimp, rtol=1e-9)
+    # default geom contact (0.02 s, imp 0.9-0.95) would have been averaged in without the priority
+    assert float(data.contact[0].solimp[0]) > 0.999
+    if flex_solmix_supported():
+        assert 'solmix="2"' in body_mjcf("cube", p, t, material=FlexMaterial(solmix=2.0))
+    else:
+        with pytest.raises(ExportError, match="solmix"):
+            body_mjcf("cube", p, t, material=FlexMaterial(solmix=2.0))
 
 
 def test_contact_rule(bunny):

@@ -64,11 +64,15 @@ def test_box_scene_1000_steps(box_body):
     assert rep["rest_height_m"] < 0.02, "body did not fall to the floor"
 
 
-def test_deformed_sphere_written_files_1000_steps(tmp_path, sphere_body):
-    """Files from write_sim_outputs: NAME.xml loaded from disk (gmsh 4.1 file), 1000 steps, all checks."""
+def test_deformed_sphere_written_files_1500_steps(tmp_path, sphere_body):
+    """Files from write_sim_outputs: NAME.xml loaded from disk (gmsh 4.1 file), 1500 steps, all checks.
+
+    1500 steps (3 s): the dropped sphere rocks on its facets until ~1300 steps with the flex contact
+    winning by priority (0.054 m/s at step 1000, 0.0003 at 1500, MuJoCo 4.0.1 and 4.1.0 alike).
+    """
     assert sphere_body.meta["method"] == "nvmg"
     assert abs(sphere_body.tet_count - 400) <= 0.2 * 400
-    paths = write_sim_outputs(sphere_body, tmp_path, "sphere", check_steps=1000)
+    paths = write_sim_outputs(sphere_body, tmp_path, "sphere", check_steps=1500)
     for key in ("msh", "xml", "body_xml", "vtu", "surface", "quality", "png"):
         assert paths[key].is_file() and paths[key].stat().st_size > 0, key
     q = json.loads(paths["quality"].read_text())

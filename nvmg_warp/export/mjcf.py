@@ -16,6 +16,10 @@ file="NAME.body.xml"/>`` at the top level of their ``<mujoco>``); it carries the
 flex needs (:data:`BODY_OPTION`: ``integrator="discrete"``, ``iterations="2000"``) and says so in a
 comment. The scene (:func:`scene_mjcf`) adds option, floor, light and camera. Contact and time step come
 from :func:`contact_for_body`.
+
+MuJoCo 4.1 (measured with 4.1.0) removed the per-flex ``<contact solmix>`` (its parser rejects the
+attribute); the flex's contact wins against other geoms by ``priority="1"`` instead, which 3.x, 4.0 and
+4.1 all accept, so one body file loads and behaves alike on 4.0.x and 4.1.
 """
 
 from __future__ import annotations
@@ -78,9 +82,18 @@ class FlexMaterial:
             throughout (MuJoCo's maximum): the penetration under a steady load scales with
             ``(1 - imp) / imp^2``, 1e-4 here vs 0.05-0.12 with MuJoCo's default (0.9, 0.95, ...).
         margin: Contact margin [m]; ``None``: 0 (a margin makes the body hover above the floor).
-        solmix: Weight of the flex's solref/solimp against another geom's (MuJoCo mixes them with
-            weights ``solmix``); 1000 makes the flex's contact win against a user's gripper or floor
-            while friction stays the larger of the two.
+        priority: Contact priority of the flex (flexcomp ``<contact priority>``, accepted by MuJoCo 3.x, 4.0
+            and 4.1). Against a geom of lower priority (MuJoCo's default is 0: a user's finger, floor or
+            plate) the flex's solref, solimp, friction and condim are used as they are, so its contact
+            holds whatever the other geom says; at equal priority MuJoCo mixes the two (4.1:
+            ``option/solmix`` average, friction by ``option/fricmix``, max by default). Default 1. Set
+            ``friction`` to what the grasp should have: against a lower-priority finger it is not the
+            larger of the two any more (it was under the 4.0 ``solmix`` weight).
+        solmix: MuJoCo < 4.1 only: the flex's weight in the solref/solimp average at equal priority
+            (MuJoCo 4.1 removed the per-flex and per-geom ``solmix``; :func:`flexcomp_element` refuses it
+            there). ``None`` (default): not written. The body files used ``solmix="1000"`` until MuJoCo
+            4.1 rejected it; ``priority`` does the same job on every version (measured: 4.0.1 and 4.1.0
+            give the flex's solref/solimp exactly, where ``solmix`` 1000 gave 0.9998 for 0.9999).
         dof: MuJoCo flex parametrisation: ``"full"`` (3 dofs per vertex), ``"trilinear"`` (24 dofs: the
             bounding box's corners, vertices interpolated) or ``"quadratic"`` (81 dofs). The reduced
             ones are 10-100x faster per step and invert a tet only when the whole smooth map of the box
@@ -106,8 +119,9 @@ class FlexMaterial:
     rgba: tuple[float, float, float, float] = (0.85, 0.45, 0.2, 1.0)
     solimp: tuple[float, float, float, float, float] | None = None
     margin: float | None = None
-    solmix: float = 1000.0
+    solmix: float | None = None
     dof: str = "full"
+    priority: int = 1
 
     def validate(self) -> FlexMaterial:
         """Raise ``ValueError`` naming the first out-of-range parameter; return ``self``."""
@@ -136,8 +150,10 @@ class FlexMaterial:
                                  f"power >= 1), got {tuple(self.solimp)}")
         if self.margin is not None and not self.margin >= 0:
             raise ValueError(f"margin must be >= 0 m, got {self.margin}")
-        if not self.solmix > 0:
+        if self.solmix is not None and not self.solmix > 0:
             raise ValueError(f"solmix must be > 0, got {self.solmix}")
+        if isinstance(self.priority, bool) or int(self.priority) != self.priority:
+            raise ValueError(f"priority must be an integer, got {self.priority!r}")
         if self.dof not in DOF_CHOICES:
             raise ValueError(f"dof must be one of {', '.join(DOF_CHOICES)}, got {self.dof!r}")
         return self
@@ -220,8 +236,9 @@ class FlexContact(NamedTuple):
     margin: float
     radius: float
     timestep: float
-    solmix: float
+    solmix: float | None
     penetration: float
+    priority: int = 1
 
 
 def contact_for_body(points: np.ndarray, tets: np.ndarray, material: FlexMaterial | None = None, *,
@@ -245,9 +262,9 @@ def contact_for_body(points: np.ndarray, tets: np.ndarray, material: FlexMateria
        the budget ``(radius + 2 % of the height) / 2`` for the design load ``F = max(3 body weights, 5 N)``
        on :data:`CONTACT_VERTICES_MIN` vertices (small, light bodies under the 5 N floor need the
        smaller steps);
-    4. ``solmix`` 1000: when a user's geom (a gripper finger, the floor) touches the flex, MuJoCo mixes
-       the two solref/solimp with weights ``solmix``; this makes the flex's win while friction stays the
-       maximum of both (``priority`` would also replace the finger's friction);
+    4. ``priority`` 1: when a user's geom (a gripper finger, the floor; MuJoCo's default priority 0)
+       touches the flex, MuJoCo uses the flex's solref/solimp (and friction, condim) unmixed. (Until
+       MuJoCo 4.0 this was ``solmix`` 1000, a weight in the average, which MuJoCo 4.1 removed.)
     5. the radius (2 % of the bounding-box diagonal, at most 5 mm) is the contact offset: a vertex is
        only past a plate once the penetration exceeds it; ``margin`` 0 (a margin > 0 would make the
        body hover above the floor).
@@ -296,7 +313,8 @@ def contact_for_body(points: np.ndarray, tets: np.ndarray, material: FlexMateria
     solref = tuple(float(x) for x in mat.solref) if mat.solref is not None else (2 * dt, 1.0)
     margin = float(mat.margin) if mat.margin is not None else 0.0
     return FlexContact(solref=solref, solimp=solimp, margin=margin, radius=radius, timestep=dt,
-                       solmix=float(mat.solmix), penetration=float(predicted(dt)))
+                       solmix=None if mat.solmix is None else float(mat.solmix),
+                       penetration=float(predicted(dt)), priority=int(mat.priority))
 
 
 def tet_mesh_volume(points: np.ndarray, tets: np.ndarray) -> float:
@@ -353,10 +371,43 @@ def flexcomp_element(name: str, points: np.ndarray, tets: np.ndarray, *, file: s
     el = ET.Element("flexcomp", attrs)
     ET.SubElement(el, "elasticity", {"young": _fmt(mat.young), "poisson": _fmt(mat.poisson),
                                      "damping": _fmt(mat.damping)})
-    ET.SubElement(el, "contact", {"condim": str(int(mat.condim)), "friction": _fmt(mat.friction),
-                                  "solref": _vec(c.solref), "solimp": _vec(c.solimp), "margin": _fmt(c.margin),
-                                  "solmix": _fmt(c.solmix), "selfcollide": mat.selfcollide})
+    contact = {"condim": str(int(mat.condim)), "friction": _fmt(mat.friction), "solref": _vec(c.solref),
+               "solimp": _vec(c.solimp), "margin": _fmt(c.margin), "priority": str(int(c.priority)),
+               "selfcollide": mat.selfcollide}
+    if c.solmix is not None:
+        if not flex_solmix_supported():
+            raise ExportError(f"flexcomp {name}: MuJoCo {_mujoco_version_text()} has no flex solmix (removed in "
+                              "4.1); the body's contact wins by its priority (FlexMaterial.priority, default 1)")
+        contact["solmix"] = _fmt(c.solmix)
+    ET.SubElement(el, "contact", contact)
     return el
+
+
+def _mujoco_version_text() -> str | None:
+    try:
+        import mujoco
+    except ModuleNotFoundError:
+        return None
+    return str(mujoco.__version__)
+
+
+def mujoco_version() -> tuple[int, int] | None:
+    """(major, minor) of the installed MuJoCo, ``None`` without it."""
+    v = _mujoco_version_text()
+    if v is None:
+        return None
+    parts = [int(x) for x in v.split(".")[:2] if x.isdigit()]
+    return (parts + [0, 0])[0], (parts + [0, 0])[1]
+
+
+def flex_solmix_supported() -> bool:
+    """Whether the installed MuJoCo (or, without one, MuJoCo < 4.1) accepts a flex ``<contact solmix>``.
+
+    MuJoCo 4.1 removed the per-flex and per-geom ``solmix`` (its XML parser rejects the attribute); the
+    body files use ``priority`` instead, which every version accepts.
+    """
+    v = mujoco_version()
+    return v is None or v < (4, 1)
 
 
 def _tostring(root: ET.Element) -> str:

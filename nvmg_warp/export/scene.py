@@ -13,9 +13,11 @@ intrinsic x-y-z (MuJoCo's default ``eulerseq="xyz"``). Rigid ``size`` follows Mu
 ellipsoid half-extents (3,), sphere radius (1,), capsule and cylinder ``(radius, half_length)`` along
 the local z axis. Soft-body contact parameters and the scene's time step come from
 :func:`~nvmg_warp.export.mjcf.contact_for_body` (the smallest step any body needs; every flex's
-solref made for it). In a rigid-soft contact MuJoCo mixes the two sides' solref/solimp by their
-``solmix`` (the flex's 1000 wins), takes the larger friction and condim; a rigid geom with
-``priority`` > 0 replaces the flex's parameters wholly, so leave it 0 unless its solref/solimp are set.
+solref made for it). A flex's contact has ``priority`` 1 (:class:`~nvmg_warp.export.mjcf.FlexMaterial`), so
+in a rigid-soft contact against a rigid geom of priority 0 MuJoCo uses the flex's solref, solimp,
+friction and condim as they are (set the soft body's ``friction`` for the grasp); a rigid geom with
+``priority`` > 1 replaces them wholly, so leave it 0 unless its solref/solimp are set. (MuJoCo 4.0's
+per-flex ``solmix`` weight, used until MuJoCo 4.1 removed it, kept the larger friction.)
 
 Bad input raises :class:`SceneError` (a :class:`~nvmg_warp.errors.ConfigError`) naming the value.
 """
@@ -274,9 +276,10 @@ class ParallelGripper:
         friction: Pad friction (sliding, torsional, rolling).
         condim: Pad contact dimensionality (4: sliding + torsional friction, resists the object turning).
         solref, solimp: Pad contact parameters (``None``: MuJoCo's defaults). Against a soft body
-            the flex's own solref/solimp win anyway (its ``solmix`` weight, see
-            :func:`~nvmg_warp.export.mjcf.contact_for_body`); friction and condim are the larger of both.
-        priority: Pad contact priority; above the flex's 0 the pad's parameters replace the flex's
+            the flex's own solref/solimp, friction and condim are used (its contact ``priority`` 1
+            beats the pad's 0, see :func:`~nvmg_warp.export.mjcf.contact_for_body`): the grasp's
+            friction is the soft body's.
+        priority: Pad contact priority; above the flex's 1 the pad's parameters replace the flex's
             entirely (its solref/solimp included), so leave it 0 unless those are set.
         gravity_compensation: Cancel the gripper's weight (``gravcomp="1"``).
         rgba: Colour.

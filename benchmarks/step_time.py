@@ -1,0 +1,172 @@
+"""Time per MuJoCo step of a soft body (issue 11, goal <= 5 ms at 3000 tets): where it goes, what cuts it.
+
+Builds the stand-alone drop scene (:func:`nvmg_warp.export.mjcf.scene_mjcf`: the body 5 cm above the floor,
+the scene's own options) of each body, then steps ``--steps`` steps from the start (fall, impact, rest)
+once per variant, the variants alternated in one process so that a shared machine's load hits them
+alike. Reports this process's CPU ms per step (and wall), the mean solver iterations, contacts, and
+MuJoCo's own timer breakdown (``mjData.timer`` via ``mujoco.set_mjcb_time``) of the first variant.
+
+Bodies: ``--mesh`` (a corpus stem, a path or ``cube``) generated at ``--target-tets`` and ``--size``;
+``--npz`` reads ``points`` / ``tets`` arrays instead (e.g. fTetWild's tets of the same shape).
+
+Variants (``--variants``, comma-separated; each changes one thing of the scene's options):
+``base`` (CG, tolerance 1e-8, iterations 2000), ``tol5`` / ``tol6`` (tolerance 1e-5 / 1e-6),
+``newton``, ``newton_tol5``, ``ls5`` (ls_iterations 5), ``passive`` (flex ``<contact passive="true">``),
+``nocontact``, ``noelastic`` (elasticity off: young 1 Pa), ``it50`` (iterations 50), ``pgs``.
+
+Run:
+    python benchmarks/step_time.py --mesh cad_cube --corpus ~/.cache/nvmg_warp/corpus --steps 1000 \
+        --variants base,tol5,newton,passive,nocontact
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+VARIANTS = ("base", "tol5", "tol6", "newton", "newton_tol5", "ls5", "passive", "nocontact", "noelastic", "it50",
+            "pgs", "newton_passive", "tol5_passive")
+
+
+def scene_xml(points, tets, variant: str, *, dof: str = "full") -> str:
+    """The drop scene's MJCF with one change for ``variant``."""
+    from nvmg_warp.export.mjcf import FlexMaterial, SceneOptions, scene_mjcf
+
+    mat = FlexMaterial(dof=dof)
+    if variant == "noelastic":
+        mat = mat.with_(young=1.0)
+    kw = {}
+    if "tol5" in variant:
+        kw["tolerance"] = 1e-5
+    if variant == "tol6":
+        kw["tolerance"] = 1e-6
+    if variant.startswith("newton"):
+        kw["solver"] = "Newton"
+    if variant == "pgs":
+        kw["solver"] = "PGS"
+    if variant == "it50":
+        kw["iterations"] = 50
+    xml = scene_mjcf("body", points, tets, material=mat, options=SceneOptions(**kw))
+    root = ET.fromstring(xml)
+    opt = root.find("option")
+    if variant == "ls5":
+        opt.set("ls_iterations", "5")
+    if variant == "nocontact":
+        ET.SubElement(opt, "flag", {"contact": "disable"})
+    if "passive" in variant:
+        root.find(".//flexcomp/contact").set("passive", "true")
+    return ET.tostring(root, encoding="unicode")
+
+
+class _Clock:
+    """``mjcb_time`` in microseconds (MuJoCo's timers are off without a time callback)."""
+
+    def __call__(self) -> float:
+        return time.perf_counter() * 1e6
+
+
+def run(xml: str, steps: int, *, timers: bool = False) -> dict:
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    if timers:
+        mujoco.set_mjcb_time(_Clock())
+    niter = ncon = 0
+    c0, t0 = time.process_time(), time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(model, data)
+        niter += int(data.solver_niter.sum())
+        ncon += int(data.ncon)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    out = {"cpu_ms": 1e3 * cpu / steps, "wall_ms": 1e3 * wall / steps, "solver_iter": niter / steps,
+           "contacts": ncon / steps, "finite": bool(np.isfinite(data.qpos).all()),
+           "warnings": {k[7:].lower(): int(data.warning[int(getattr(mujoco.mjtWarning, k))].number)
+                        for k in dir(mujoco.mjtWarning) if k.startswith("mjWARN_")
+                        and data.warning[int(getattr(mujoco.mjtWarning, k))].number}}
+    if timers:
+        mujoco.set_mjcb_time(None)
+        out["timer_ms"] = {k[8:].lower(): data.timer[int(getattr(mujoco.mjtTimer, k))].duration / 1e3 / steps
+                           for k in mujoco.mjtTimer.__members__ if k not in ("mjNTIMER",)
+                           and data.timer[int(getattr(mujoco.mjtTimer, k))].number}
+    x = data.flexvert_xpos
+    out["min_z"] = float(x[:, 2].min())
+    return out
+
+
+def load_body(args):
+    if args.npz:
+        z = np.load(args.npz)
+        return np.asarray(z["points"], dtype=np.float64), np.asarray(z["tets"])
+    from nvmg_warp.pipeline import generate_sim_body
+
+    src = args.mesh
+    if args.corpus and not os.path.exists(src):
+        cand = [p for p in Path(args.corpus).glob(f"{src}.*")]
+        if cand:
+            src = str(cand[0])
+    if src == "cube":
+        import trimesh
+
+        src = trimesh.creation.box((1.0, 1.0, 1.0))
+    b = generate_sim_body(src, target_tets=args.target_tets, size=args.size, device="cpu", check=False)
+    return b.points, b.tets
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mesh", default="cad_cube")
+    ap.add_argument("--corpus", default=str(Path.home() / ".cache/nvmg_warp/corpus"))
+    ap.add_argument("--npz", default=None, help="points/tets arrays instead of --mesh")
+    ap.add_argument("--target-tets", type=int, default=3000)
+    ap.add_argument("--size", type=float, default=0.08)
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--repeat", type=int, default=2, help="passes over the variants (alternated)")
+    ap.add_argument("--variants", default="base,tol5,newton,passive,nocontact")
+    ap.add_argument("--dof", default="full")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+
+    import mujoco
+
+    points, tets = load_body(args)
+    variants = [v for v in args.variants.split(",") if v]
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad:
+        raise SystemExit(f"unknown variants {bad}; choose from {VARIANTS}")
+    xmls = {v: scene_xml(points, tets, v, dof=args.dof) for v in variants}
+    res: dict[str, list[dict]] = {v: [] for v in variants}
+    timers = run(xmls[variants[0]], args.steps, timers=True)
+    for _ in range(args.repeat):
+        for v in variants:
+            res[v].append(run(xmls[v], args.steps))
+    load = os.getloadavg()
+    print(f"MuJoCo {mujoco.__version__}, {args.mesh} ({len(tets)} tets, {args.size} m), {args.steps} steps, "
+          f"dof {args.dof}, load {load[0]:.1f} / {load[1]:.1f}")
+    print("| variant | CPU ms/step (min of runs) | wall ms/step | solver it./step | contacts | warnings | finite |")
+    print("|---|---|---|---|---|---|---|")
+    rows = []
+    for v in variants:
+        r = min(res[v], key=lambda d: d["cpu_ms"])
+        rows.append({"variant": v, **r})
+        runs = ", ".join(f"{d['cpu_ms']:.2f}" for d in res[v])
+        print(f"| {v} | {r['cpu_ms']:.2f} ({runs}) | "
+              f"{r['wall_ms']:.2f} | {r['solver_iter']:.1f} | {r['contacts']:.0f} | "
+              f"{sum(r['warnings'].values())} | {r['finite']} |")
+    tm = timers.get("timer_ms", {})
+    print(f"\nmj_step timer breakdown ({variants[0]}, ms/step): "
+          + ", ".join(f"{k} {v:.2f}" for k, v in tm.items()))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": rows, "timers": tm, "tets": int(len(tets)),
+                                               "mujoco": mujoco.__version__, "load": load}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
