@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from nvmg_warp.errors import InvalidMeshError, InvertedTetError
-from nvmg_warp.mesh import signed_volumes
 from nvmg_warp.export.bundle import write_sim_outputs
 from nvmg_warp.export.mujoco_check import check_in_mujoco
+from nvmg_warp.mesh import signed_volumes
 from nvmg_warp.pipeline import fit_tet_budget, generate_sim_body, load_source
 from nvmg_warp.sim import SimBody
-from nvmg_warp.topology import prepare_sim_mesh, weld_vertices
 from nvmg_warp.tetra import voxels_to_tets
+from nvmg_warp.topology import prepare_sim_mesh, weld_vertices
 from nvmg_warp.voxelize import VoxelGrid
 
 mujoco = pytest.importorskip("mujoco")
