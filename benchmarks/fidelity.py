@@ -6,12 +6,15 @@ before the pipeline wires them.  Prints one row per mesh and the median and wors
 
     python benchmarks/fidelity.py [--meshes DIR_OR_FILES ...] [--cad] [--corpus] [--only NAME ...]
         [--resolution 32] [--targets closest|flat|feature|fit] [--thin] [--set key=value ...]
-        [--qef key=value ... | --no-qef] [--trim 0|1] [--json out.json]
+        [--qef key=value ... | --no-qef] [--ls key=value ... | --no-ls] [--trim 0|1] [--diag] [--json out.json]
 
 With ``--targets fit`` the whole close-fit stage runs (``targets.fit_surface``); ``--no-qef`` turns its
 tangent-plane (QEF) stage off, ``--qef`` sets that stage's arguments (``targets.qef_stage``: steps,
 samples_per_vertex, cutoff, radius, ...), ``--trim 1`` takes the distance band's dilation of solid parts
-off the grid first (``thin.trim_band``).
+off the grid first (``thin.trim_band``); ``--no-ls`` turns the least-squares stage off, ``--ls`` sets its
+arguments (``targets.ls_stage``: rounds, steps, snap_max_aspect, trust, mu, ...).  ``--diag`` adds where the
+Chamfer comes from: its two directed halves, the share of each carried by points more than half a cell
+away, and the median and 90th-percentile distances in cells.
 
 ``--cad`` adds the sharp-edged parts made here with manifold3d (a rotated cube, a gear, a lego-like
 brick, a thin rod, a plate and a sheet); for those the sharp-feature figure (the largest distance from a
@@ -147,6 +150,35 @@ def hausdorff(a, b, *, samples=20000, seed=0) -> float:
     return float(max(da, db))
 
 
+def chamfer_parts(out, ref, cell: float, *, samples=20000, seed=0) -> dict:
+    """Where the Chamfer comes from: its two directed halves and the share of far points (``--diag``).
+
+    ``cell`` in the reference's units.  Returns ``cd_out`` (output samples -> input) and ``cd_in`` (input
+    samples, buried faces left out -> output), each ``0.5 * mean / extent`` so that ``cd_out + cd_in`` is
+    ``quality.chamfer_distance``; ``far_out`` / ``far_in``: the fraction of each half carried by points
+    more than half a cell away; ``p50_out`` / ``p50_in``: the median distance [cells].
+    """
+    from nvmg_warp.quality import _closest_distance, buried_faces, sample_surface
+
+    rv, rf = np.asarray(ref[0], np.float64), np.asarray(ref[1])
+    bv = rv[np.unique(rf)]
+    extent = float((bv.max(0) - bv.min(0)).max())
+    pa = sample_surface(*out, samples, seed=seed)
+    pb, fb = sample_surface(rv, rf, samples, seed=seed + 1, return_faces=True)
+    keep = ~buried_faces(rv, rf)[fb]
+    if keep.sum() >= max(16, samples // 100):
+        pb = pb[keep]
+    da = _closest_distance(pa, rv, rf)
+    db = _closest_distance(pb, *out)
+    row = {}
+    for key, d in (("out", da), ("in", db)):
+        row["cd_" + key] = float(0.5 * d.mean() / extent)
+        row["far_" + key] = float(d[d > 0.5 * cell].sum() / max(d.sum(), 1e-300))
+        row["p50_" + key] = float(np.median(d) / cell)
+        row["p90_" + key] = float(np.percentile(d, 90) / cell)
+    return row
+
+
 def two_thick_fraction(points, tets, surface_vertices) -> float:
     """Fraction of tets with at least one interior vertex (a slab one tet thick has none)."""
     interior = np.ones(len(points), dtype=bool)
@@ -245,10 +277,15 @@ def main(argv=None) -> int:
     ap.add_argument("--qef", nargs="*", default=None,
                     help="with --targets fit: QEF stage arguments key=value (targets.qef_stage)")
     ap.add_argument("--no-qef", action="store_true", help="with --targets fit: no QEF stage")
+    ap.add_argument("--ls", nargs="*", default=None,
+                    help="with --targets fit: least-squares stage arguments key=value (targets.ls_stage)")
+    ap.add_argument("--no-ls", action="store_true", help="with --targets fit: no least-squares stage")
     ap.add_argument("--trim", type=int, default=None, help="with --targets fit: fit_surface(trim=...) (0/1)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--diag", action="store_true",
+                    help="also the Chamfer's two directed halves and the share of points > 0.5 cell away")
     args = ap.parse_args(argv)
     import warp as wp
 
@@ -269,6 +306,16 @@ def main(argv=None) -> int:
             k, _, val = it.partition("=")
             q[k] = int(val) if k in ("steps", "samples_per_vertex") else float(val)
         FIT_ARGS["qef"] = q
+    if args.no_ls:
+        FIT_ARGS["ls"] = None
+    elif args.ls is not None:
+        from nvmg_warp.targets import LS_STAGE
+
+        q = dict(LS_STAGE or {})
+        for it in args.ls:
+            k, _, val = it.partition("=")
+            q[k] = int(val) if k in ("steps", "rounds", "samples_per_vertex") else float(val)
+        FIT_ARGS["ls"] = q
     if args.targets == "fit":  # fit_surface's own settings (targets.fit_config), overrides on top
         from nvmg_warp.targets import fit_config
 
@@ -304,6 +351,8 @@ def main(argv=None) -> int:
         if len(edges):
             fe, frac = feature_error(edges, p, sf, 0.05 * tpl.cell_size, within=0.1 * tpl.cell_size)
             row["feature_cells"], row["feature_within"] = fe / tpl.cell_size, frac
+        if args.diag:
+            row.update(chamfer_parts((p, sf), (v, f), tpl.cell_size))
         if name.startswith("thin_") or name.startswith("cad_thin"):
             row["two_thick"] = two_thick_fraction(p, tets, tpl.surface_vertices)
         rows.append(row)
@@ -313,6 +362,8 @@ def main(argv=None) -> int:
               + (f" feat {row['feature_cells']:.2f} cells ({100 * row['feature_within']:.0f}% <= 0.1)"
                  if "feature_cells" in row else "")
               + (f" 2-thick {row['two_thick']:.2f}" if "two_thick" in row else "")
+              + (f" out/in {row['cd_out']:.1e}/{row['cd_in']:.1e} far {row['far_out']:.2f}/{row['far_in']:.2f}"
+                 f" p50 {row['p50_out']:.2f}/{row['p50_in']:.2f}" if "cd_out" in row else "")
               + f" deform {row['deform_s']:.2f}s mesh {row['mesh_s']:.2f}s (cpu {row['mesh_cpu_s']:.2f}s)", flush=True)
     print(f"\nresolution {args.resolution}, targets {args.targets}, thin {args.thin}, peel {args.peel}, "
           f"fit {FIT_ARGS}, "
@@ -323,6 +374,12 @@ def main(argv=None) -> int:
             ("min dihedral [deg]", "dih_min", min, "{:.1f}"), ("tri AR mean", "tri_ar_mean", max, "{:.3f}"),
             ("self-int. pairs", "self_int", max, "{:.0f}"), ("Chamfer [unit box]", "chamfer", max, "{:.2e}"),
             ("Hausdorff [cells]", "hausdorff_cells", max, "{:.2f}"),
+            ("Chamfer half output->input", "cd_out", max, "{:.2e}"),
+            ("Chamfer half input->output", "cd_in", max, "{:.2e}"),
+            ("share of out->in from > 0.5 cell", "far_out", max, "{:.2f}"),
+            ("share of in->out from > 0.5 cell", "far_in", max, "{:.2f}"),
+            ("median distance out->in [cells]", "p50_out", max, "{:.3f}"),
+            ("median distance in->out [cells]", "p50_in", max, "{:.3f}"),
             ("sharp-feature error [cells]", "feature_cells", max, "{:.2f}"),
             ("sharp-edge points within 0.1 cell", "feature_within", min, "{:.2f}"),
             ("two-tets-thick fraction", "two_thick", min, "{:.2f}"),

@@ -482,12 +482,97 @@ def qef_stage(template: Template, result, vertices, faces, *, config, device=Non
     return best
 
 
+class _FixedTargets:
+    """A ``closest_point`` callable that answers the same targets (S, 3) whatever it is asked (host path)."""
+
+    def __init__(self, targets: np.ndarray):
+        self.targets = np.asarray(targets, dtype=np.float64)
+
+    def __call__(self, points) -> np.ndarray:
+        return self.targets.copy()
+
+
+def ls_stage(template: Template, result, vertices, faces, *, config, device=None, seed: int = 0, callback=None,
+             rounds: int = 2, steps: int = 0, release: int = 1, snap_max_aspect: float | None = None,
+             snap_min_dihedral: float | None = None, **ls_args):
+    """Move the surface vertices to their least-squares places against the input (:mod:`nvmg_warp.lsfit`).
+
+    Each of ``rounds`` rounds solves :meth:`nvmg_warp.lsfit.LSFit.solve` at the current surface and runs
+    ``config``'s last ``steps`` steps toward those targets (0: none), then its quality-kept snap onto
+    them (``snap_max_aspect`` / ``snap_min_dihedral`` in place of ``config``'s when given): the steps and
+    the snap are ``deform``'s, exactly flip-free, and the snap holds back the vertices of tets it would
+    spoil and of triangles it would make intersect.  A round whose steps leave self-intersecting triangles
+    is run again with the vertices of those triangles and their ring held where they are (at most
+    ``release`` times), then without its steps; a round that still does is dropped (the stage stops).
+
+    Returns:
+        ``(DeformResult, self_intersecting_pairs (k, 2) int64)``: ``result`` with the new points (its history
+        kept, the stage's time added to ``seconds`` and ``snap_seconds``).
+    """
+    import dataclasses
+
+    from .lsfit import LSFit, surface_rows
+    from .optim import deform
+    from .quality import self_intersections
+
+    sv = np.asarray(template.surface_vertices, dtype=np.int64)
+    if len(sv) == 0 or rounds <= 0:
+        si = result.self_intersections
+        return result, (si if si is not None else self_intersections(result.points, template.surface_faces))
+    dev = device if device is not None else "cpu"
+    ls = LSFit(vertices, faces, cell_size=template.cell_size, device=dev, **ls_args)
+    fr = surface_rows(template)
+    changes = {"snap_final": True, "relaxation": 0.0}
+    if snap_max_aspect is not None:
+        changes["snap_max_aspect"] = float(snap_max_aspect)
+    if snap_min_dihedral is not None:
+        changes["snap_min_dihedral"] = float(snap_min_dihedral)
+    cfg = config.replace(**changes)
+    pts = result.points
+    si = kept = None
+    seconds = snap_seconds = 0.0
+    for _ in range(int(rounds)):
+        tg = _FixedTargets(ls.solve(pts[sv], fr))
+        k = int(steps)
+        r = None
+        for attempt in range(int(release) + 2):
+            r = deform(template, tg, config=cfg, device=device, seed=seed, callback=callback, start_points=pts,
+                       first_step=max(cfg.steps - k, 0))
+            seconds += r.seconds
+            snap_seconds += r.snap_seconds
+            rsi = r.self_intersections
+            if rsi is None:
+                rsi = self_intersections(r.points, template.surface_faces)
+            if len(rsi) == 0 or k == 0:
+                break
+            if attempt < int(release):  # the steps folded the surface: hold the vertices there and their ring
+                bad = np.unique(fr[np.asarray(rsi).ravel()])
+                ring = np.unique(fr[np.isin(fr, bad).any(axis=1)])
+                tg.targets[ring] = pts[sv][ring]
+            else:
+                k = 0  # still folded: the snap alone
+        if len(rsi):
+            break
+        pts, si, kept = r.points, rsi, r
+    if kept is None:  # no round kept
+        si = result.self_intersections
+        return result, (si if si is not None else self_intersections(result.points, template.surface_faces))
+    out = dataclasses.replace(result, points=pts, self_intersections=si, min_det_ratio=kept.min_det_ratio,
+                              seconds=result.seconds + seconds, snap_seconds=result.snap_seconds + snap_seconds)
+    return out, si
+
+
+#: Least-squares stage of :func:`fit_surface` after the QEF stage (``None``: off); keyword arguments of
+#: :func:`ls_stage`.
+LS_STAGE: dict | None = {"rounds": 2}
+
+
 #: QEF stage of :func:`fit_surface` (``None``: off); keyword arguments of :func:`qef_stage`.
 QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 12}
 
 
 def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, seed: int = 0, callback=None,
-                retries: int = 1, fallback: bool = True, qef=QEF_STAGE, trim: bool = False):
+                retries: int = 1, fallback: bool = True, qef=QEF_STAGE, trim: bool = False, ls=LS_STAGE):
     """Fit a flip-free tet mesh of ``grid`` to ``(vertices, faces)`` closely: the whole close-fit stage.
 
     With ``trim``, the distance band's dilation of solid parts is taken off the grid first
@@ -557,6 +642,10 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
     else:
         res, si, runs = deform_fitted(template, targets, config=cfg, device=device, seed=seed, callback=callback,
                                       retries=retries)
+    if ls is not None and len(si) == 0:
+        res, si = ls_stage(template, res, vertices, faces, config=cfg, device=device, seed=seed, callback=callback,
+                           **ls)
+        runs += 1
     if len(si) and trimmed:  # the trimmed fit folded: the untrimmed fit too
         t2, r2, si2, info2 = fit_surface(grid, vertices, faces, config=config, device=device, seed=seed,
                                          callback=callback, retries=retries, fallback=fallback, qef=qef, trim=False)

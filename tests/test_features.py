@@ -96,8 +96,9 @@ def fitted():
     from nvmg_warp.targets import fit_config
 
     cfg = fit_config()  # the stage takes its 10 steps out of the 60 (a 30-step schedule leaves too few)
-    return v, f, grid, cfg, fit_surface(grid, v, f, config=cfg, device="cpu", qef=None), \
-        fit_surface(grid, v, f, config=cfg, device="cpu", qef={"steps": 10, "samples_per_vertex": 20})
+    # the QEF stage alone (the least-squares stage after it is tested in test_lsfit.py)
+    return v, f, grid, cfg, fit_surface(grid, v, f, config=cfg, device="cpu", qef=None, ls=None), \
+        fit_surface(grid, v, f, config=cfg, device="cpu", qef={"steps": 10, "samples_per_vertex": 20}, ls=None)
 
 
 def test_qef_stage_fits_closer_without_flips(fitted):

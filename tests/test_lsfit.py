@@ -1,0 +1,87 @@
+"""Least-squares surface placement (nvmg_warp.lsfit) and the close fit's least-squares stage (targets.ls_stage)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nvmg_warp.closest import SurfaceClosestPoint
+from nvmg_warp.lsfit import LSFit, closest_faces
+from nvmg_warp.quality import chamfer_distance, self_intersections, tet_aspect_ratio
+from tests.test_fidelity import box
+
+
+def _icosphere(subdiv: int, radius: float = 1.0):
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=subdiv, radius=radius)
+    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
+
+
+def test_closest_faces_gives_the_closest_point():
+    v, f = box()
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-1.0, 1.0, (300, 3))
+    face, bary = closest_faces(v, f, q, device="cpu")
+    assert (face >= 0).all()
+    np.testing.assert_allclose(bary.sum(axis=1), 1.0, atol=1e-5)
+    assert (bary > -1e-5).all()
+    p = np.einsum("nk,nkj->nj", bary, v[f[face]])
+    np.testing.assert_allclose(p, SurfaceClosestPoint(v, f, device="cpu")(q), atol=1e-5)
+    far, _ = closest_faces(v, f, np.array([[10.0, 0, 0]]), device="cpu", max_dist=1.0)
+    assert far[0] == -1
+
+
+def test_chords_of_a_sphere_move_outward_and_fit_closer():
+    """A coarse polyhedron inscribed in a sphere: its least-squares vertices sit outside the sphere (the
+    chords then cut it), and both directions of the Chamfer distance shrink."""
+    v, f = _icosphere(4)            # the input: a fine sphere
+    xs, sf = _icosphere(1)          # the output: 42 vertices on it, edges ~0.6
+    cell = 0.6
+    out = LSFit(v, f, cell_size=cell, samples_per_vertex=200, trust=0.5, device="cpu").solve(xs, sf)
+    r = np.linalg.norm(out, axis=1)
+    assert np.median(r) > 1.0 + 0.01, np.median(r)
+    assert r.max() < 1.0 + 0.25 * cell + 1e-9  # the move cap
+    c0 = chamfer_distance((xs, sf), (v, f), samples=6000)
+    c1 = chamfer_distance((out, sf), (v, f), samples=6000)
+    assert c1 < 0.7 * c0, (c0, c1)
+
+
+def test_fixed_vertices_stay():
+    v, f = _icosphere(3)
+    xs, sf = _icosphere(1)
+    movable = np.arange(len(xs)) % 2 == 0
+    out = LSFit(v, f, cell_size=0.6, device="cpu").solve(xs, sf, movable=movable)
+    np.testing.assert_array_equal(out[~movable], xs[~movable])
+    assert np.linalg.norm(out[movable] - xs[movable], axis=1).max() > 1e-3
+
+
+@pytest.fixture(scope="module")
+def sphere_fits():
+    from nvmg_warp.targets import fit_config, fit_surface
+    from nvmg_warp.voxelize import voxelize_mesh
+
+    v, f = _icosphere(3, radius=0.5)
+    grid = voxelize_mesh(v, f, 12, device="cpu")
+    cfg = fit_config()
+    return v, f, cfg, fit_surface(grid, v, f, config=cfg, device="cpu", ls=None), \
+        fit_surface(grid, v, f, config=cfg, device="cpu")
+
+
+def test_ls_stage_fits_closer_flip_free_and_keeps_quality(sphere_fits):
+    """The default close fit (with the least-squares stage) against the same fit without it on a sphere at
+    12^3: closer, every tet positive, no self-intersection, no tet above the snap's aspect-ratio limit
+    unless it was there before."""
+    v, f, cfg, (t0, r0, si0, _), (t1, r1, si1, info) = sphere_fits
+    assert len(t0.mesh.tets) == len(t1.mesh.tets)
+    assert r1.min_det_ratio > 0 and len(si1) == 0
+    np.testing.assert_array_equal(si1, self_intersections(r1.points, t1.surface_faces))
+    p, t = r1.points, t1.mesh.tets
+    det = np.einsum("ij,ij->i", p[t[:, 1]] - p[t[:, 0]], np.cross(p[t[:, 2]] - p[t[:, 0]], p[t[:, 3]] - p[t[:, 0]]))
+    assert (det > 0).all()
+    c0 = chamfer_distance((r0.points, t0.surface_faces), (v, f), samples=8000)
+    c1 = chamfer_distance((r1.points, t1.surface_faces), (v, f), samples=8000)
+    assert c1 < 0.95 * c0, (c0, c1)
+    ar0 = tet_aspect_ratio(r0.points, t0.mesh.tets).max()
+    assert tet_aspect_ratio(p, t).max() <= max(cfg.snap_max_aspect, ar0) + 1e-6
+    assert info["runs"] == 3  # fit, QEF stage, least-squares stage (no fold)
