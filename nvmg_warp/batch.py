@@ -692,7 +692,13 @@ def mesh_files_batch(inputs: Sequence, outdir, opts, *, batch_size: int = 64, wo
 
     def collect(item):
         p, out = item
-        status, value = out.result() if pool is not None else out
+        if isinstance(out, tuple):
+            status, value = out
+        else:
+            try:
+                status, value = out.result()
+            except Exception as exc:  # noqa: BLE001 - a worker that died (memory, signal): this item fails
+                status, value = "error", f"{type(exc).__name__}: {exc}"
         (summaries if status == "ok" else failures).append(
             value if status == "ok" else {"input": str(p), "error": value, "attempts": 1})
         if progress:
