@@ -179,8 +179,10 @@ def child(args) -> dict:
         alone = deform(tpl, SurfaceClosestPoint(v - off, f, device=dev), config=cfg, device=dev, seed=b, threads=1)
         diffs.append(float(np.abs((out[b].mesh.points - off) - alone.points).max() / tpl.cell_size))
     card = wp.get_device(dev).name if wp.get_device(dev).is_cuda else "cpu"
+    heavy = sorted(m for m in ("torch", "mujoco") if m in sys.modules)  # none expected on this path
     return {"B": B, "best_by_workers": {str(w): r for w, r in best_by.items()}, "device": dev, "card": card,
-            "warp": wp.__version__, "resolution": res, "steps": cfg.steps, "runs": runs, "best": best,
+            "warp": wp.__version__, "heavy_imports": heavy, "resolution": res, "steps": cfg.steps, "runs": runs,
+            "best": best,
             "tets_total": tets, "vertices_total": verts, "tets_per_shape": tets / B, "inverted_tets": inverted,
             "max_diff_vs_alone_cells": max(diffs) if diffs else None, "checked_shapes": len(diffs),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "rss_before_runs_mb": rss0,
@@ -259,6 +261,7 @@ def files_child(args) -> dict:
                                 "workers": max(args.workers, 1)}
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out["device_pool_high_mb"] = _pool_high_mb(dev)
+    out["heavy_imports"] = sorted(m for m in ("torch", "mujoco") if m in sys.modules)
     return out
 
 
