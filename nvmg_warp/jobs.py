@@ -171,8 +171,17 @@ def run_batch(inputs: list[Path], outdir: str | os.PathLike, opts: MeshOptions, 
     Returns:
         ``(summaries, failures)``.
     """
+    from .batch import batch_eligible, mesh_files_batch
     from .data.distributed import Runner
 
+    # On a CUDA device, surfaces under the plain deformation mesh many to a set of launches (nvmg_warp.batch:
+    # the same meshes as one at a time); everything else goes through the per-item workers below.
+    if opts.scheduler is None and any(batch_eligible(p, opts) for p in inputs):
+        fast = [p for p in inputs if batch_eligible(p, opts)]
+        rest = [p for p in inputs if not batch_eligible(p, opts)]
+        s1, f1 = mesh_files_batch(fast, outdir, opts, workers=opts.workers, progress=progress)
+        s2, f2 = run_batch(rest, outdir, opts, progress=progress) if rest else ([], [])
+        return sorted(s1 + s2, key=lambda s: s["input"]), f1 + f2
     outdir = Path(outdir)
     todo, summaries, failures = [], [], []
     for p in inputs:

@@ -183,3 +183,29 @@ def test_mesh_files_batch_writes_what_mesh_job_writes(tmp_path):
         b = meshio.read(tmp_path / "alone" / f"{s['name']}.vtu")
         np.testing.assert_array_equal(a.points, b.points)
         np.testing.assert_array_equal(a.cells[0].data, b.cells[0].data)
+
+
+def test_run_batch_sends_eligible_files_to_the_batched_mesher(tmp_path, monkeypatch):
+    """``mesh DIR`` (jobs.run_batch) batches the eligible files and meshes the others per item."""
+    import nvmg_warp.batch as batch
+    from nvmg_warp.jobs import run_batch
+    from nvmg_warp.options import MeshOptions
+
+    inp = tmp_path / "in"
+    inp.mkdir()
+    for i, (v, f) in enumerate(_surfaces()[:2]):
+        trimesh.Trimesh(v, f, process=False).export(inp / f"s{i}.obj")
+    np.save(inp / "g.npy", np.pad(np.ones((4, 4, 4), bool), 2))  # a grid: not a batch item
+    base = MeshOptions(resolution=10, device="cpu", fit=False, force=True, workers=1)
+    opts = dataclasses.replace(base, deform=base.deform.replace(steps=5))
+    eligible = batch.batch_eligible
+    monkeypatch.setattr(batch, "batch_eligible", lambda p, o, require_cuda=True: eligible(p, o, require_cuda=False))
+    batched = []
+    real = batch.mesh_files_batch
+    monkeypatch.setattr(batch, "mesh_files_batch",
+                        lambda files, *a, **k: batched.extend(files) or real(files, *a, require_cuda=False, **k))
+    summaries, failures = run_batch(sorted(inp.iterdir()), tmp_path / "out", opts)
+    assert not failures and [s["name"] for s in summaries] == ["g", "s0", "s1"]
+    assert sorted(p.name for p in batched) == ["s0.obj", "s1.obj"]
+    for name in ("g", "s0", "s1"):
+        assert (tmp_path / "out" / f"{name}.vtu").is_file() and (tmp_path / "out" / f"{name}.quality.json").is_file()
