@@ -6,12 +6,13 @@ before the pipeline wires them.  Prints one row per mesh and the median and wors
 
     python benchmarks/fidelity.py [--meshes DIR_OR_FILES ...] [--cad] [--corpus] [--only NAME ...]
         [--resolution 32] [--targets closest|flat|feature|fit] [--thin] [--set key=value ...]
-        [--qef key=value ... | --no-qef] [--ls key=value ... | --no-ls] [--trim 0|1] [--diag] [--json out.json]
+        [--qef key=value ... | --no-qef] [--ls key=value ... | --no-ls] [--trim 0|1|auto] [--diag] [--json out.json]
 
 With ``--targets fit`` the whole close-fit stage runs (``targets.fit_surface``); ``--no-qef`` turns its
 tangent-plane (QEF) stage off, ``--qef`` sets that stage's arguments (``targets.qef_stage``: steps,
 samples_per_vertex, cutoff, radius, ...), ``--trim 1`` takes the distance band's dilation of solid parts
-off the grid first (``thin.trim_band``); ``--no-ls`` turns the least-squares stage off, ``--ls`` sets its
+off the grid first (``thin.trim_band``), ``--trim auto`` only where the untrimmed fit bridges grooves (and
+keeps the nearer of the two fits); ``--no-ls`` turns the least-squares stage off, ``--ls`` sets its
 arguments (``targets.ls_stage``: rounds, steps, snap_max_aspect, trust, mu, ...).  ``--diag`` adds where the
 Chamfer comes from: its two directed halves, the share of each carried by points more than half a cell
 away, and the median and 90th-percentile distances in cells.
@@ -250,6 +251,16 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
     return row, (p, tets, sf, tpl)
 
 
+def _value(key: str, val: str):
+    """A ``--qef`` / ``--ls`` value: int for counts, float for numbers, else the string (``kind=ls``)."""
+    if key in ("steps", "rounds", "samples_per_vertex", "release"):
+        return int(val)
+    try:
+        return float(val)
+    except ValueError:
+        return val
+
+
 def _parse_set(items):
     from nvmg_warp.config import DeformConfig
 
@@ -280,7 +291,7 @@ def main(argv=None) -> int:
     ap.add_argument("--ls", nargs="*", default=None,
                     help="with --targets fit: least-squares stage arguments key=value (targets.ls_stage)")
     ap.add_argument("--no-ls", action="store_true", help="with --targets fit: no least-squares stage")
-    ap.add_argument("--trim", type=int, default=None, help="with --targets fit: fit_surface(trim=...) (0/1)")
+    ap.add_argument("--trim", default=None, help="with --targets fit: fit_surface(trim=...) (0/1/auto)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
@@ -295,7 +306,7 @@ def main(argv=None) -> int:
     from nvmg_warp.surface import load_surface
 
     if args.trim is not None:
-        FIT_ARGS["trim"] = bool(args.trim)
+        FIT_ARGS["trim"] = "auto" if args.trim == "auto" else bool(int(args.trim))
     if args.no_qef:
         FIT_ARGS["qef"] = None
     elif args.qef is not None:
@@ -304,7 +315,7 @@ def main(argv=None) -> int:
         q = dict(QEF_STAGE or {})
         for it in args.qef:
             k, _, val = it.partition("=")
-            q[k] = int(val) if k in ("steps", "samples_per_vertex") else float(val)
+            q[k] = _value(k, val)
         FIT_ARGS["qef"] = q
     if args.no_ls:
         FIT_ARGS["ls"] = None
@@ -314,7 +325,7 @@ def main(argv=None) -> int:
         q = dict(LS_STAGE or {})
         for it in args.ls:
             k, _, val = it.partition("=")
-            q[k] = int(val) if k in ("steps", "rounds", "samples_per_vertex") else float(val)
+            q[k] = _value(k, val)
         FIT_ARGS["ls"] = q
     if args.targets == "fit":  # fit_surface's own settings (targets.fit_config), overrides on top
         from nvmg_warp.targets import fit_config

@@ -40,6 +40,30 @@ def _closest_face_kernel(mesh: wp.uint64, q: wp.array(dtype=wp.vec3), max_dist: 
         bary[i] = wp.vec3(0.0, 0.0, 0.0)
 
 
+class _FaceQuery:
+    """A Warp BVH of one triangle mesh for :func:`closest_faces` (built once, queried many times)."""
+
+    def __init__(self, points: np.ndarray, faces: np.ndarray, device="cpu"):
+        init_warp()
+        p = np.asarray(points, dtype=np.float64)
+        self.center = 0.5 * (p.min(axis=0) + p.max(axis=0))
+        self.device = wp.get_device(device)
+        self._p = wp.array((p - self.center).astype(np.float32), dtype=wp.vec3, device=self.device)
+        self._i = wp.array(np.asarray(faces, dtype=np.int32).ravel(), dtype=wp.int32, device=self.device)
+        self.mesh = wp.Mesh(points=self._p, indices=self._i)
+
+    def __call__(self, queries: np.ndarray, max_dist: float = 1e30) -> tuple[np.ndarray, np.ndarray]:
+        dev = self.device
+        q = wp.array((np.asarray(queries, dtype=np.float64) - self.center).astype(np.float32), dtype=wp.vec3,
+                     device=dev)
+        n = len(queries)
+        face = wp.zeros(n, dtype=wp.int32, device=dev)
+        bary = wp.zeros(n, dtype=wp.vec3, device=dev)
+        wp.launch(_closest_face_kernel, dim=n, inputs=[self.mesh.id, q, float(max_dist)], outputs=[face, bary],
+                  device=dev)
+        return face.numpy().astype(np.int64), bary.numpy().astype(np.float64)
+
+
 def closest_faces(points: np.ndarray, faces: np.ndarray, queries: np.ndarray, *, device="cpu",
                   max_dist: float = 1e30) -> tuple[np.ndarray, np.ndarray]:
     """Face and barycentric weights of the closest point of each query on ``(points, faces)``.
@@ -47,19 +71,7 @@ def closest_faces(points: np.ndarray, faces: np.ndarray, queries: np.ndarray, *,
     Returns ``(face (n,) int64, -1 where none within max_dist; bary (n, 3) float64)`` with the closest
     point ``sum_k bary[:, k] points[faces[face, k]]``.
     """
-    init_warp()
-    p = np.asarray(points, dtype=np.float64)
-    c = 0.5 * (p.min(axis=0) + p.max(axis=0))
-    dev = wp.get_device(device)
-    wpp = wp.array((p - c).astype(np.float32), dtype=wp.vec3, device=dev)
-    idx = wp.array(np.asarray(faces, dtype=np.int32).ravel(), dtype=wp.int32, device=dev)
-    mesh = wp.Mesh(points=wpp, indices=idx)
-    q = wp.array((np.asarray(queries, dtype=np.float64) - c).astype(np.float32), dtype=wp.vec3, device=dev)
-    n = len(queries)
-    face = wp.zeros(n, dtype=wp.int32, device=dev)
-    bary = wp.zeros(n, dtype=wp.vec3, device=dev)
-    wp.launch(_closest_face_kernel, dim=n, inputs=[mesh.id, q, float(max_dist)], outputs=[face, bary], device=dev)
-    return face.numpy().astype(np.int64), bary.numpy().astype(np.float64)
+    return _FaceQuery(points, faces, device)(queries, max_dist)
 
 
 def _face_normals(p: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -86,14 +98,14 @@ class LSFit:
         trust: Samples further than this many cells from the other surface are left out.
         mu: Tikhonov weight of the displacements, relative to a vertex's share of the data weight.
         max_move: Cap of a vertex's displacement per call [cells].
-        rounds: Gauss-Newton rounds (re-projecting the samples).
+        iterations: Gauss-Newton iterations per solve (re-projecting the samples).
         balance: Weight of the input -> output direction (the output -> input one has ``1 - balance``).
         device: Warp device of the BVH queries.
         seed: Seed of the input sample.
     """
 
     def __init__(self, vertices, faces, *, cell_size: float, samples_per_vertex: int = 12, trust: float = 0.5,
-                 mu: float = 0.05, max_move: float = 0.25, rounds: int = 2, balance: float = 0.5, device="cpu",
+                 mu: float = 0.05, max_move: float = 0.25, iterations: int = 2, balance: float = 0.5, device="cpu",
                  seed: int = 5, facing: float = 0.3):
         from .surface import orient_consistently
         from .targets import weld
@@ -104,9 +116,10 @@ class LSFit:
         self.normals = _face_normals(self.vertices, self.faces)
         self.samples_per_vertex = int(samples_per_vertex)
         self.trust, self.mu, self.max_move = float(trust), float(mu), float(max_move)
-        self.rounds, self.balance, self.facing = int(rounds), float(balance), float(facing)
+        self.iterations, self.balance, self.facing = int(iterations), float(balance), float(facing)
         self.device, self.seed = device, int(seed)
         self._samples = None
+        self._input_bvh = None
 
     def _input_samples(self, n: int):
         from .quality import sample_surface
@@ -122,7 +135,7 @@ class LSFit:
         ``movable`` (S,) bool: only these vertices move (others keep ``x``).  Returns (S, 3) float64.
         """
         import scipy.sparse as sp
-        from scipy.sparse.linalg import cg
+        from scipy.sparse.linalg import LinearOperator, cg
 
         x = np.asarray(x, dtype=np.float64).copy()
         fr = np.asarray(faces_rows, dtype=np.int64)
@@ -135,7 +148,7 @@ class LSFit:
         R = self.trust * self.cell
         cap = self.max_move * self.cell
         mov = np.ones(S, dtype=bool) if movable is None else np.asarray(movable, dtype=bool)
-        for _ in range(max(self.rounds, 1)):
+        for _ in range(max(self.iterations, 1)):
             fn = _face_normals(x, fr)
             rows_v, rows_w, rows_n, rows_r, rows_s = [], [], [], [], []
             # input -> output: each input sample's closest output point moves with its triangle
@@ -155,7 +168,9 @@ class LSFit:
             fq = np.repeat(np.arange(len(fr)), nb)
             bq = np.tile(_OUT_BARY, (len(fr), 1))
             area = 0.5 * np.linalg.norm(np.cross(x[fr[:, 1]] - x[fr[:, 0]], x[fr[:, 2]] - x[fr[:, 0]]), axis=1)
-            face_i, bary_i = closest_faces(self.vertices, self.faces, q, device=self.device, max_dist=R)
+            if self._input_bvh is None:
+                self._input_bvh = _FaceQuery(self.vertices, self.faces, self.device)
+            face_i, bary_i = self._input_bvh(q, R)
             ok = face_i >= 0
             if ok.any():
                 fi = face_i[ok]
@@ -177,20 +192,21 @@ class LSFit:
             K = len(V)
             # residual k = r0_k + sum_a B_ka n_k . d_{V_ka}: a sparse row over 9 unknowns
             cols = (3 * V[:, :, None] + np.arange(3)[None, None, :]).reshape(K, 9)
-            vals = (B[:, :, None] * Nn[:, None, :]).reshape(K, 9)
             sw = np.sqrt(W)
-            J = sp.csr_matrix(((vals * sw[:, None]).ravel(), (np.repeat(np.arange(K), 9), cols.ravel())),
-                              shape=(K, 3 * S))
-            # Tikhonov weight: mu x a vertex's mean share of the data weight (scale-free), total
+            vals = (B[:, :, None] * Nn[:, None, :]).reshape(K, 9) * sw[:, None]
+            # nine entries a row, in row order: CSR straight from the arrays (no COO sort)
+            J = sp.csr_matrix((vals.ravel(), cols.ravel(), np.arange(0, 9 * K + 1, 9)), shape=(K, 3 * S))
+            JT = J.T.tocsr()
+            # Tikhonov weight: mu x a vertex's share of the data weight (at least the mean share)
             share = np.bincount(V.ravel(), np.repeat(W, 3) * B.ravel(), minlength=S)
             reg = self.mu * np.maximum(share, share[share > 0].mean() if (share > 0).any() else 1.0)
-            reg = np.where(mov, reg, 1e6 * reg.max())
-            A = (J.T @ J + sp.diags(np.repeat(reg, 3))).tocsr()
-            rhs = -(J.T @ (r0 * sw))
-            # drift toward x0 is penalised against the original positions, not the last round's
-            rhs -= np.repeat(reg, 3) * (x - x0).ravel()
-            dinv = 1.0 / A.diagonal()
-            d, _ = cg(A, rhs, rtol=1e-6, maxiter=200, M=sp.diags(dinv))
+            reg = np.repeat(np.where(mov, reg, 1e6 * reg.max()), 3)
+            # normal equations (J^T J + reg) d = -J^T r - reg (x - x0), matrix-free (drift is penalised
+            # against the original positions, not the last iteration's)
+            A = LinearOperator((3 * S, 3 * S), matvec=lambda u: JT @ (J @ u) + reg * u, dtype=np.float64)
+            rhs = -(JT @ (r0 * sw)) - reg * (x - x0).ravel()
+            diag = np.bincount(cols.ravel(), (vals * vals).ravel(), minlength=3 * S) + reg
+            d, _ = cg(A, rhs, rtol=1e-5, maxiter=150, M=sp.diags(1.0 / diag))
             d = d.reshape(S, 3)
             d[~mov] = 0.0
             x = x + d
@@ -206,3 +222,69 @@ def surface_rows(template) -> np.ndarray:
     row = np.full(len(template.mesh.points), -1, dtype=np.int64)
     row[sv] = np.arange(len(sv))
     return row[np.asarray(template.surface_faces, dtype=np.int64)]
+
+
+class LSTargets:
+    """:class:`LSFit` as a ``closest_point`` callable of ``nvmg_warp.optim.deform`` (host path).
+
+    Each call solves the least-squares places of the surface vertices at the given positions (the
+    tangentially relaxed ones when ``deform`` relaxes), re-solving only when they moved by more than
+    ``refresh`` cells (mean) since the last solve.  Rows released after a fold (:meth:`release`) take
+    the plain closest point.  Call :meth:`bind` with the template first.
+
+    Args:
+        vertices, faces: The input surface.
+        cell_size: Template cell size [m].
+        closest: A ``SurfaceClosestPoint`` of the input (the released rows' targets).
+        refresh: See above [cells].
+        **ls_args: :class:`LSFit` arguments (``iterations`` defaults to 1 here).
+    """
+
+    def __init__(self, vertices, faces, *, cell_size: float, closest, device="cpu", refresh: float = 0.05,
+                 **ls_args):
+        ls_args.setdefault("iterations", 1)
+        self.fit = LSFit(vertices, faces, cell_size=cell_size, device=device, **ls_args)
+        self.closest = closest
+        self.cell = float(cell_size)
+        self.refresh = float(refresh)
+        self.surface_faces = None
+        self.rows = None
+        self.plain = None
+        self.relaxation_weights = None
+        self._last = None
+        self.solves = 0
+
+    def bind(self, template) -> LSTargets:
+        self.surface_faces = surface_rows(template)
+        self.rows = len(template.surface_vertices)
+        return self
+
+    def __call__(self, points) -> np.ndarray:
+        x = np.asarray(points, dtype=np.float64)
+        if self.surface_faces is None or len(x) != self.rows:
+            return self.closest(x)
+        if self._last is not None and np.linalg.norm(x - self._last[0], axis=1).mean() <= self.refresh * self.cell:
+            return self._last[1].copy()
+        out = self.fit.solve(x, self.surface_faces)
+        if self.plain is not None and self.plain.any():
+            out[self.plain] = self.closest(x[self.plain])
+        self._last = (x.copy(), out)
+        self.solves += 1
+        return out.copy()
+
+    def release(self, faces_rows: np.ndarray) -> int:
+        """The vertices of the surface triangles ``faces_rows`` and their neighbours take the plain closest point.
+
+        Returns the number of rows newly released.
+        """
+        if self.surface_faces is None:
+            return 0
+        if self.plain is None:
+            self.plain = np.zeros(self.rows, dtype=bool)
+        bad = np.unique(self.surface_faces[np.asarray(faces_rows, dtype=np.int64)])
+        ring = np.isin(self.surface_faces, bad).any(axis=1)
+        rows = np.unique(self.surface_faces[ring])
+        new = int((~self.plain[rows]).sum())
+        self.plain[rows] = True
+        self._last = None
+        return new

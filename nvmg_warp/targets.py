@@ -437,7 +437,8 @@ def fit_config(base=None, **changes):
 
 
 def qef_stage(template: Template, result, vertices, faces, *, config, device=None, seed: int = 0, callback=None,
-              steps: int = 10, closest=None, relaxation_weights=None, retries: int = 1, **qef_args):
+              steps: int = 10, closest=None, relaxation_weights=None, retries: int = 1, kind: str = "qef",
+              **qef_args):
     """Continue a fitted deformation toward the tangent-plane (QEF) targets of :mod:`nvmg_warp.features`.
 
     The last ``steps`` steps of ``config``'s schedule run again from ``result.points`` with the
@@ -454,8 +455,18 @@ def qef_stage(template: Template, result, vertices, faces, *, config, device=Non
     from .optim import deform
     from .quality import self_intersections
 
-    q = QEFTargets(vertices, faces, cell_size=template.cell_size, closest=closest, device=device,
-                   **qef_args).bind(template)
+    if kind == "ls":  # the least-squares places of both Chamfer directions (nvmg_warp.lsfit)
+        from .closest import SurfaceClosestPoint
+        from .lsfit import LSTargets
+
+        cp = closest if closest is not None else SurfaceClosestPoint(vertices, faces, device=device)
+        q = LSTargets(vertices, faces, cell_size=template.cell_size, closest=cp,
+                      device=device if device is not None else "cpu", **qef_args).bind(template)
+    elif kind == "qef":
+        q = QEFTargets(vertices, faces, cell_size=template.cell_size, closest=closest, device=device,
+                       **qef_args).bind(template)
+    else:
+        raise ValueError(f"qef_stage: kind must be 'qef' or 'ls', got {kind!r}")
     if relaxation_weights is not None:
         q.relaxation_weights = relaxation_weights
     best = None
@@ -493,7 +504,8 @@ class _FixedTargets:
 
 
 def ls_stage(template: Template, result, vertices, faces, *, config, device=None, seed: int = 0, callback=None,
-             rounds: int = 2, steps: int = 0, release: int = 1, snap_max_aspect: float | None = None,
+             rounds: int = 2, steps: int = 0, release: int = 1, prefilter: bool = False,
+             snap_max_aspect: float | None = None,
              snap_min_dihedral: float | None = None, **ls_args):
     """Move the surface vertices to their least-squares places against the input (:mod:`nvmg_warp.lsfit`).
 
@@ -533,6 +545,16 @@ def ls_stage(template: Template, result, vertices, faces, *, config, device=None
     seconds = snap_seconds = 0.0
     for _ in range(int(rounds)):
         tg = _FixedTargets(ls.solve(pts[sv], fr))
+        if prefilter:
+            # triangles that would cross at the targets: their vertices (and ring) stay (the snap would find
+            # them after moving, and move again without them: one self-intersection test instead of two)
+            at = pts.copy()
+            at[sv] = tg.targets
+            cross = self_intersections(at, template.surface_faces)
+            if len(cross):
+                bad = np.unique(fr[np.asarray(cross).ravel()])
+                ring = np.unique(fr[np.isin(fr, bad).any(axis=1)])
+                tg.targets[ring] = pts[sv][ring]
         k = int(steps)
         r = None
         for attempt in range(int(release) + 2):
@@ -564,18 +586,58 @@ def ls_stage(template: Template, result, vertices, faces, *, config, device=None
 
 #: Least-squares stage of :func:`fit_surface` after the QEF stage (``None``: off); keyword arguments of
 #: :func:`ls_stage`.
-LS_STAGE: dict | None = {"rounds": 2}
+LS_STAGE: dict | None = {"rounds": 2, "iterations": 1}
 
 
 #: QEF stage of :func:`fit_surface` (``None``: off); keyword arguments of :func:`qef_stage`.
 QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 12}
 
 
+def bridged_share(points, surface_faces, vertices, faces, cell_size: float, *, samples: int = 4000,
+                  seed: int = 7, far: float = 0.5) -> float:
+    """Share of the input -> output Chamfer half carried by input points more than ``far`` cells from the output.
+
+    On the corpus those points lie inside the output (grooves, gaps and holes that the voxelizer's
+    distance band filled and the fitted surface bridges), so a large share says the band should be
+    trimmed (:func:`nvmg_warp.thin.trim_band`).  ``samples`` area-uniform input points.
+    """
+    from .quality import sample_surface
+
+    ps = sample_surface(np.asarray(vertices, dtype=np.float64), np.asarray(faces), samples, seed=seed)
+    d = np.linalg.norm(SurfaceClosestPoint(points, surface_faces)(ps) - ps, axis=1)
+    tot = float(d.sum())
+    return float(d[d > far * cell_size].sum() / tot) if tot > 0 else 0.0
+
+
+def _sample_chamfer(points, surface_faces, vertices, faces, *, samples: int = 4000, seed: int = 11) -> float:
+    """Two-sided mean point-to-surface distance of ``samples`` points each way (the selection of ``trim='auto'``)."""
+    from .quality import sample_surface
+
+    pa = sample_surface(points, surface_faces, samples, seed=seed)
+    pb = sample_surface(np.asarray(vertices, dtype=np.float64), np.asarray(faces), samples, seed=seed + 1)
+    da = np.linalg.norm(SurfaceClosestPoint(vertices, faces)(pa) - pa, axis=1)
+    db = np.linalg.norm(SurfaceClosestPoint(points, surface_faces)(pb) - pb, axis=1)
+    return 0.5 * float(da.mean() + db.mean())
+
+
+#: ``trim='auto'`` of :func:`fit_surface`: the trimmed fit is tried when more than this share of the
+#: untrimmed fit's input -> output Chamfer comes from input points over half a cell away (:func:`bridged_share`)
+TRIM_GATE = 0.05
+#: default ``trim`` of :func:`fit_surface` (``'auto'`` changes the tet count, so a tet budget counted on the
+#: untrimmed template, ``pipeline.fit_tet_budget``, would not hold: opt-in)
+TRIM_DEFAULT = False
+
+
 def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, seed: int = 0, callback=None,
-                retries: int = 1, fallback: bool = True, qef=QEF_STAGE, trim: bool = False, ls=LS_STAGE):
+                retries: int = 1, fallback: bool = True, qef=QEF_STAGE, trim=TRIM_DEFAULT, ls=LS_STAGE):
     """Fit a flip-free tet mesh of ``grid`` to ``(vertices, faces)`` closely: the whole close-fit stage.
 
-    With ``trim``, the distance band's dilation of solid parts is taken off the grid first
+    With ``trim='auto'`` (opt-in: :data:`TRIM_DEFAULT` is False) the untrimmed fit runs first; when more than
+    :data:`TRIM_GATE` of its input -> output distance comes from input points over half a cell away
+    (:func:`bridged_share`: grooves and gaps the band filled), the trimmed fit runs too and the one nearer
+    the input (a 4000-sample two-sided Chamfer) is kept, the untrimmed one on fewer self-intersections.
+    ``info`` then also has ``bridged`` (that share) and ``trimmed`` (True when the trimmed fit was kept).
+    With ``trim=True``, the distance band's dilation of solid parts is taken off the grid first
     (:func:`nvmg_warp.thin.trim_band`); if that fit self-intersects, the untrimmed fit runs too and the
     one with fewer self-intersecting pairs is kept (the trimmed one on a tie).  :func:`fit_template`
     (peeled template, feature targets), then
@@ -600,10 +662,35 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
     from .quality import self_intersections
     from .thin import trim_band
 
+    if isinstance(trim, str):
+        if trim != "auto":
+            raise ValueError(f"fit_surface: trim must be True, False or 'auto', got {trim!r}")
+        kw = dict(config=config, device=device, seed=seed, callback=callback, retries=retries, fallback=fallback,
+                  qef=qef, ls=ls)
+        t0, r0, si0, info0 = fit_surface(grid, vertices, faces, trim=False, **kw)
+        share = bridged_share(r0.points, t0.surface_faces, vertices, faces, t0.cell_size)
+        info0 = dict(info0, bridged=share, trimmed=False)
+        if share <= TRIM_GATE or info0["fallback"]:
+            return t0, r0, si0, info0
+        trimmed_grid = trim_band(grid, vertices, faces, device=device)
+        if trimmed_grid is grid:  # nothing to trim
+            return t0, r0, si0, info0
+        t1, r1, si1, info1 = fit_surface(trimmed_grid, vertices, faces, trim=False, **kw)
+        info1 = dict(info1, bridged=share, runs=info1["runs"] + info0["runs"])
+        if info1["fallback"] or len(si1) > len(si0):
+            return t0, r0, si0, dict(info0, runs=info1["runs"])
+        c0 = _sample_chamfer(r0.points, t0.surface_faces, vertices, faces)
+        c1 = _sample_chamfer(r1.points, t1.surface_faces, vertices, faces)
+        if c1 < c0 or len(si1) < len(si0):
+            return t1, r1, si1, dict(info1, trimmed=True)
+        return t0, r0, si0, dict(info0, runs=info1["runs"])
     fit_grid = trim_band(grid, vertices, faces, device=device) if trim else grid
     trimmed = fit_grid is not grid  # trim_band returns the grid itself when it empties nothing
     template, targets = fit_template(fit_grid, vertices, faces, device=device, trim=False)
     cfg = config if config is not None else fit_config()
+    ls = dict(ls) if ls is not None else None
+    # with the least-squares stage after it, the QEF stage can leave its snap to that stage's (one snap less)
+    qef_snap = bool(ls.pop("qef_snap", True)) if ls is not None else True
     if qef is not None:
         # the fit without its snap, then the QEF stage (a few more steps toward the tangent planes, the snap)
         qargs = dict(qef)
@@ -619,8 +706,9 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
         base_template = template
         closest = getattr(targets, "closest", targets)
         rw = getattr(targets, "relaxation_weights", None)
-        res, si = qef_stage(template, r1, vertices, faces, config=cfg.replace(steps=main_steps), device=device,
-                            seed=seed, callback=callback, closest=closest, relaxation_weights=rw, **qargs)
+        res, si = qef_stage(template, r1, vertices, faces, config=cfg.replace(steps=main_steps, snap_final=qef_snap),
+                            device=device, seed=seed, callback=callback, closest=closest, relaxation_weights=rw,
+                            **qargs)
         runs += 1
         if len(si) and release_fold(template, targets, si):  # a fold: the fit again without its pins there
             r1, _, runs1 = deform_fitted(template, targets, config=cfg.replace(snap_final=False, steps=main_steps),
@@ -648,7 +736,8 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
         runs += 1
     if len(si) and trimmed:  # the trimmed fit folded: the untrimmed fit too
         t2, r2, si2, info2 = fit_surface(grid, vertices, faces, config=config, device=device, seed=seed,
-                                         callback=callback, retries=retries, fallback=fallback, qef=qef, trim=False)
+                                         callback=callback, retries=retries, fallback=fallback, qef=qef, trim=False,
+                                         ls=ls)
         if len(si2) < len(si):
             return t2, r2, si2, {"runs": runs + info2["runs"], "fallback": info2["fallback"], "untrimmed": True}
         runs += info2["runs"]

@@ -85,3 +85,32 @@ def test_ls_stage_fits_closer_flip_free_and_keeps_quality(sphere_fits):
     ar0 = tet_aspect_ratio(r0.points, t0.mesh.tets).max()
     assert tet_aspect_ratio(p, t).max() <= max(cfg.snap_max_aspect, ar0) + 1e-6
     assert info["runs"] == 3  # fit, QEF stage, least-squares stage (no fold)
+
+
+def test_auto_trim_only_where_the_fit_bridges_a_groove(sphere_fits):
+    """trim='auto': a sphere (nothing bridged) keeps the untrimmed fit; a block with a slot one cell wide
+    (the band fills it) tries the trimmed one, keeps the nearer, flip-free either way."""
+    from manifold3d import Manifold
+
+    from nvmg_warp.targets import TRIM_GATE, bridged_share, fit_config, fit_surface
+    from nvmg_warp.voxelize import voxelize_mesh
+
+    v, f, cfg, (t0, r0, _, _), _ = sphere_fits
+    assert bridged_share(r0.points, t0.surface_faces, v, f, t0.cell_size) <= TRIM_GATE
+    grid = voxelize_mesh(v, f, 12, device="cpu")
+    _, _, _, info = fit_surface(grid, v, f, config=cfg, device="cpu", trim="auto")
+    assert info["trimmed"] is False and info["bridged"] <= TRIM_GATE
+    m = Manifold.cube([1.0, 0.6, 0.5]) - Manifold.cube([0.1, 0.8, 0.3]).translate([0.45, -0.1, 0.25])
+    mm = m.to_mesh()
+    bv, bf = np.asarray(mm.vert_properties[:, :3], np.float64), np.asarray(mm.tri_verts, np.int64)
+    grid = voxelize_mesh(bv, bf, 14, device="cpu")
+    tu, ru, _, _ = fit_surface(grid, bv, bf, config=fit_config(), device="cpu", trim=False)
+    tp, rp, sip, info = fit_surface(grid, bv, bf, config=fit_config(), device="cpu", trim="auto")
+    assert info["bridged"] > TRIM_GATE and info["trimmed"] is True
+    assert rp.min_det_ratio > 0 and len(sip) == 0
+    assert len(tp.mesh.tets) < len(tu.mesh.tets)
+    cu = chamfer_distance((ru.points, tu.surface_faces), (bv, bf), samples=4000)
+    cp = chamfer_distance((rp.points, tp.surface_faces), (bv, bf), samples=4000)
+    assert cp < 0.3 * cu, (cu, cp)  # the slot is cut, not bridged
+    with pytest.raises(ValueError):
+        fit_surface(grid, bv, bf, config=fit_config(), device="cpu", trim="sometimes")
