@@ -14,6 +14,10 @@ Variants (``--variants``, comma-separated; each changes one thing of the scene's
 ``newton``, ``newton_tol5``, ``ls5`` (ls_iterations 5), ``passive`` (flex ``<contact passive="true">``),
 ``nocontact``, ``noelastic`` (elasticity off: young 1 Pa), ``it50`` (iterations 50), ``pgs``.
 
+On a quiet machine without this package (e.g. the device machine, mujoco wheels only): write the
+scenes here with ``--write-xml DIR --label NAME`` (any number of bodies into one folder), then time
+them there with ``--xml-dir DIR`` (needs only mujoco and numpy; every file of the folder, alternated).
+
 Run:
     python benchmarks/step_time.py --mesh cad_cube --corpus ~/.cache/nvmg_warp/corpus --steps 1000 \
         --variants base,tol5,newton,passive,nocontact
@@ -131,16 +135,27 @@ def main() -> int:
     ap.add_argument("--variants", default="base,tol5,newton,passive,nocontact")
     ap.add_argument("--dof", default="full")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--write-xml", default=None, help="write the variants' scenes into this folder and stop")
+    ap.add_argument("--label", default=None, help="file name prefix for --write-xml (default: the mesh)")
+    ap.add_argument("--xml-dir", default=None, help="time every LABEL__VARIANT.xml of this folder")
     args = ap.parse_args()
 
     import mujoco
 
+    if args.xml_dir:
+        return time_folder(Path(args.xml_dir), args)
     points, tets = load_body(args)
     variants = [v for v in args.variants.split(",") if v]
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
         raise SystemExit(f"unknown variants {bad}; choose from {VARIANTS}")
     xmls = {v: scene_xml(points, tets, v, dof=args.dof) for v in variants}
+    if args.write_xml:
+        out = Path(args.write_xml)
+        out.mkdir(parents=True, exist_ok=True)
+        for v, x in xmls.items():
+            (out / f"{args.label or Path(args.mesh).stem}__{v}.xml").write_text(x)
+        return 0
     res: dict[str, list[dict]] = {v: [] for v in variants}
     timers = run(xmls[variants[0]], args.steps, timers=True)
     for _ in range(args.repeat):
@@ -165,6 +180,42 @@ def main() -> int:
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows, "timers": tm, "tets": int(len(tets)),
                                                "mujoco": mujoco.__version__, "load": load}, indent=1))
+    return 0
+
+
+def time_folder(folder: Path, args) -> int:
+    """Time every ``LABEL__VARIANT.xml`` in ``folder`` (mujoco and numpy only), alternated over repeats."""
+    import mujoco
+
+    files = sorted(folder.glob("*.xml"))
+    xmls = {f.stem: f.read_text() for f in files}
+    ntets = {}
+    for k, x in xmls.items():
+        m = mujoco.MjModel.from_xml_string(x)
+        ntets[k] = int(m.flex_elemnum.sum())
+    res: dict[str, list[dict]] = {k: [] for k in xmls}
+    timers = {k: run(x, args.steps, timers=True).get("timer_ms", {}) for k, x in xmls.items()
+              if k.endswith("__base")}
+    for _ in range(args.repeat):
+        for k, x in xmls.items():
+            res[k].append(run(x, args.steps))
+    load = os.getloadavg()
+    print(f"MuJoCo {mujoco.__version__}, {args.steps} steps, {os.cpu_count()} CPUs, load {load[0]:.1f}")
+    print("| body | variant | tets | CPU ms/step (min; runs) | wall ms/step | solver it. | contacts | warnings |")
+    print("|---|---|---|---|---|---|---|---|")
+    rows = []
+    for k in xmls:
+        r = min(res[k], key=lambda d: d["cpu_ms"])
+        label, _, variant = k.partition("__")
+        rows.append({"body": label, "variant": variant, "tets": ntets[k], **r})
+        runs = ", ".join(f"{d['cpu_ms']:.2f}" for d in res[k])
+        print(f"| {label} | {variant} | {ntets[k]} | {r['cpu_ms']:.2f} ({runs}) | {r['wall_ms']:.2f} | "
+              f"{r['solver_iter']:.1f} | {r['contacts']:.0f} | {sum(r['warnings'].values())} |")
+    for k, tm in timers.items():
+        print(f"timers {k} (ms/step): " + ", ".join(f"{a} {b:.2f}" for a, b in tm.items()))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": rows, "timers": timers, "mujoco": mujoco.__version__,
+                                               "load": load}, indent=1))
     return 0
 
 

@@ -122,6 +122,7 @@ class FlexMaterial:
     solmix: float | None = None
     dof: str = "full"
     priority: int = 1
+    cellcount: tuple[int, int, int] | None = None
 
     def validate(self) -> FlexMaterial:
         """Raise ``ValueError`` naming the first out-of-range parameter; return ``self``."""
@@ -154,6 +155,12 @@ class FlexMaterial:
             raise ValueError(f"solmix must be > 0, got {self.solmix}")
         if isinstance(self.priority, bool) or int(self.priority) != self.priority:
             raise ValueError(f"priority must be an integer, got {self.priority!r}")
+        if self.cellcount is not None:
+            cc = tuple(self.cellcount)
+            if len(cc) != 3 or not all(int(c) == c and c >= 1 for c in cc):
+                raise ValueError(f"cellcount must be 3 integers >= 1, got {self.cellcount!r}")
+            if self.dof == "full":
+                raise ValueError("cellcount needs dof='trilinear' or 'quadratic' (a grid of interpolation cells)")
         if self.dof not in DOF_CHOICES:
             raise ValueError(f"dof must be one of {', '.join(DOF_CHOICES)}, got {self.dof!r}")
         return self
@@ -361,6 +368,8 @@ def flexcomp_element(name: str, points: np.ndarray, tets: np.ndarray, *, file: s
         attrs["quat"] = _vec(q / np.linalg.norm(q))
     if mat.dof != "full":
         attrs["dof"] = mat.dof
+        if mat.cellcount is not None:
+            attrs["cellcount"] = " ".join(str(int(c)) for c in mat.cellcount)
     if file is None:
         attrs["type"] = "direct"
         attrs["point"] = " ".join(format(float(x), ".17g") for x in points.ravel())

@@ -123,6 +123,7 @@ def press_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, material: Fle
                                     "ctrllimited": "false"})
     ET.indent(root, space="  ")
     info = {"height_m": h, "force_n": f, "mass_kg": mass, "plate_half_thickness_m": half_t,
+            "plate_half_size_m": half_xy,
             "plate_z0_m": z0, "travel_m": travel, "approach_time_s": approach_time, "timestep_s": opt.timestep,
             "radius_m": radius}
     return ET.tostring(root, encoding="unicode") + "\n", info
@@ -134,10 +135,12 @@ def run_press(points: np.ndarray, tets: np.ndarray, *, material: FlexMaterial | 
     """Press the body with the plate of :func:`press_mjcf` for ``duration`` s and report.
 
     Returns:
-        dict with ``passes`` (bool: finite, no vertex above the plate's lower face by more than 2 % of
-        the height, sinking into the floor less than 2 % of the height, no tet inverted),
-        ``above_plate_frac`` (max over time of (highest vertex - plate face) / height; < 0 means
-        below the plate), ``floor_sink_frac`` (max over time of -lowest vertex z / height),
+        dict with ``passes`` (bool: finite, no vertex under the plate above its lower face by more
+        than 2 % of the height, sinking into the floor less than 2 % of the height, no tet inverted),
+        ``above_plate_frac`` (max over time of (highest vertex within the plate's footprint - plate
+        face) / height; < 0 means below the plate: a part that buckles out from under the plate has
+        not passed through it), ``above_plate_any_frac`` (the same over all vertices, the check
+        before session 5), ``floor_sink_frac`` (max over time of -lowest vertex z / height),
         ``squeeze`` (1 - final vertical extent / rest extent), ``min_volume_ratio``,
         ``inverted_tets_max``, ``finite``, ``steps``, ``ms_per_step`` (wall), ``cpu_ms_per_step`` (this
         process's CPU time), ``solver_iterations_mean``, ``plate_force_n`` (final
@@ -157,7 +160,8 @@ def run_press(points: np.ndarray, tets: np.ndarray, *, material: FlexMaterial | 
     half_t = info["plate_half_thickness_m"]
     steps = int(round(duration / model.opt.timestep))
     v = info["travel_m"] / info["approach_time_s"]
-    above, sink, min_ratio, inv_max, finite = -np.inf, -np.inf, 1.0, 0, True
+    above, above_all, sink, min_ratio, inv_max, finite = -np.inf, -np.inf, -np.inf, 1.0, 0, True
+    half_xy = info["plate_half_size_m"]
     t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     niter = 0
@@ -172,7 +176,12 @@ def run_press(points: np.ndarray, tets: np.ndarray, *, material: FlexMaterial | 
                 finite = False
                 break
             face = float(data.xpos[pid, 2]) - half_t
-            above = max(above, (float(x[:, 2].max()) - face) / h)
+            above_all = max(above_all, (float(x[:, 2].max()) - face) / h)
+            # only vertices under the plate can pass through it (a buckled part may lie beside it)
+            px, py = float(data.xpos[pid, 0]), float(data.xpos[pid, 1])
+            under = (np.abs(x[:, 0] - px) <= half_xy) & (np.abs(x[:, 1] - py) <= half_xy)
+            if under.any():
+                above = max(above, (float(x[under, 2].max()) - face) / h)
             sink = max(sink, -float(x[:, 2].min()) / h)
             with np.errstate(divide="ignore", invalid="ignore"):
                 ratio = signed_volumes(x, elems) / vol0
@@ -187,7 +196,8 @@ def run_press(points: np.ndarray, tets: np.ndarray, *, material: FlexMaterial | 
         "finite": bool(finite), "steps": n, "ms_per_step": 1e3 * dt / max(n, 1),
         "cpu_ms_per_step": 1e3 * cpu / max(n, 1),
         "solver_iterations_mean": niter / max(n, 1), "contacts_final": int(data.ncon),
-        "above_plate_frac": float(above), "floor_sink_frac": float(sink),
+        "above_plate_frac": float(above), "above_plate_any_frac": float(above_all),
+        "floor_sink_frac": float(sink),
         "squeeze": float(1.0 - np.ptp(x[:, 2]) / ext0) if finite else float("nan"),
         "min_volume_ratio": float(min_ratio), "inverted_tets_max": int(inv_max),
         "plate_force_n": float(-data.actuator_force[0]) if finite else float("nan"),
