@@ -3,7 +3,7 @@
 Run::
 
     nice python benchmarks/budget_curve.py [--budgets 1000,3000,10000,30000] [--meshes N | --all]
-        [--peers nvmg,ftetwild,tetgen] [--timeout 300] [--out budget.json] [--report budget.json]
+        [--peers nvmg,ftetwild,tetgen] [--timeout 300] [--out budget.json] [--report budget.json] [--no-ls]
 
 Meshes: the real-mesh corpus of ``benchmarks/corpus.py`` (package assets and CAD parts; see
 /work/notes/CORPUS.md); by default the first ``--meshes 30`` of it in a fixed order that mixes
@@ -401,6 +401,9 @@ def main(argv=None) -> int:
                     help="earlier --out JSON: keep its runs, run only what is missing")
     ap.add_argument("--redo", default="", help="with --resume: peers to run again (all their runs)")
     ap.add_argument("--retry-failed", action="store_true", help="with --resume: run failed runs again")
+    ap.add_argument("--no-ls", action="store_true",
+                    help="ours without the close fit's least-squares stage (targets.fit_surface(ls=None)): the "
+                         "mesher before it, for a before/after curve")
     ap.add_argument("--worker", choices=list(WORKERS), help=argparse.SUPPRESS)
     ap.add_argument("--mesh", help=argparse.SUPPRESS)
     ap.add_argument("--result", help=argparse.SUPPRESS)
@@ -417,6 +420,10 @@ def main(argv=None) -> int:
     import warp as wp
 
     wp.config.quiet = True
+    if args.no_ls:
+        from nvmg_warp import targets
+
+        targets.fit_surface.__kwdefaults__["ls"] = None  # what the pipeline's fit_surface call then gets
     budgets = [int(x) for x in args.budgets.split(",")]
     peers = [p.strip() for p in args.peers.split(",") if p.strip()]
     meshes = [(Path(p).stem, p) for p in args.meshes_paths] or default_meshes(None if args.all else args.meshes)
@@ -425,7 +432,7 @@ def main(argv=None) -> int:
     meshes = meshes[args.start:] + meshes[:args.start]
     if args.count:
         meshes = meshes[:args.count]
-    meta = dict(budgets=budgets, peers=peers, tolerance=args.tolerance, machine=_machine(),
+    meta = dict(budgets=budgets, peers=peers, no_ls=bool(args.no_ls), tolerance=args.tolerance, machine=_machine(),
                 meshes=[m[0] for m in meshes], timeout_s=args.timeout)
     runs: list[dict] = []
     done: dict = {}

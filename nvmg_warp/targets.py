@@ -505,7 +505,7 @@ class _FixedTargets:
 
 def ls_stage(template: Template, result, vertices, faces, *, config, device=None, seed: int = 0, callback=None,
              rounds: int = 2, steps: int = 0, release: int = 1, prefilter: bool = False,
-             snap_max_aspect: float | None = None,
+             tri_ar_rise: float | None = 0.03, tri_ar_limit: float = 1.5, snap_max_aspect: float | None = None,
              snap_min_dihedral: float | None = None, **ls_args):
     """Move the surface vertices to their least-squares places against the input (:mod:`nvmg_warp.lsfit`).
 
@@ -515,7 +515,10 @@ def ls_stage(template: Template, result, vertices, faces, *, config, device=None
     the snap are ``deform``'s, exactly flip-free, and the snap holds back the vertices of tets it would
     spoil and of triangles it would make intersect.  A round whose steps leave self-intersecting triangles
     is run again with the vertices of those triangles and their ring held where they are (at most
-    ``release`` times), then without its steps; a round that still does is dropped (the stage stops).
+    ``release`` times), then without its steps; a round that still does is dropped (the stage stops), and
+    so is one that leaves the mean aspect ratio of the surface triangles above both ``tri_ar_limit`` and
+    ``1 + tri_ar_rise`` times its value before the stage (None: no limit); ``prefilter`` holds the vertices of triangles that would cross at the
+    targets before the snap.
 
     Returns:
         ``(DeformResult, self_intersecting_pairs (k, 2) int64)``: ``result`` with the new points (its history
@@ -525,7 +528,7 @@ def ls_stage(template: Template, result, vertices, faces, *, config, device=None
 
     from .lsfit import LSFit, surface_rows
     from .optim import deform
-    from .quality import self_intersections
+    from .quality import self_intersections, tri_aspect_ratio
 
     sv = np.asarray(template.surface_vertices, dtype=np.int64)
     if len(sv) == 0 or rounds <= 0:
@@ -541,6 +544,7 @@ def ls_stage(template: Template, result, vertices, faces, *, config, device=None
         changes["snap_min_dihedral"] = float(snap_min_dihedral)
     cfg = config.replace(**changes)
     pts = result.points
+    tri0 = tri_aspect_ratio(pts, template.surface_faces).mean() if tri_ar_rise is not None else 0.0
     si = kept = None
     seconds = snap_seconds = 0.0
     for _ in range(int(rounds)):
@@ -575,6 +579,9 @@ def ls_stage(template: Template, result, vertices, faces, *, config, device=None
                 k = 0  # still folded: the snap alone
         if len(rsi):
             break
+        if tri_ar_rise is not None and tri_aspect_ratio(r.points, template.surface_faces).mean() > max(
+                tri_ar_limit, tri0 * (1 + tri_ar_rise)):
+            break  # the surface triangles got worse, past the limit (a sheet's rim squeezed flat): not kept
         pts, si, kept = r.points, rsi, r
     if kept is None:  # no round kept
         si = result.self_intersections
