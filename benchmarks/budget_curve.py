@@ -216,8 +216,11 @@ def run_ours(v, f, target) -> dict:
     p = np.asarray(body.points, np.float64)
     frame = np.asarray(body.meta.get("frame", np.eye(4)), np.float64)
     p = (p - frame[:3, 3]) @ np.linalg.inv(frame[:3, :3]).T  # back into the input frame
+    prep = body.quality.get("preparation", {}) if isinstance(body.quality, dict) else {}
+    # the sim body keeps only the largest face-connected part (topology.prepare_sim_mesh): on a multi-part
+    # input the Chamfer then also counts the parts it dropped
     return dict(points=p, tets=np.asarray(body.tets, np.int64), faces=np.asarray(body.surface_faces, np.int64),
-                wall_s=dt)
+                wall_s=dt, dropped_tets=int(prep.get("dropped_tets", 0) or 0))
 
 
 def run_peer(peer, mesh, target, history, args) -> dict:
@@ -464,6 +467,8 @@ def main(argv=None) -> int:
                         row["timed_out"] = out.get("timed_out", False)
                     row.update(measure(out["points"], out["tets"], v, f, out.get("faces")))
                     row["wall_s"] = out["wall_s"]
+                    if "dropped_tets" in out:
+                        row["dropped_tets"] = out["dropped_tets"]
                     tol = 0.10 if peer == "nvmg" else args.tolerance
                     row["in_budget"] = abs(row["tet_count"] - n) <= tol * n + 1e-9
                     row["ok"] = True
