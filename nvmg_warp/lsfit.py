@@ -150,7 +150,7 @@ class LSFit:
         mov = np.ones(S, dtype=bool) if movable is None else np.asarray(movable, dtype=bool)
         for _ in range(max(self.iterations, 1)):
             fn = _face_normals(x, fr)
-            rows_v, rows_w, rows_n, rows_r, rows_s = [], [], [], [], []
+            rows = []  # (vertex rows (k, 3), barycentric weights (k, 3), plane normals (k, 3), residuals, weights)
             # input -> output: each input sample's closest output point moves with its triangle
             face, bary = closest_faces(x, fr, ps, device=self.device, max_dist=R)
             ok = face >= 0
@@ -160,8 +160,7 @@ class LSFit:
                 r = np.einsum("ij,ij->i", ns[ok], y - ps[ok])
                 good = np.einsum("ij,ij->i", fn[fo], ns[ok]) > self.facing
                 w = np.full(good.sum(), self.balance / max(len(ps), 1))
-                rows_v.append(fr[fo][good]); rows_w.append(bary[ok][good]); rows_n.append(ns[ok][good])
-                rows_r.append(r[good]); rows_s.append(w)
+                rows.append((fr[fo][good], bary[ok][good], ns[ok][good], r[good], w))
             # output -> input: fixed barycentric samples of each output triangle to their closest input points
             nb = len(_OUT_BARY)
             q = np.einsum("bk,fkj->fbj", _OUT_BARY, x[fr]).reshape(-1, 3)
@@ -180,15 +179,10 @@ class LSFit:
                 good = np.einsum("ij,ij->i", fn[fq[ok]], m) > self.facing
                 wa = area[fq[ok]][good] / nb
                 w = (1.0 - self.balance) * wa / max(area.sum(), 1e-300)
-                rows_v.append(fr[fq[ok]][good]); rows_w.append(bq[ok][good]); rows_n.append(m[good])
-                rows_r.append(r[good]); rows_s.append(w)
-            if not rows_v:
+                rows.append((fr[fq[ok]][good], bq[ok][good], m[good], r[good], w))
+            if not rows:
                 break
-            V = np.concatenate(rows_v)            # (K, 3) vertex rows
-            B = np.concatenate(rows_w)            # (K, 3) barycentric weights
-            Nn = np.concatenate(rows_n)           # (K, 3) plane normals
-            r0 = np.concatenate(rows_r)           # (K,) residuals at d = 0
-            W = np.concatenate(rows_s)            # (K,) weights
+            V, B, Nn, r0, W = (np.concatenate(c) for c in zip(*rows))  # r0: the residuals at d = 0
             K = len(V)
             # residual k = r0_k + sum_a B_ka n_k . d_{V_ka}: a sparse row over 9 unknowns
             cols = (3 * V[:, :, None] + np.arange(3)[None, None, :]).reshape(K, 9)
@@ -255,11 +249,13 @@ class LSTargets:
         self.solves = 0
 
     def bind(self, template) -> LSTargets:
+        """Take ``template``'s surface triangles (in surface-vertex rows)."""
         self.surface_faces = surface_rows(template)
         self.rows = len(template.surface_vertices)
         return self
 
     def __call__(self, points) -> np.ndarray:
+        """Targets of the surface vertices at ``points`` (S, 3) [m] -> (S, 3) float64."""
         x = np.asarray(points, dtype=np.float64)
         if self.surface_faces is None or len(x) != self.rows:
             return self.closest(x)

@@ -517,8 +517,8 @@ def ls_stage(template: Template, result, vertices, faces, *, config, device=None
     is run again with the vertices of those triangles and their ring held where they are (at most
     ``release`` times), then without its steps; a round that still does is dropped (the stage stops), and
     so is one that leaves the mean aspect ratio of the surface triangles above both ``tri_ar_limit`` and
-    ``1 + tri_ar_rise`` times its value before the stage (None: no limit); ``prefilter`` holds the vertices of triangles that would cross at the
-    targets before the snap.
+    ``1 + tri_ar_rise`` times its value before the stage (None: no limit); ``prefilter`` holds the
+    vertices of triangles that would cross at the targets before the snap.
 
     Returns:
         ``(DeformResult, self_intersecting_pairs (k, 2) int64)``: ``result`` with the new points (its history
