@@ -230,3 +230,42 @@ def test_scene_tolerance_and_cpu_time():
     rep = check_in_mujoco(None, xml=xml, steps=20)
     assert rep["ok"], rep
     assert rep["cpu_per_step_ms"] > 0 and rep["time_per_step_ms"] > 0
+
+
+def test_stable_neo_hookean_request_is_carried_and_honoured(tmp_path):
+    """FlexMaterial(elastic3d=1): the body file asks for MuJoCo's Stable Neo-Hookean model (mjSpec only);
+    load_model honours it (another elastic force than SVK on the same compressed state), a plain
+    MjModel.from_xml_path does not; a user's model including the body file gets it through apply_elastic3d."""
+    import xml.etree.ElementTree as ET
+
+    from nvmg_warp.export.mjcf import ELASTIC3D_TEXT, apply_elastic3d, load_model
+    from nvmg_warp.export.physics_check import box_tets
+
+    p, t = box_tets((2, 2, 2), 0.02)
+    xml_snh = scene_mjcf("cube", p, t, material=FlexMaterial(elastic3d=1))
+    xml_svk = scene_mjcf("cube", p, t)
+    assert ET.fromstring(xml_snh).find(f"custom/text[@name='{ELASTIC3D_TEXT}cube']").get("data") == "1"
+    assert ELASTIC3D_TEXT not in xml_svk
+
+    def force(model):
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        x0 = data.flexvert_xpos.copy()
+        data.qpos[:] = 0.0
+        # squash 40 % along z through the vertex slide joints (qpos = displacement from rest)
+        data.qpos[2::3] = -0.4 * (x0[:, 2] - x0[:, 2].min())
+        mujoco.mj_forward(model, data)
+        return data.qfrc_passive.copy()
+
+    f_svk = force(load_model(xml=xml_svk))
+    f_snh = force(load_model(xml=xml_snh))
+    f_plain = force(mujoco.MjModel.from_xml_string(xml_snh))
+    np.testing.assert_allclose(f_plain, f_svk, rtol=1e-9, atol=1e-12)
+    assert np.abs(f_snh - f_svk).max() > 0.05 * np.abs(f_svk).max()
+    # a user's model that includes the body file
+    (tmp_path / "cube.body.xml").write_text(body_mjcf("cube", p, t, material=FlexMaterial(elastic3d=1)))
+    (tmp_path / "user.xml").write_text('<mujoco><include file="cube.body.xml"/></mujoco>')
+    spec = mujoco.MjSpec.from_file(str(tmp_path / "user.xml"))
+    assert apply_elastic3d(spec) == ["cube"]
+    with pytest.raises(ValueError, match="elastic3d"):
+        FlexMaterial(elastic3d=1, dof="trilinear").validate()

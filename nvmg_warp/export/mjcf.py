@@ -36,7 +36,12 @@ from nvmg_warp.errors import ExportError
 
 __all__ = ["FlexMaterial", "SceneOptions", "FlexContact", "contact_for_body", "flexcomp_element", "body_mjcf",
            "scene_mjcf", "check_msh_for_mujoco", "write_mjcf", "register_builtin", "DIRECT_MAX_TETS",
-           "DOF_CHOICES"]
+           "DOF_CHOICES", "ELASTIC3D_TEXT", "load_model", "apply_elastic3d"]
+
+#: Prefix of the ``<custom><text>`` marker that asks for MuJoCo's Stable Neo-Hookean model on flex NAME
+#: (``ELASTIC3D_TEXT + NAME``, data ``"1"``): ``mjsFlex.elastic3d`` exists only in mjSpec, not in MJCF, so
+#: the body file carries the request and :func:`load_model` / :func:`apply_elastic3d` carry it out.
+ELASTIC3D_TEXT = "nvmg_elastic3d_"
 
 #: Flex degrees of freedom MuJoCo offers for a tet body (flexcomp ``dof``): ``full`` (3 per vertex),
 #: ``trilinear`` (24: the 8 corners of the bounding box), ``quadratic`` (81: a 3x3x3 box lattice).
@@ -104,6 +109,18 @@ class FlexMaterial:
             compresses 0.04 % and bounces, under 1000 N its lattice expands; quadratic blows up
             (``mjWARN_BADQACC``) on 2 of 6 thin bodies at any step tried (2, 1, 0.5 ms). So ``full`` stays
             the default: the only one whose stiffness matches Young's modulus (cube 1.02x, 4 cells).
+        cellcount: ``dof`` trilinear/quadratic: cells of the interpolation grid per axis (MuJoCo
+            ``cellcount``, >= 3.8); ``None``: one cell. Measured (MuJoCo 4.1.0, session 5): a 4-cell cube
+            with ``(4, 4, 4)`` trilinear cells compresses 0.46x the analytic strain at 1 % and collapses at
+            10 % (19.9x); on the thin press failures (2, 2, 8) cells let the rod invert 190 tets: no lever.
+        elastic3d: MuJoCo's 3-D material: 0 Saint Venant-Kirchhoff (MJCF's only one), 1 the experimental
+            Stable Neo-Hookean, which MuJoCo offers through mjSpec alone (``mjsFlex.elastic3d``); the body
+            file then carries a ``<custom><text name="nvmg_elastic3d_NAME" data="1"/>`` request, honoured by
+            :func:`load_model` / :func:`apply_elastic3d` (a plain ``MjModel.from_xml_path`` ignores it and
+            simulates SVK). Measured (session 5, MuJoCo 4.1.0, 8 cm, 3000 tets, 5 N press on the 7 thin press
+            failures of docs/sim_table.md): SVK inverts tets in 6/7; SNH in 1/7 (the thin rod, 9 tets);
+            SNH at E = 3 MPa in 0/7. It carries the stated modulus (4-cell cube 0.996x the analytic strain
+            at 1 %, 0.94x at 10 %; SVK 1.02x / 1.22x).
     """
 
     young: float = 1e6
@@ -123,6 +140,7 @@ class FlexMaterial:
     dof: str = "full"
     priority: int = 1
     cellcount: tuple[int, int, int] | None = None
+    elastic3d: int = 0
 
     def validate(self) -> FlexMaterial:
         """Raise ``ValueError`` naming the first out-of-range parameter; return ``self``."""
@@ -161,6 +179,11 @@ class FlexMaterial:
                 raise ValueError(f"cellcount must be 3 integers >= 1, got {self.cellcount!r}")
             if self.dof == "full":
                 raise ValueError("cellcount needs dof='trilinear' or 'quadratic' (a grid of interpolation cells)")
+        if self.elastic3d not in (0, 1):
+            raise ValueError(f"elastic3d must be 0 (Saint Venant-Kirchhoff) or 1 (Stable Neo-Hookean), "
+                             f"got {self.elastic3d!r}")
+        if self.elastic3d and self.dof != "full":
+            raise ValueError("elastic3d=1 (Stable Neo-Hookean) needs dof='full' (MuJoCo: non-interpolated flexes)")
         if self.dof not in DOF_CHOICES:
             raise ValueError(f"dof must be one of {', '.join(DOF_CHOICES)}, got {self.dof!r}")
         return self
@@ -419,6 +442,51 @@ def flex_solmix_supported() -> bool:
     return v is None or v < (4, 1)
 
 
+def _elastic3d_custom(root: ET.Element, name: str, mat: FlexMaterial) -> None:
+    """Add the Stable Neo-Hookean request of flex ``name`` (:data:`ELASTIC3D_TEXT`) to ``root``."""
+    if not mat.elastic3d:
+        return
+    custom = root.find("custom")
+    if custom is None:
+        custom = ET.SubElement(root, "custom")
+    ET.SubElement(custom, "text", {"name": ELASTIC3D_TEXT + name, "data": str(int(mat.elastic3d))})
+
+
+def apply_elastic3d(spec) -> list[str]:
+    """Carry out the body files' Stable Neo-Hookean requests on a ``mujoco.MjSpec``; return the flexes set.
+
+    A user who builds a model from their own MJCF including ``NAME.body.xml`` calls
+    ``spec = mujoco.MjSpec.from_file(path); apply_elastic3d(spec); model = spec.compile()``.
+    """
+    want = {t.name[len(ELASTIC3D_TEXT):]: int(t.data.strip() or 0) for t in spec.texts
+            if t.name.startswith(ELASTIC3D_TEXT)}
+    done = []
+    for flex in spec.flexes:
+        if want.get(flex.name):
+            flex.elastic3d = want[flex.name]
+            done.append(flex.name)
+    missing = sorted(set(k for k, v in want.items() if v) - set(done))
+    if missing:
+        raise ExportError(f"Stable Neo-Hookean requested for flexes that are not in the model: {missing}")
+    return done
+
+
+def load_model(path: str | os.PathLike | None = None, *, xml: str | None = None):
+    """Compile an MJCF (``path`` or ``xml`` text) the way the body files ask: ``mujoco.MjModel``.
+
+    Without a Stable Neo-Hookean request (:data:`ELASTIC3D_TEXT`) this is ``MjModel.from_xml_path`` /
+    ``from_xml_string``; with one it compiles through ``mujoco.MjSpec`` and sets ``elastic3d``.
+    """
+    import mujoco
+
+    text = Path(path).read_text(encoding="utf-8") if xml is None else xml
+    if ELASTIC3D_TEXT not in text and (path is None or "<include" not in text):
+        return mujoco.MjModel.from_xml_path(str(path)) if xml is None else mujoco.MjModel.from_xml_string(xml)
+    spec = mujoco.MjSpec.from_file(str(path)) if xml is None else mujoco.MjSpec.from_string(xml)
+    apply_elastic3d(spec)
+    return spec.compile()
+
+
 def _tostring(root: ET.Element) -> str:
     ET.indent(root, space="  ")
     return ET.tostring(root, encoding="unicode") + "\n"
@@ -464,10 +532,16 @@ def body_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | No
         f"the M+K solve; the <option> below sets both in the including model unless a later <option> "
         f"overrides them. Contact made for timestep <= {c.timestep:g} s (solref timeconst = 2 steps; "
         f"MuJoCo raises it to 2 x a larger timestep, softening the contact). "))
+    if mat.elastic3d:
+        root.append(ET.Comment(
+            f" Material: Stable Neo-Hookean requested (custom text {ELASTIC3D_TEXT}{name}); MJCF cannot express it, "
+            f"so compile with nvmg_warp.export.mjcf.load_model(path) or call apply_elastic3d(spec) on a "
+            f"mujoco.MjSpec; a plain MjModel.from_xml_path simulates Saint Venant-Kirchhoff instead. "))
     if option:
         ET.SubElement(root, "option", dict(BODY_OPTION))
     wb = ET.SubElement(root, "worldbody")
     wb.append(flexcomp_element(name, points, tets, file=file, material=mat, pos=pos, quat=quat, contact=c))
+    _elastic3d_custom(root, name, mat)
     return _tostring(root)
 
 
@@ -565,6 +639,7 @@ def scene_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | N
                                contact=contact))
     for b in extra_bodies or []:
         wb.append(b)
+    _elastic3d_custom(root, name, mat)
     return _tostring(root)
 
 

@@ -60,10 +60,12 @@ def check_in_mujoco(body, *, steps: int = 1000, xml: str | None = None, xml_path
     mujoco = _mujoco()
     out = {"loaded": False, "error": None, "steps": 0}
     try:
+        from .mjcf import load_model
+
         if xml_path is not None:
-            model = mujoco.MjModel.from_xml_path(str(xml_path))
+            model = load_model(xml_path)
         else:
-            model = mujoco.MjModel.from_xml_string(xml if xml is not None else body.to_mjcf(options=options))
+            model = load_model(xml=xml if xml is not None else body.to_mjcf(options=options))
     except ValueError as exc:
         out["error"] = str(exc).strip()
         out["ok"] = False

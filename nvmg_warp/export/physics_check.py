@@ -46,7 +46,9 @@ def _compile(xml: str, elastic3d: int = 0):
     """
     mujoco = _mujoco()
     if not elastic3d:
-        return mujoco.MjModel.from_xml_string(xml)
+        from .mjcf import load_model
+
+        return load_model(xml=xml)  # honours a body's own Stable Neo-Hookean request
     spec = mujoco.MjSpec.from_string(xml)
     for flex in spec.flexes:
         flex.elastic3d = int(elastic3d)

@@ -37,7 +37,15 @@ import numpy as np
 
 from nvmg_warp.errors import ConfigError, ExportError
 
-from .mjcf import FlexMaterial, SceneOptions, contact_for_body, flexcomp_element, scene_root
+from .mjcf import (
+    FlexMaterial,
+    SceneOptions,
+    _elastic3d_custom,
+    contact_for_body,
+    flexcomp_element,
+    load_model,
+    scene_root,
+)
 
 __all__ = ["Scene", "SceneError", "SoftPlacement", "RigidObject", "ParallelGripper", "GripperControl",
            "RIGID_KINDS", "ORIGINS", "JOINTS", "TET_SUFFIXES", "load_tet_body", "euler_to_quat", "quat_to_matrix",
@@ -828,6 +836,7 @@ class Scene:
         for s in self.soft:
             wb.append(flexcomp_element(s.name, s.points, s.tets, file=msh_files.get(s.name), material=s.material,
                                        pos=s.pos, timestep=dt))
+            _elastic3d_custom(root, s.name, s.material)
         acts = []
         for r in self.rigid:
             if r.joint == "fixed":
@@ -859,10 +868,8 @@ class Scene:
 
     def compile(self):
         """The scene compiled by MuJoCo from :meth:`to_xml` (everything inline): ``mujoco.MjModel``."""
-        import mujoco
-
         try:
-            return mujoco.MjModel.from_xml_string(self.to_xml())
+            return load_model(xml=self.to_xml())
         except ValueError as exc:
             raise ExportError(f"MuJoCo rejects scene {self.name}: {str(exc).strip()}") from exc
 
@@ -930,7 +937,7 @@ class Scene:
         except ModuleNotFoundError:
             return
         try:
-            model = mujoco.MjModel.from_xml_path(str(xml))
+            model = load_model(xml)
         except ValueError as exc:
             raise ExportError(f"MuJoCo rejects the scene {xml.name}: {str(exc).strip()}") from exc
         if not np.isfinite(model.flex_stiffness).all():
