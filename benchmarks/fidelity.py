@@ -253,7 +253,7 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
 
 def _value(key: str, val: str):
     """A ``--qef`` / ``--ls`` value: int for counts, float for numbers, else the string (``kind=ls``)."""
-    if key in ("steps", "rounds", "samples_per_vertex", "release"):
+    if key in ("steps", "rounds", "samples_per_vertex", "release", "iterations", "out_samples"):
         return int(val)
     try:
         return float(val)

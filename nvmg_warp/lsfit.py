@@ -102,11 +102,14 @@ class LSFit:
         balance: Weight of the input -> output direction (the output -> input one has ``1 - balance``).
         device: Warp device of the BVH queries.
         seed: Seed of the input sample.
+        facing: A sample pairs with a triangle only if their normals' cosine is above this.
+        out_samples: Output samples per triangle: 7 (centre, towards each corner and each edge), 4 (centre
+            and towards the corners) or 1 (centre).
     """
 
     def __init__(self, vertices, faces, *, cell_size: float, samples_per_vertex: int = 12, trust: float = 0.5,
                  mu: float = 0.05, max_move: float = 0.25, iterations: int = 2, balance: float = 0.5, device="cpu",
-                 seed: int = 5, facing: float = 0.3):
+                 seed: int = 5, facing: float = 0.3, out_samples: int = 7):
         from .surface import orient_consistently
         from .targets import weld
 
@@ -120,6 +123,9 @@ class LSFit:
         self.device, self.seed = device, int(seed)
         self._samples = None
         self._input_bvh = None
+        if out_samples not in (1, 4, 7):
+            raise ValueError(f"LSFit: out_samples must be 1, 4 or 7, got {out_samples}")
+        self.out_bary = _OUT_BARY[:out_samples]
 
     def _input_samples(self, n: int):
         from .quality import sample_surface
@@ -162,10 +168,10 @@ class LSFit:
                 w = np.full(good.sum(), self.balance / max(len(ps), 1))
                 rows.append((fr[fo][good], bary[ok][good], ns[ok][good], r[good], w))
             # output -> input: fixed barycentric samples of each output triangle to their closest input points
-            nb = len(_OUT_BARY)
-            q = np.einsum("bk,fkj->fbj", _OUT_BARY, x[fr]).reshape(-1, 3)
+            nb = len(self.out_bary)
+            q = np.einsum("bk,fkj->fbj", self.out_bary, x[fr]).reshape(-1, 3)
             fq = np.repeat(np.arange(len(fr)), nb)
-            bq = np.tile(_OUT_BARY, (len(fr), 1))
+            bq = np.tile(self.out_bary, (len(fr), 1))
             area = 0.5 * np.linalg.norm(np.cross(x[fr[:, 1]] - x[fr[:, 0]], x[fr[:, 2]] - x[fr[:, 0]]), axis=1)
             if self._input_bvh is None:
                 self._input_bvh = _FaceQuery(self.vertices, self.faces, self.device)

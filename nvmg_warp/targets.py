@@ -642,7 +642,8 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
     With ``trim='auto'`` (opt-in: :data:`TRIM_DEFAULT` is False) the untrimmed fit runs first; when more than
     :data:`TRIM_GATE` of its input -> output distance comes from input points over half a cell away
     (:func:`bridged_share`: grooves and gaps the band filled), the trimmed fit runs too and the one nearer
-    the input (a 4000-sample two-sided Chamfer) is kept, the untrimmed one on fewer self-intersections.
+    the input (a 4000-sample two-sided Chamfer) is kept, the untrimmed one on fewer self-intersections;
+    both without the least-squares stage, which then runs on the one kept.
     ``info`` then also has ``bridged`` (that share) and ``trimmed`` (True when the trimmed fit was kept).
     With ``trim=True``, the distance band's dilation of solid parts is taken off the grid first
     (:func:`nvmg_warp.thin.trim_band`); if that fit self-intersects, the untrimmed fit runs too and the
@@ -672,25 +673,30 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
     if isinstance(trim, str):
         if trim != "auto":
             raise ValueError(f"fit_surface: trim must be True, False or 'auto', got {trim!r}")
+        # both candidates without the least-squares stage; the one kept then takes it (one stage, not two)
         kw = dict(config=config, device=device, seed=seed, callback=callback, retries=retries, fallback=fallback,
-                  qef=qef, ls=ls)
+                  qef=qef, ls=None)
         t0, r0, si0, info0 = fit_surface(grid, vertices, faces, trim=False, **kw)
         share = bridged_share(r0.points, t0.surface_faces, vertices, faces, t0.cell_size)
-        info0 = dict(info0, bridged=share, trimmed=False)
-        if share <= TRIM_GATE or info0["fallback"]:
-            return t0, r0, si0, info0
-        trimmed_grid = trim_band(grid, vertices, faces, device=device)
-        if trimmed_grid is grid:  # nothing to trim
-            return t0, r0, si0, info0
-        t1, r1, si1, info1 = fit_surface(trimmed_grid, vertices, faces, trim=False, **kw)
-        info1 = dict(info1, bridged=share, runs=info1["runs"] + info0["runs"])
-        if info1["fallback"] or len(si1) > len(si0):
-            return t0, r0, si0, dict(info0, runs=info1["runs"])
-        c0 = _sample_chamfer(r0.points, t0.surface_faces, vertices, faces)
-        c1 = _sample_chamfer(r1.points, t1.surface_faces, vertices, faces)
-        if c1 < c0 or len(si1) < len(si0):
-            return t1, r1, si1, dict(info1, trimmed=True)
-        return t0, r0, si0, dict(info0, runs=info1["runs"])
+        best = (t0, r0, si0, dict(info0, bridged=share, trimmed=False))
+        runs = info0["runs"]
+        trimmed_grid = grid if share <= TRIM_GATE or info0["fallback"] else trim_band(grid, vertices, faces,
+                                                                                     device=device)
+        if trimmed_grid is not grid:
+            t1, r1, si1, info1 = fit_surface(trimmed_grid, vertices, faces, trim=False, **kw)
+            runs += info1["runs"]
+            if not info1["fallback"] and len(si1) <= len(si0):
+                c0 = _sample_chamfer(r0.points, t0.surface_faces, vertices, faces)
+                c1 = _sample_chamfer(r1.points, t1.surface_faces, vertices, faces)
+                if c1 < c0 or len(si1) < len(si0):
+                    best = (t1, r1, si1, dict(info1, bridged=share, trimmed=True))
+        tb, rb, sib, infob = best
+        if ls is not None and len(sib) == 0 and not infob["fallback"]:
+            ls_args = {k: v for k, v in dict(ls).items() if k != "qef_snap"}
+            rb, sib = ls_stage(tb, rb, vertices, faces, config=config if config is not None else fit_config(),
+                               device=device, seed=seed, callback=callback, **ls_args)
+            runs += 1
+        return tb, rb, sib, dict(infob, runs=runs)
     fit_grid = trim_band(grid, vertices, faces, device=device) if trim else grid
     trimmed = fit_grid is not grid  # trim_band returns the grid itself when it empties nothing
     template, targets = fit_template(fit_grid, vertices, faces, device=device, trim=False)
