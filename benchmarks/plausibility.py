@@ -42,6 +42,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sampler", default=DEFAULT_SAMPLER)
     ap.add_argument("--steps", type=int, default=DEFAULT_STEPS)
     ap.add_argument("--no-prior", action="store_true", help="start from plain noise (for comparison)")
+    ap.add_argument("--guidance", type=float, default=1.0,
+                    help="classifier-free guidance scale (1: plain class-conditional, generate's default)")
     ap.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
     ap.add_argument("--batch-size", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
@@ -60,7 +62,7 @@ def main(argv=None) -> int:
         c0, w0 = time.process_time(), time.perf_counter()
         grids = generate_voxels(cat, a.n, sampler=a.sampler, steps=a.steps, seed=a.seed, device=a.device,
                                 weights=a.weights, redraw=False, clean=False, prior=not a.no_prior,
-                                batch_size=a.batch_size)
+                                batch_size=a.batch_size, guidance=a.guidance)
         cpu, wall = time.process_time() - c0, time.perf_counter() - w0
         measures = [grid_plausibility(g) for g in grids]
         ok = [bool(is_plausible(g)) for g in grids]
@@ -83,6 +85,7 @@ def main(argv=None) -> int:
         out = Path(a.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         settings = {"sampler": a.sampler, "steps": a.steps, "prior": not a.no_prior, "seed": a.seed,
+                    "guidance": a.guidance,
                     "device": a.device, "weights": a.weights or "shipped", "threads": torch.get_num_threads(),
                     "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
                     "load_average": os.getloadavg()}

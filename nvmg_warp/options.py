@@ -36,6 +36,8 @@ UP_AXES = ("x", "y", "z")
 ORIGINS = ("bottom", "centroid", "input")
 #: Template resolutions accepted (voxels along the longest side). 512^3 is ~1.5e9 cells already.
 RESOLUTION_RANGE = (4, 512)
+#: Close-fit trim modes (MeshOptions.trim).
+TRIM_MODES = ("auto", "on", "off")
 #: Tet budgets accepted: fewer than 48 tets is no longer a shape; more than 5e7 does not fit a host.
 TARGET_TETS_RANGE = (48, 50_000_000)
 MAX_SEED = 2**32 - 1
@@ -151,6 +153,10 @@ class MeshOptions:
         fit: Surfaces: the close-fit stage (peeled template, pinned sharp features, quality-kept snap;
             :func:`nvmg_warp.targets.fit_surface`); ``False``: the plain deformation.
         thin_parts: Surfaces: make one-voxel-thin parts two voxels thick before meshing.
+        trim: Surfaces, close fit: take the distance band's dilation off the grid so grooves, gaps and
+            holes narrower than a cell stay open (:func:`nvmg_warp.thin.trim_band`). ``"auto"``: fit both
+            ways when the untrimmed fit bridges over the input and keep the one nearer to it (not under a
+            tet budget, which counts the untrimmed template); ``"on"``: always; ``"off"``: never.
         check_steps: ``for_sim``: MuJoCo steps of the written scene as a check (0: compile check only).
         force: Batch reruns: redo items whose outputs exist with the same inputs and options.
         workers: Batch: local worker processes (``None``: all cores).
@@ -173,6 +179,7 @@ class MeshOptions:
     placement: Placement = field(default_factory=Placement)
     fit: bool = True
     thin_parts: bool = False
+    trim: str = "auto"
     check_steps: int = 0
     force: bool = False
     workers: int | None = None
@@ -241,6 +248,11 @@ class MeshOptions:
         for name in ("fit", "thin_parts", "for_sim", "force"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.trim not in TRIM_MODES:
+            raise ConfigError(f"trim must be one of {', '.join(TRIM_MODES)}, got {self.trim!r}")
+        if self.trim == "on" and self.target_tets is not None:
+            raise ConfigError("trim 'on' cannot hold a tet budget (the budget counts the untrimmed template): "
+                              "use trim 'auto' or 'off' with target_tets")
         if isinstance(self.check_steps, bool) or not isinstance(self.check_steps, int) or self.check_steps < 0:
             raise ConfigError(f"check_steps must be an integer >= 0, got {self.check_steps!r}")
         if self.workers is not None and (not isinstance(self.workers, int) or self.workers < 1):
@@ -348,7 +360,7 @@ def _material_from_tables(base, mat_table: dict, contact_table: dict):
 
 _MESH_KEYS = {"resolution": int, "target_tets": int, "for_sim": bool, "formats": list, "closest": str,
               "closest_weights": str, "up": str, "scale": float, "size": float, "seed": int, "device": str,
-              "check_steps": int, "workers": int, "fit": bool, "thin_parts": bool}
+              "check_steps": int, "workers": int, "fit": bool, "thin_parts": bool, "trim": str}
 
 
 def load_options(path: str | Path | None = None, *, base: MeshOptions | None = None,

@@ -103,7 +103,7 @@ def _deform_template(template: Template, closest_point, target, *, config, devic
 def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float | None = None,
                  phase: float = 0.0, config: DeformConfig | None = None, device: str | None = None,
                  seed: int = 0, padding: int = 1, callback: Callable | None = None, quality: bool = True,
-                 fit: bool = True, thin_parts: bool = False) -> MeshResult:
+                 fit: bool = True, thin_parts: bool = False, trim: bool | str = False) -> MeshResult:
     """Mesh a given triangle surface into a flip-free tet mesh (no network involved).
 
     Voxelize (generalized winding number), split into Kuhn tets, deform with exact closest points
@@ -129,6 +129,8 @@ def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float |
         quality: Compute the quality report (with Chamfer distance to the input).
         fit: Run the close-fit stage (``False``: the plain deformation of the paper, as before issue 13).
         thin_parts: Make one-voxel-thin parts two voxels thick first (:func:`nvmg_warp.thin.thicken_thin_parts`).
+        trim: With ``fit``: ``"auto"``, ``True`` or ``False`` (:func:`nvmg_warp.targets.fit_surface`): keep
+            grooves and gaps narrower than a cell open.
     """
     from .closest import SurfaceClosestPoint
 
@@ -151,8 +153,9 @@ def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float |
 
         t = time.perf_counter()
         template, res, _, info = fit_surface(grid, v, f, config=fit_deform_config(config), device=device, seed=seed,
-                                             callback=callback)
+                                             callback=callback, trim=trim)
         timings["template+deform"] = time.perf_counter() - t
+        timings["fit_trimmed"] = bool(info.get("trimmed", trim is True and not info.get("untrimmed", False)))
         timings["deform_runs"] = info["runs"]
         timings["fit_fallback"] = bool(info["fallback"])
         return _deform_template(template, None, (v, f), config=config, device=device, seed=seed, callback=callback,
@@ -531,7 +534,8 @@ def mesh_source(src: Source, opts: MeshOptions, *, target: int | None, deform: b
             def run(pitch, phase, fit):
                 return mesh_surface(v, f, resolution=resolution, pitch=pitch, phase=phase, config=opts.deform,
                                     device=opts.device, seed=opts.seed, callback=callback, quality=quality,
-                                    fit=fit, thin_parts=opts.thin_parts)
+                                    fit=fit, thin_parts=opts.thin_parts,
+                                    trim={"on": True, "off": False}.get(opts.trim, "auto" if target is None else False))
 
             res = run(pitch, phase, opts.fit)
             if (target is not None and res.timings.get("fit_fallback")

@@ -20,6 +20,7 @@ def test_toml_tables_and_round_trip():
     text = """
 [mesh]
 target_tets = 900
+trim = "off"
 up = "y"
 scale = 0.05
 formats = ["gmsh22"]
@@ -40,6 +41,7 @@ euler = [0, 0, 90]
 """
     o = load_options(text=text).validate(check_device=False)
     assert (o.target_tets, o.up, o.scale, o.formats, o.deform.steps) == (900, "y", 0.05, ("gmsh22",), 7)
+    assert o.trim == "off" and MeshOptions().trim == "auto"
     m = o.material
     assert (m.young, m.poisson, m.density, m.dof, m.friction, m.solref) == (2.5e5, 0.4, 1100.0, "trilinear", 1.2,
                                                                           (0.004, 1.0))
@@ -56,6 +58,8 @@ euler = [0, 0, 90]
     ("[placement]\npos = [1, 2]\n", r"pos"),
     ("[mesh]\nformats = 'vtu'\n", r"formats"),
     ("[mesh]\nscale = true\n", r"scale"),
+    ("[mesh]\ntrim = 'yes'\n", r"trim must be one of auto, on, off"),
+    ("[mesh]\ntrim = 'on'\ntarget_tets = 900\n", r"trim 'on' cannot hold a tet budget"),
 ])
 def test_toml_errors_name_the_key(text, match):
     with pytest.raises(ConfigError, match=match):
@@ -169,3 +173,29 @@ def test_vox_input_meshes_upright(tmp_path):
     b = generate_sim_body(tmp_path / "tower.vox", resolution=8, scale=0.1, deform=False, check=False)
     ext = np.ptp(b.points, axis=0)
     assert ext[2] == ext.max(), ext
+
+
+def test_trim_keeps_a_narrow_slot_open(tmp_path, capsys):
+    """``--trim auto`` (the default) keeps a slot narrower than a cell open where ``--trim off`` bridges it.
+
+    Two 1 x 1 x 0.455 slabs 0.09 apart (1.3 cells at 16^3): the untrimmed grid's half-cell band fills the
+    slot, the trimmed fit leaves it open, so the surface comes far nearer to the input.
+    """
+    import trimesh
+
+    gap, h = 0.09, 0.455
+    a = trimesh.creation.box((1.0, 1.0, h))
+    a.apply_translation((0, 0, (gap + h) / 2))
+    b = trimesh.creation.box((1.0, 1.0, h))
+    b.apply_translation((0, 0, -(gap + h) / 2))
+    m = trimesh.util.concatenate([a, b])
+    src = tmp_path / "slot.obj"
+    m.export(src)
+    cd = {}
+    for mode in ("off", "auto"):
+        assert main(["mesh", str(src), "-o", str(tmp_path / mode), "--resolution", "16", "--trim", mode]) == 0
+        rep = json.loads((tmp_path / mode / "slot.quality.json").read_text())
+        cd[mode] = rep["chamfer"]
+        assert rep["inverted_tets"] == 0
+    assert cd["auto"] < 0.01 * cd["off"], cd
+    capsys.readouterr()
