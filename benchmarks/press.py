@@ -12,7 +12,8 @@ Meshes: tests/data/*.obj, nvmg_warp/assets/meshes/bunny.obj, and with ``--corpus
 listed there.
 
 Levers (issue 11, item 3): ``--dof``, ``--young``, ``--damping``, ``--timestep``, ``--solver``,
-``--tolerance`` and ``--elastic3d`` (MuJoCo's Stable Neo-Hookean model, mjSpec only) change one thing
+``--tolerance``, ``--elastic3d`` (MuJoCo's Stable Neo-Hookean model, mjSpec only), ``--poisson``,
+``--selfcollide``, ``--radius`` and ``--cellcount`` change one thing
 at a time in the same scene; ms/step is this process's CPU time (the machine may be shared).
 
 Run:
@@ -55,6 +56,10 @@ def main() -> int:
     ap.add_argument("--solver", default="CG", choices=("CG", "Newton"))
     ap.add_argument("--tolerance", type=float, default=None, help="solver tolerance (default MuJoCo's 1e-8)")
     ap.add_argument("--elastic3d", type=int, default=0, help="1: MuJoCo's Stable Neo-Hookean (mjSpec only)")
+    ap.add_argument("--poisson", type=float, default=None, help="Poisson ratio (default FlexMaterial's)")
+    ap.add_argument("--selfcollide", default=None, help="flex self-collision (none, auto, narrow, bvh, sap)")
+    ap.add_argument("--radius", type=float, default=None, help="flex contact radius [m] (default 2 %% of the diagonal)")
+    ap.add_argument("--cellcount", default=None, help="interpolated dofs: cells per axis, e.g. 2,2,8")
     ap.add_argument("--old-contact", action="store_true", help="solref 0.01 1, default solimp, 2 ms (before)")
     ap.add_argument("--corpus", default=None, help="folder of more meshes")
     ap.add_argument("--only", default=None, help="comma-separated mesh stems")
@@ -70,7 +75,9 @@ def main() -> int:
         from nvmg_warp.sim import generate_sim_body
 
     sizes = [float(s) for s in args.sizes.split(",")]
-    mat = FlexMaterial(dof=args.dof).with_(young=args.young, damping=args.damping)
+    cells = tuple(int(c) for c in args.cellcount.split(",")) if args.cellcount else None
+    mat = FlexMaterial(dof=args.dof).with_(young=args.young, damping=args.damping, poisson=args.poisson,
+                                           selfcollide=args.selfcollide, radius=args.radius, cellcount=cells)
     timestep = args.timestep
     if args.old_contact:
         mat = mat.with_(solref=(0.01, 1.0), solimp=(0.9, 0.95, 0.001, 0.5, 2.0), priority=0)

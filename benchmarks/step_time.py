@@ -12,7 +12,8 @@ Bodies: ``--mesh`` (a corpus stem, a path or ``cube``) generated at ``--target-t
 Variants (``--variants``, comma-separated; each changes one thing of the scene's options):
 ``base`` (CG, tolerance 1e-8, iterations 2000), ``tol5`` / ``tol6`` (tolerance 1e-5 / 1e-6),
 ``newton``, ``newton_tol5``, ``ls5`` (ls_iterations 5), ``passive`` (flex ``<contact passive="true">``),
-``nocontact``, ``noelastic`` (elasticity off: young 1 Pa), ``it50`` (iterations 50), ``pgs``.
+``nocontact``, ``noelastic`` (elasticity off: young 1 Pa), ``it50`` (iterations 50), ``pgs``, ``snh``
+(MuJoCo's Stable Neo-Hookean, ``FlexMaterial(elastic3d=1)``), ``snh_tol5``.
 
 On a quiet machine without this package (e.g. the device machine, mujoco wheels only): write the
 scenes here with ``--write-xml DIR --label NAME`` (any number of bodies into one folder), then time
@@ -35,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 VARIANTS = ("base", "tol5", "tol6", "newton", "newton_tol5", "ls5", "passive", "nocontact", "noelastic", "it50",
-            "pgs", "newton_passive", "tol5_passive")
+            "pgs", "newton_passive", "tol5_passive", "snh", "snh_tol5")
 
 
 def scene_xml(points, tets, variant: str, *, dof: str = "full") -> str:
@@ -45,6 +46,8 @@ def scene_xml(points, tets, variant: str, *, dof: str = "full") -> str:
     mat = FlexMaterial(dof=dof)
     if variant == "noelastic":
         mat = mat.with_(young=1.0)
+    if variant.startswith("snh"):
+        mat = mat.with_(elastic3d=1)
     kw = {}
     if "tol5" in variant:
         kw["tolerance"] = 1e-5
@@ -78,7 +81,15 @@ class _Clock:
 def run(xml: str, steps: int, *, timers: bool = False) -> dict:
     import mujoco
 
-    model = mujoco.MjModel.from_xml_string(xml)
+    if "nvmg_elastic3d_" in xml:  # Stable Neo-Hookean request (nvmg_warp.export.mjcf.load_model, inlined)
+        spec = mujoco.MjSpec.from_string(xml)
+        want = {t.name[len("nvmg_elastic3d_"):] for t in spec.texts if t.name.startswith("nvmg_elastic3d_")}
+        for f in spec.flexes:
+            if f.name in want:
+                f.elastic3d = 1
+        model = spec.compile()
+    else:
+        model = mujoco.MjModel.from_xml_string(xml)
     data = mujoco.MjData(model)
     if timers:
         mujoco.set_mjcb_time(_Clock())
