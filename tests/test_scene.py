@@ -220,6 +220,8 @@ resolution = 5
 deform = false
 pos = [0.1, 0, 0.01]
 euler = [0, 0, 45]
+material = {elastic3d = 1}
+contact = {priority = 2}
 [[rigid]]
 name = "pusher"
 type = "box"
@@ -247,6 +249,10 @@ def test_toml_spec_builds_the_scene(tmp_path):
     assert model.nflex == 2 and model.nu == 4
     assert model.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
     assert model.flex_friction[0][0] == pytest.approx(1.1)
+    # contact priority (1 by default: the flex's contact wins against priority-0 geoms) and the Stable
+    # Neo-Hookean request of cube2 (carried out by nvmg_warp.export.mjcf.load_model)
+    assert list(model.flex_priority) == [1, 2]
+    assert "nvmg_elastic3d_cube2" in paths["xml"].read_text() and scene.soft[1].material.elastic3d == 1
     # mass = density x volume (500 kg/m^3 x 27 cm^3)
     vadr, vnum = int(model.flex_vertadr[0]), int(model.flex_vertnum[0])
     mass = sum(model.body_mass[model.flex_vertbodyid[vadr: vadr + vnum]])

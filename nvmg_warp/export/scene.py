@@ -968,8 +968,8 @@ _SCENE_KEYS = {"name", "timestep", "iterations", "solver", "gravity", "floor", "
 _SOLVERS = ("CG", "Newton")
 _SOFT_KEYS = {"name", "source", "scale", "size", "up", "target_tets", "resolution", "pos", "quat", "euler", "origin",
               "seed", "deform", "material", "contact"}
-_MATERIAL_KEYS = {"young", "poisson", "density", "mass", "damping", "dof"}
-_CONTACT_KEYS = {"friction", "solref", "solimp", "margin", "radius", "condim", "selfcollide"}
+_MATERIAL_KEYS = {"young", "poisson", "density", "mass", "damping", "dof", "elastic3d"}
+_CONTACT_KEYS = {"friction", "solref", "solimp", "margin", "radius", "condim", "selfcollide", "priority"}
 _RIGID_KEYS = {"name", "type", "size", "pos", "quat", "euler", "joint", "axis", "kp", "force_limit", "ctrlrange",
                "damping", "gravcomp", "mass", "density", "friction", "condim", "solref", "solimp", "priority", "rgba",
                "mesh", "scale"}
