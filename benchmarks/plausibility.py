@@ -45,6 +45,9 @@ def main(argv=None) -> int:
     ap.add_argument("--guidance", type=float, default=1.0,
                     help="classifier-free guidance scale (1: plain class-conditional, generate's default)")
     ap.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
+    ap.add_argument("--grids", default=None,
+                    help="check grids sampled elsewhere instead of sampling: an .npz of packed grids named "
+                         "SETTING/CLASS (scripts/sampler_gpu_device.py); prints one table per setting")
     ap.add_argument("--batch-size", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -52,6 +55,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.n < 1:
         ap.error(f"--n must be >= 1, got {a.n}")
+    if a.grids:
+        return check_grid_file(a.grids)
     import torch
 
     if a.threads:
@@ -92,6 +97,29 @@ def main(argv=None) -> int:
         out.with_suffix(".md").write_text(table + "\n")
         out.with_suffix(".json").write_text(json.dumps({"settings": settings, "classes": rows}, indent=1))
         np.savez_compressed(out.with_suffix(".npz"), **grids_out)
+    return 0
+
+
+def check_grid_file(path) -> int:
+    """Plausibility of grids made elsewhere: one row per setting, the plausible count per class."""
+    from nvmg_warp.generate import is_plausible
+
+    with np.load(path) as z:
+        keys = sorted(z.files)
+        rows: dict = {}
+        for k in keys:
+            setting, cat = k.split("/")
+            packed = z[k]
+            grids = np.unpackbits(packed, axis=1)[:, :32 ** 3].reshape(-1, 32, 32, 32).astype(bool)
+            ok = sum(bool(is_plausible(g)) for g in grids)
+            rows.setdefault(setting, {})[cat] = (ok, len(grids))
+    cats = list(next(iter(rows.values())))
+    print("| setting | " + " | ".join(cats) + " | all |")
+    print("|---|" + "---|" * (len(cats) + 1))
+    for setting, r in rows.items():
+        tot, n = sum(v[0] for v in r.values()), sum(v[1] for v in r.values())
+        print(f"| {setting} | " + " | ".join(f"{r[c][0]}/{r[c][1]}" for c in cats)
+              + f" | {tot}/{n} ({100 * tot / n:.1f} %) |")
     return 0
 
 
