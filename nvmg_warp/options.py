@@ -42,7 +42,7 @@ TRIM_MODES = ("auto", "on", "off")
 TARGET_TETS_RANGE = (48, 50_000_000)
 MAX_SEED = 2**32 - 1
 #: [material] keys; every other FlexMaterial field (friction, solref, radius, ...) is a [contact] key.
-MATERIAL_KEYS = ("young", "poisson", "density", "mass", "damping", "dof")
+MATERIAL_KEYS = ("young", "poisson", "density", "mass", "damping", "dof", "elastic3d", "cellcount")
 #: Keys of FlexMaterial that no table sets (appearance).
 _NOT_CONFIGURABLE = ("rgba",)
 
@@ -336,7 +336,12 @@ def _material_from_tables(base, mat_table: dict, contact_table: dict):
             if name not in allowed:
                 raise ConfigError(f"unknown key {section}.{key} (known: {', '.join(sorted(allowed))})")
             default = getattr(base, name)
-            if isinstance(default, tuple) or name in ("solref", "solimp"):
+            if name == "cellcount":
+                if (not isinstance(value, (list, tuple)) or len(value) != 3
+                        or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 2 for x in value)):
+                    raise ConfigError(f"{section}.{key}: expected three integers >= 2, got {value!r}")
+                value = tuple(value)
+            elif isinstance(default, tuple) or name in ("solref", "solimp"):
                 if not isinstance(value, (list, tuple)):
                     raise ConfigError(f"{section}.{key}: expected a list of numbers, got {value!r}")
                 value = tuple(_finite(f"{section}.{key}", x) for x in value)
@@ -346,7 +351,7 @@ def _material_from_tables(base, mat_table: dict, contact_table: dict):
             elif isinstance(default, bool):
                 if not isinstance(value, bool):
                     raise ConfigError(f"{section}.{key}: expected a boolean, got {value!r}")
-            elif isinstance(default, int) and not isinstance(default, bool) and name == "condim":
+            elif name in ("condim", "priority", "elastic3d"):
                 if isinstance(value, bool) or not isinstance(value, int):
                     raise ConfigError(f"{section}.{key}: expected an integer, got {value!r}")
             else:

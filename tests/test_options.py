@@ -199,3 +199,29 @@ def test_trim_keeps_a_narrow_slot_open(tmp_path, capsys):
         assert rep["inverted_tets"] == 0
     assert cd["auto"] < 0.01 * cd["off"], cd
     capsys.readouterr()
+
+
+def test_material_model_and_contact_priority_flags_reach_the_body(tmp_path, capsys):
+    """--material-model snh asks for Stable Neo-Hookean (applied by mjcf.load_model), --contact-priority sets
+    the flex contact's priority; MuJoCo compiles the body with both."""
+    mujoco = pytest.importorskip("mujoco")
+    from nvmg_warp.export.mjcf import load_model
+
+    out = tmp_path / "o"
+    rc = main(["mesh", str(DATA / "racecar_meshes_cone.obj"), "-o", str(out), "--for-sim", "--scale", "0.2",
+               "--target-tets", "400", "--steps", "5", "--material-model", "snh", "--contact-priority", "2",
+               "--quiet", "--json"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out)["results"][0]
+    root = ET.parse(res["files"]["body_xml"]).getroot()
+    assert root.find(".//flexcomp/contact").get("priority") == "2"
+    assert any(t.get("name", "").startswith("nvmg_elastic3d_") and t.get("data") == "1"
+               for t in root.iter("text"))  # the request load_model carries out
+    model = load_model(res["files"]["body_xml"])
+    assert int(model.flex_priority[0]) == 2
+    if hasattr(model, "flex_elastic3d"):  # the compiled material, where this MuJoCo exposes it
+        assert int(model.flex_elastic3d[0]) == 1
+    plain = mujoco.MjModel.from_xml_path(res["files"]["body_xml"])
+    assert plain.nflex == 1
+    with pytest.raises(ConfigError, match="elastic3d|material"):
+        load_options(text="[material]\nelastic3d = 2\n").validate(check_device=False)

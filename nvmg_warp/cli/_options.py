@@ -18,7 +18,10 @@ from . import int_in
 #: flag dest -> FlexMaterial field (material and contact flags)
 _MATERIAL_FLAGS = {"young": "young", "poisson": "poisson", "density": "density", "mass": "mass",
                    "damping": "damping", "dof": "dof", "friction": "friction", "solref": "solref",
-                   "solimp": "solimp", "margin": "margin", "solmix": "solmix", "contact_radius": "radius"}
+                   "solimp": "solimp", "margin": "margin", "solmix": "solmix", "contact_radius": "radius",
+                   "contact_priority": "priority", "material_model": "elastic3d"}
+#: --material-model name -> FlexMaterial.elastic3d
+_MATERIAL_MODELS = {"svk": 0, "snh": 1}
 _PLACEMENT_FLAGS = {"origin": "origin", "pos": "pos", "euler": "euler", "quat": "quat"}
 _SIM_ONLY = tuple(_MATERIAL_FLAGS) + tuple(_PLACEMENT_FLAGS) + ("check_steps",)
 
@@ -83,8 +86,16 @@ def add_mesh_args(parser: argparse.ArgumentParser, *, batch: bool = True, steps_
     m.add_argument("--solimp", type=float, nargs=5, metavar=("D0", "D1", "WIDTH", "MID", "POWER"), default=None,
                    help="contact solimp (default: flat 0.9999, MuJoCo's maximum impedance)")
     m.add_argument("--margin", type=float, default=None, help="contact margin [m] (default 0)")
+    m.add_argument("--material-model", choices=tuple(_MATERIAL_MODELS), default=None,
+                   help="svk: Saint Venant-Kirchhoff (MJCF's, default); snh: Stable Neo-Hookean, no inverted tets "
+                        "in thin parts under a press, applied by nvmg_warp.export.mjcf.load_model (a plain "
+                        "MjModel.from_xml_path simulates svk; see README)")
+    m.add_argument("--contact-priority", type=int, default=None,
+                   help="flex contact priority (default 1: the body's solref/solimp and friction win against "
+                        "priority-0 geoms such as a floor or a finger)")
     m.add_argument("--solmix", type=float, default=None,
-                   help="weight of the body's contact settings against the other geom's (default 1000)")
+                   help="MuJoCo < 4.1 only (4.1 removed it): weight of the body's contact settings at equal "
+                        "priority (default: not written)")
     m.add_argument("--contact-radius", type=float, default=None, help="flex collision radius [m]")
     m.add_argument("--check-steps", type=int_in(0), default=None,
                    help="--for-sim: load the written scene in MuJoCo and step it N times as a check")
@@ -132,6 +143,8 @@ def options_from_args(args: argparse.Namespace, *, base: MeshOptions | None = No
         changes["deform"] = opts.deform.replace(steps=args.deform_steps)
     mat = {field: (tuple(getattr(args, k)) if isinstance(getattr(args, k), list) else getattr(args, k))
            for k, field in _MATERIAL_FLAGS.items() if given(k)}
+    if "elastic3d" in mat:
+        mat["elastic3d"] = _MATERIAL_MODELS[mat["elastic3d"]]
     if mat:
         try:
             changes["material"] = dataclasses.replace(opts.material, **mat)
