@@ -132,6 +132,24 @@ def keep_largest_component(occupancy: np.ndarray) -> np.ndarray:
     return lab == (1 + int(np.argmax(sizes)))
 
 
+def sample_generator(seed: int, index: int, attempt: int = 0):
+    """The CPU ``torch.Generator`` of draw ``attempt`` of sample ``index`` under ``seed``.
+
+    torch's CPU generator keeps only the low 32 bits of its seed, so the attempts must differ there:
+    the first draw keeps the seed ``seed * 1_000_003 + index`` (the samples every table was measured on),
+    each redraw takes 32 bits of a hash of ``(seed, index, attempt)``. (Until session 5 the redraws added
+    ``attempt << 40``, which torch dropped: every redraw repeated the first draw's noise, and with the
+    deterministic DPM sampler a redraw could never change the grid.)
+    """
+    import torch
+
+    if attempt == 0:
+        value = int(seed) * 1_000_003 + int(index)
+    else:
+        value = int(np.random.SeedSequence([int(seed), int(index), int(attempt)]).generate_state(1)[0])
+    return torch.Generator().manual_seed(value)
+
+
 def generate_voxels(
     category: str,
     n: int,
@@ -211,8 +229,7 @@ def generate_voxels(
 
     def draw(index: list[int], tries: list[int]) -> np.ndarray:
         count = len(index)
-        gens = [torch.Generator().manual_seed(int(seed) * 1_000_003 + i + k * (1 << 40))
-                for i, k in zip(index, tries)]
+        gens = [sample_generator(seed, i, k) for i, k in zip(index, tries)]
         y = torch.full((count,), label, dtype=torch.long) if class_count else None
         shape = (count, 1, r, r, r)
         mean = prior_mean[label].expand(count, 1, r, r, r) if prior and prior_mean is not None else None

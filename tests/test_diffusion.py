@@ -251,3 +251,19 @@ def test_generate_voxels_uses_the_checkpoint_prior_and_rejects_a_bad_one(tmp_pat
     save_checkpoint(bad, config=full, model_state=m.state_dict(), step=1, extra={"prior_mean": torch.zeros(2, 4, 4, 4)})
     with pytest.raises(CheckpointError, match="prior_mean"):
         generate_voxels("a", 1, weights=bad, **kw)
+
+
+def test_redraws_get_new_noise():
+    """Each redraw of a sample starts from new noise (torch's CPU generator keeps 32 bits of its seed: an
+    attempt counter above bit 32 repeated the first draw), and the first draw keeps its old seed."""
+    import torch
+
+    from nvmg_warp.generate import sample_generator
+
+    first = [torch.randn(8, generator=sample_generator(3, 7, k)) for k in range(8)]
+    for a in range(8):
+        for b in range(a):
+            assert not torch.equal(first[a], first[b]), (a, b)
+    old = torch.Generator().manual_seed(3 * 1_000_003 + 7)
+    assert torch.equal(first[0], torch.randn(8, generator=old))
+    assert not torch.equal(torch.randn(8, generator=sample_generator(3, 8, 1)), first[1])
