@@ -32,14 +32,10 @@ import warp as wp
 from .config import DeformConfig
 from .errors import ConfigError, InvalidMeshError, InvertedTetError
 from .kernels import batch as kb
-from .kernels import distortion, projection, smoothness, update
+from .kernels import projection, update
 from .optim import (
     _ADAM_BETA1,
     _ADAM_BETA2,
-    _SCHED_BIAS1,
-    _SCHED_BIAS2,
-    _SCHED_LR,
-    _SCHED_V0,
     _SCHED_W_PROJ,
     DeformProblem,
     DeformResult,
@@ -47,6 +43,7 @@ from .optim import (
     _step_seed,
     _template_arrays,
     problem_topology,
+    scheduled_terms_and_direction,
 )
 
 __all__ = ["BatchProblem", "batch_eligible", "deform_batch", "mesh_files_batch", "mesh_surfaces_batch"]
@@ -312,18 +309,7 @@ def _batch_loop(prob: BatchProblem, cfg: DeformConfig, seeds: Sequence[int], clo
                       inputs=[x, prob.surface_vertices, prob.targets, prob.noise, sched, k_sched, prob.shape_of_surface,
                               counter, _SCHED_W_PROJ, float(c.projection_eps)],
                       outputs=[prob.e["projection"], prob.grad], device=dev)
-        smoothness.launch_laplacian_edge_energy_grad(x, prob.off_v, prob.nb_v, c.weight_laplacian * c.laplacian_alpha,
-                                                     c.weight_edge, prob.e["laplacian_volume"], prob.e["edge_rows"],
-                                                     prob.grad)
-        prob.surface_terms(x, prob.grad, projection_term=False)
-        wp.launch(distortion.eval_tet_barrier_distortion_energy_grad_sched, dim=prob.tet_count,
-                  inputs=[x, prob.tets, prob.rest_inverse, sched, counter, _SCHED_V0, float(c.weight_orientation),
-                          float(c.weight_distortion)],
-                  outputs=[prob.e["orientation"], prob.e["distortion"], prob.grad], device=dev)
-        wp.launch(update.eval_adam_direction_sched, dim=prob.vertex_count,
-                  inputs=[prob.grad, sched, counter, _SCHED_LR, _SCHED_BIAS1, _SCHED_BIAS2, _ADAM_BETA1, _ADAM_BETA2,
-                          1e-8],
-                  outputs=[prob.m, prob.v, prob.direction], device=dev)
+        scheduled_terms_and_direction(prob, x, sched, counter, c, dev)
         if c.flip_guard:
             kb.launch_tet_step_bound_seg(x, prob.direction, prob.tets, prob.shape_of_tet, c.keep_fraction, 1.0,
                                          prob.alpha, det_floor=c.min_det_ratio)

@@ -778,18 +778,7 @@ def _scheduled_loop(prob: DeformProblem, cfg: DeformConfig, closest_point, first
                       inputs=[x, prob.surface_vertices, prob.targets, prob.noise, sched, counter, _SCHED_W_PROJ,
                               _SCHED_NOISE, float(c.projection_eps)],
                       outputs=[prob.e["projection"], prob.grad], device=dev)
-        smoothness.launch_laplacian_edge_energy_grad(x, prob.off_v, prob.nb_v, c.weight_laplacian * c.laplacian_alpha,
-                                                     c.weight_edge, prob.e["laplacian_volume"], prob.e["edge_rows"],
-                                                     prob.grad)
-        prob.surface_terms(x, prob.grad, projection_term=False)
-        wp.launch(distortion.eval_tet_barrier_distortion_energy_grad_sched, dim=prob.tet_count,
-                  inputs=[x, prob.tets, prob.rest_inverse, sched, counter, _SCHED_V0, float(c.weight_orientation),
-                          float(c.weight_distortion)],
-                  outputs=[prob.e["orientation"], prob.e["distortion"], prob.grad], device=dev)
-        wp.launch(update.eval_adam_direction_sched, dim=prob.vertex_count,
-                  inputs=[prob.grad, sched, counter, _SCHED_LR, _SCHED_BIAS1, _SCHED_BIAS2, _ADAM_BETA1, _ADAM_BETA2,
-                          1e-8],
-                  outputs=[prob.m, prob.v, prob.direction], device=dev)
+        scheduled_terms_and_direction(prob, x, sched, counter, c, dev)
         if c.flip_guard:
             barrier.launch_tet_step_bound(x, prob.direction, prob.tets, c.keep_fraction, 1.0, prob.alpha,
                                           det_floor=c.min_det_ratio)
@@ -816,6 +805,26 @@ def _scheduled_loop(prob: DeformProblem, cfg: DeformConfig, closest_point, first
     for _ in range(rest):
         wp.capture_launch(cap.graph)
     return "cuda-graph"
+
+
+def scheduled_terms_and_direction(prob, x, sched, counter, c, dev) -> None:
+    """The device-scheduled step's shared middle, for one shape or a concatenated batch.
+
+    Smoothness, surface terms, barrier + distortion into ``prob.grad``, then the Adam direction into
+    ``prob.direction``.
+    """
+    smoothness.launch_laplacian_edge_energy_grad(x, prob.off_v, prob.nb_v, c.weight_laplacian * c.laplacian_alpha,
+                                                 c.weight_edge, prob.e["laplacian_volume"], prob.e["edge_rows"],
+                                                 prob.grad)
+    prob.surface_terms(x, prob.grad, projection_term=False)
+    wp.launch(distortion.eval_tet_barrier_distortion_energy_grad_sched, dim=prob.tet_count,
+              inputs=[x, prob.tets, prob.rest_inverse, sched, counter, _SCHED_V0, float(c.weight_orientation),
+                      float(c.weight_distortion)],
+              outputs=[prob.e["orientation"], prob.e["distortion"], prob.grad], device=dev)
+    wp.launch(update.eval_adam_direction_sched, dim=prob.vertex_count,
+              inputs=[prob.grad, sched, counter, _SCHED_LR, _SCHED_BIAS1, _SCHED_BIAS2, _ADAM_BETA1, _ADAM_BETA2,
+                      1e-8],
+              outputs=[prob.m, prob.v, prob.direction], device=dev)
 
 
 def _host_targets(prob, closest_point, *, relaxed: bool) -> None:
