@@ -41,7 +41,32 @@ def vertex_normals(points: np.ndarray, faces: np.ndarray, rows: np.ndarray) -> n
     return _unit(vn[np.asarray(rows, dtype=np.int64)])
 
 
-class QEFTargets:
+class ReleasableRows:
+    """Targets whose rows can fall back to the plain closest point (``plain`` (rows,) bool, ``None``: none).
+
+    The host needs ``surface_faces`` (F, 3) rows into the targets' rows (or ``None``), ``rows`` and a cached
+    ``_last`` result to drop.
+    """
+
+    def release(self, faces_rows: np.ndarray) -> int:
+        """Give the vertices of the surface triangles ``faces_rows`` (k,) and their neighbours the plain closest point.
+
+        Returns the number of rows newly released (the cached targets are dropped).
+        """
+        if self.surface_faces is None:
+            return 0
+        if self.plain is None:
+            self.plain = np.zeros(self.rows, dtype=bool)
+        bad = np.unique(self.surface_faces[np.asarray(faces_rows, dtype=np.int64)])
+        ring = np.isin(self.surface_faces, bad).any(axis=1)
+        rows = np.unique(self.surface_faces[ring])
+        new = int((~self.plain[rows]).sum())
+        self.plain[rows] = True
+        self._last = None
+        return new
+
+
+class QEFTargets(ReleasableRows):
     """Targets ``(S, 3) -> (S, 3)`` of a template's surface vertices by the input's tangent planes.
 
     Call :meth:`bind` with the template (its surface faces give the vertex normals of the points the
@@ -171,19 +196,3 @@ class QEFTargets:
             move[self.plain] = 0.0  # released rows (a fold): the plain closest point
         return c + move
 
-    def release(self, faces_rows: np.ndarray) -> int:
-        """Give the vertices of the surface triangles ``faces_rows`` (k,) and their neighbours the plain closest point.
-
-        Returns the number of rows newly released (the cached targets are dropped).
-        """
-        if self.surface_faces is None:
-            return 0
-        if self.plain is None:
-            self.plain = np.zeros(self.rows, dtype=bool)
-        bad = np.unique(self.surface_faces[np.asarray(faces_rows, dtype=np.int64)])
-        ring = np.isin(self.surface_faces, bad).any(axis=1)
-        rows = np.unique(self.surface_faces[ring])
-        new = int((~self.plain[rows]).sum())
-        self.plain[rows] = True
-        self._last = None
-        return new

@@ -25,6 +25,7 @@ import numpy as np
 import warp as wp
 
 from ._warp import init_warp
+from .features import ReleasableRows
 
 
 @wp.kernel
@@ -224,7 +225,7 @@ def surface_rows(template) -> np.ndarray:
     return row[np.asarray(template.surface_faces, dtype=np.int64)]
 
 
-class LSTargets:
+class LSTargets(ReleasableRows):
     """:class:`LSFit` as a ``closest_point`` callable of ``nvmg_warp.optim.deform`` (host path).
 
     Each call solves the least-squares places of the surface vertices at the given positions (the
@@ -274,19 +275,3 @@ class LSTargets:
         self.solves += 1
         return out.copy()
 
-    def release(self, faces_rows: np.ndarray) -> int:
-        """The vertices of the surface triangles ``faces_rows`` and their neighbours take the plain closest point.
-
-        Returns the number of rows newly released.
-        """
-        if self.surface_faces is None:
-            return 0
-        if self.plain is None:
-            self.plain = np.zeros(self.rows, dtype=bool)
-        bad = np.unique(self.surface_faces[np.asarray(faces_rows, dtype=np.int64)])
-        ring = np.isin(self.surface_faces, bad).any(axis=1)
-        rows = np.unique(self.surface_faces[ring])
-        new = int((~self.plain[rows]).sum())
-        self.plain[rows] = True
-        self._last = None
-        return new
