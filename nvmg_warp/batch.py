@@ -588,8 +588,7 @@ def batch_eligible(path, opts, *, require_cuda: bool = True) -> bool:
 def _finish_item(path: str, outdir: str, opts, res, wall: float, job: dict) -> dict:
     """Quality report, frame and files of one batched result: the tail of :func:`nvmg_warp.jobs.mesh_job`."""
     from .export.bundle import write_mesh_outputs
-    from .mesh import TetMesh
-    from .pipeline import frame_transform
+    from .jobs import framed_mesh, job_summary
     from .quality import quality_report
 
     t0 = time.perf_counter()
@@ -599,23 +598,14 @@ def _finish_item(path: str, outdir: str, opts, res, wall: float, job: dict) -> d
     rep.extra["timings"] = dict(res.timings)
     rep.extra["resolution"] = list(template.grid.resolution)
     info = {"resolution": int(max(template.grid.occupancy.shape))}
-    a, b = frame_transform(mesh.points, opts, sim=False)
-    if not (np.array_equal(a, np.eye(3)) and not b.any()):
-        mesh = TetMesh(mesh.points @ a.T + b, mesh.tets, mesh.surface_faces)
-        mesh.validate()
+    mesh, frame = framed_mesh(mesh, opts)
     report = rep.to_dict()
-    frame = np.eye(4)
-    frame[:3, :3], frame[:3, 3] = a, b
     wall = wall + time.perf_counter() - t0
     report.update(frame=frame.tolist(), input=str(path), wall_time_s=wall, **info)
     name = Path(path).stem
     files = write_mesh_outputs(mesh, report, outdir, name, formats=opts.formats or ("vtu",), job=job)
-    return {"input": str(path), "name": name, "tet_count": mesh.tet_count, "target_tets": opts.target_tets,
-            "files": {k: str(v) for k, v in files.items()}, "wall_time_s": report["wall_time_s"],
-            "inverted_tets": report["inverted_tets"], "chamfer": report["chamfer"],
-            "tet_aspect_ratio_max": report["tet_aspect_ratio"]["max"],
-            "dihedral_min_deg": report["dihedral_deg"]["min"],
-            "tri_aspect_ratio_mean": report["tri_aspect_ratio"]["mean"], "batch_size": res.timings.get("batch_size")}
+    return job_summary(path, name, mesh.tet_count, opts.target_tets, files, report["wall_time_s"], report,
+                       batch_size=res.timings.get("batch_size"))
 
 
 def _finish_job(args) -> tuple[str, object]:

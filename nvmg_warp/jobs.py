@@ -111,8 +111,7 @@ def mesh_job(path: str | os.PathLike, outdir: str | os.PathLike, opts: MeshOptio
     else the tet mesh in ``opts.formats`` (default vtu) and the quality report.
     """
     from .export.bundle import write_mesh_outputs, write_sim_outputs
-    from .mesh import TetMesh
-    from .pipeline import frame_transform, generate_sim_body, load_source, mesh_source
+    from .pipeline import generate_sim_body, load_source, mesh_source
 
     path, outdir = Path(path), Path(outdir)
     t0 = time.perf_counter()
@@ -123,30 +122,43 @@ def mesh_job(path: str | os.PathLike, outdir: str | os.PathLike, opts: MeshOptio
     if opts.for_sim:
         body = generate_sim_body(src, opts, name=name, callback=callback)
         files = write_sim_outputs(body, outdir, name, formats=opts.formats, check_steps=opts.check_steps, job=job)
-        q = body.quality
-        return {"input": str(path), "name": name, "tet_count": body.tet_count,
-                "target_tets": body.meta.get("target_tets"),
-                "files": {k: str(v) for k, v in files.items()}, "wall_time_s": time.perf_counter() - t0,
-                "inverted_tets": q.get("inverted_tets"), "chamfer": q.get("chamfer"),
-                "tet_aspect_ratio_max": q["tet_aspect_ratio"]["max"], "dihedral_min_deg": q["dihedral_deg"]["min"],
-                "tri_aspect_ratio_mean": q["tri_aspect_ratio"]["mean"], "mass_kg": body.mass}
+        return job_summary(path, name, body.tet_count, body.meta.get("target_tets"), files,
+                           time.perf_counter() - t0, body.quality, mass_kg=body.mass)
     res, _, info = mesh_source(src, opts, target=opts.target_tets, deform=True, quality=True, callback=callback)
-    a, b = frame_transform(res.mesh.points, opts, sim=False)
-    mesh = res.mesh
-    if not (np.array_equal(a, np.eye(3)) and not b.any()):
-        mesh = TetMesh(res.mesh.points @ a.T + b, res.mesh.tets, res.mesh.surface_faces)
-        mesh.validate()
+    mesh, frame = framed_mesh(res.mesh, opts)
     report = res.report.to_dict()
-    frame = np.eye(4)
-    frame[:3, :3], frame[:3, 3] = a, b
     report.update(frame=frame.tolist(), input=str(path), wall_time_s=time.perf_counter() - t0, **info)
     files = write_mesh_outputs(mesh, report, outdir, name, formats=opts.formats or ("vtu",), job=job)
-    return {"input": str(path), "name": name, "tet_count": mesh.tet_count, "target_tets": opts.target_tets,
-            "files": {k: str(v) for k, v in files.items()}, "wall_time_s": report["wall_time_s"],
-            "inverted_tets": report["inverted_tets"], "chamfer": report["chamfer"],
-            "tet_aspect_ratio_max": report["tet_aspect_ratio"]["max"],
-            "dihedral_min_deg": report["dihedral_deg"]["min"],
-            "tri_aspect_ratio_mean": report["tri_aspect_ratio"]["mean"]}
+    return job_summary(path, name, mesh.tet_count, opts.target_tets, files, report["wall_time_s"], report)
+
+
+def framed_mesh(mesh, opts: MeshOptions):
+    """``mesh`` mapped into the output frame of a plain (not ``for_sim``) run, and that map as a 4x4 matrix.
+
+    Returns:
+        ``(TetMesh, frame (4, 4) float64)``; the mesh itself when the map is the identity.
+    """
+    from .mesh import TetMesh
+    from .pipeline import frame_transform
+
+    a, b = frame_transform(mesh.points, opts, sim=False)
+    if not (np.array_equal(a, np.eye(3)) and not b.any()):
+        mesh = TetMesh(mesh.points @ a.T + b, mesh.tets, mesh.surface_faces)
+        mesh.validate()
+    frame = np.eye(4)
+    frame[:3, :3], frame[:3, 3] = a, b
+    return mesh, frame
+
+
+def job_summary(path, name: str, tet_count: int, target_tets, files: dict, wall: float, quality: dict,
+                **extra) -> dict:
+    """The one-line summary of a finished item (what ``mesh --json`` lists and batch reruns compare)."""
+    return {"input": str(path), "name": name, "tet_count": tet_count, "target_tets": target_tets,
+            "files": {k: str(v) for k, v in files.items()}, "wall_time_s": wall,
+            "inverted_tets": quality.get("inverted_tets"), "chamfer": quality.get("chamfer"),
+            "tet_aspect_ratio_max": quality["tet_aspect_ratio"]["max"],
+            "dihedral_min_deg": quality["dihedral_deg"]["min"],
+            "tri_aspect_ratio_mean": quality["tri_aspect_ratio"]["mean"], **extra}
 
 
 def _batch_item(path: str, outdir: str, opts: MeshOptions) -> tuple[str, object]:
