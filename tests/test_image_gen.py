@@ -20,7 +20,9 @@ def test_mujoco_offscreen_render_is_a_real_picture():
     assert np.abs(imgs[0].astype(int) - imgs[1]).mean() > 1  # two different random views
     # batching shapes into one OpenGL context gives the same pictures
     batch, _ = render_shapes([("table", 1), ("chair", 5)], 2, size=64)
-    assert np.array_equal(batch[2:], imgs)
+    # (Mesa's rasterizer may round a handful of edge pixels by one level differently between contexts)
+    diff = np.abs(batch[2:].astype(int) - imgs)
+    assert diff.max() <= 2 and (diff > 0).mean() < 1e-3, (diff.max(), (diff > 0).mean())
 
 
 def test_resnet18_topology():
