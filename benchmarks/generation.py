@@ -122,7 +122,8 @@ def run_class(cat: str, args, cache: str, watch: Stopwatch) -> dict:
     from nvmg_warp.metrics import shapes
 
     out: dict = {}
-    grids = _grids(cat, args, watch)
+    # the ceiling and floor rows use held-out shapes only: sample the model only for the rows that need it
+    grids = _grids(cat, args, watch) if {"vox", "nvmg"} & set(args.rows) else None
     refs_n = args.n
     kw = {"points": args.points, "seed": args.seed, "workers": args.workers, "cache_dir": cache}
     t = time.perf_counter()
