@@ -43,6 +43,7 @@ from .optim import (
     _step_seed,
     _template_arrays,
     problem_topology,
+    run_scheduled_steps,
     scheduled_terms_and_direction,
 )
 
@@ -319,25 +320,7 @@ def _batch_loop(prob: BatchProblem, cfg: DeformConfig, seeds: Sequence[int], clo
         wp.copy(x, prob.x_trial)
         wp.launch(update.eval_advance_step, dim=1, inputs=[], outputs=[counter], device=dev)
 
-    if not steps:
-        return "scheduled"
-    one_step(False)
-    rest = len(steps) - 1
-    if not capture or rest == 0:
-        for _ in range(rest):
-            one_step(True)
-        return "scheduled"
-    try:
-        with wp.ScopedCapture(device=dev) as cap:
-            one_step(True)
-    except Exception:  # pragma: no cover - nothing here reads back to the host
-        wp.synchronize_device(dev)
-        for _ in range(rest):
-            one_step(True)
-        return "scheduled"
-    for _ in range(rest):
-        wp.capture_launch(cap.graph)
-    return "cuda-graph"
+    return run_scheduled_steps(one_step, len(steps), capture=capture, device=dev)
 
 
 def _snap(prob: BatchProblem, templates, closest, cfg: DeformConfig) -> list:

@@ -788,17 +788,28 @@ def _scheduled_loop(prob: DeformProblem, cfg: DeformConfig, closest_point, first
         wp.copy(x, prob.x_trial)
         wp.launch(update.eval_advance_step, dim=1, inputs=[], outputs=[counter], device=dev)
 
+    return run_scheduled_steps(one_step, len(steps), capture=capture, device=dev)
+
+
+def run_scheduled_steps(one_step, count: int, *, capture: bool, device) -> str:
+    """Run ``count`` device-scheduled steps (one shape's or a batch's).
+
+    ``one_step(False)`` first (it may compile and set up), then the rest replayed from one CUDA-graph capture
+    when ``capture`` (else, or if capture fails, launched directly).  Returns ``"cuda-graph"`` or ``"scheduled"``.
+    """
+    if count <= 0:
+        return "scheduled"
     one_step(False)
-    rest = len(steps) - 1
+    rest = count - 1
     if not capture or rest == 0:
         for _ in range(rest):
             one_step(True)
         return "scheduled"
     try:
-        with wp.ScopedCapture(device=dev) as cap:
+        with wp.ScopedCapture(device=device) as cap:
             one_step(True)
     except Exception:  # a launch that cannot be captured (host work in the targets): run the steps directly
-        wp.synchronize_device(dev)
+        wp.synchronize_device(device)
         for _ in range(rest):
             one_step(True)
         return "scheduled"
