@@ -77,6 +77,21 @@ def det_cubic(e1: wp.vec3, e2: wp.vec3, e3: wp.vec3, f1: wp.vec3, f2: wp.vec3, f
 
 
 @wp.func
+def tet_det_cubic(points: wp.array[wp.vec3], direction: wp.array[wp.vec3], tets: wp.array2d[wp.int32], t: int):
+    """:func:`det_cubic` of tet ``t`` moving along ``points + s * direction``: ``(c0, c1, c2, c3)``."""
+    i0 = tets[t, 0]
+    a = points[i0]
+    pa = direction[i0]
+    e1 = points[tets[t, 1]] - a
+    e2 = points[tets[t, 2]] - a
+    e3 = points[tets[t, 3]] - a
+    f1 = direction[tets[t, 1]] - pa
+    f2 = direction[tets[t, 2]] - pa
+    f3 = direction[tets[t, 3]] - pa
+    return det_cubic(e1, e2, e3, f1, f2, f3)
+
+
+@wp.func
 def cubic_lower_root(c0: float, c1: float, c2: float, c3: float, target: float, alpha_max: float):
     """Largest step ``t`` in ``[0, alpha_max]`` with ``c0 + c1 t - |c2| t^2 - |c3| t^3 >= target`` on all of [0, t].
 

@@ -16,6 +16,7 @@ from ._tet import (
     orientation_barrier,
     orientation_barrier_deriv,
     tet_det,
+    tet_det_cubic,
     tet_det_grad_b,
     tet_det_grad_c,
     tet_det_grad_d,
@@ -153,16 +154,7 @@ def eval_tet_step_bound(
     scalar (``wp.atomic_min``), so contention is small.  A tet already at ``det <= 0`` forces 0.
     """
     t = wp.tid()
-    i0 = tets[t, 0]
-    a = points[i0]
-    pa = direction[i0]
-    e1 = points[tets[t, 1]] - a
-    e2 = points[tets[t, 2]] - a
-    e3 = points[tets[t, 3]] - a
-    f1 = direction[tets[t, 1]] - pa
-    f2 = direction[tets[t, 2]] - pa
-    f3 = direction[tets[t, 3]] - pa
-    c0, c1, c2, c3 = det_cubic(e1, e2, e3, f1, f2, f3)
+    c0, c1, c2, c3 = tet_det_cubic(points, direction, tets, t)
     if c0 <= 0.0:
         wp.atomic_min(alpha_out, slot, 0.0)
         return

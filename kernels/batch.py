@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from ._tet import cubic_lower_root, det_cubic
+from ._tet import cubic_lower_root, tet_det_cubic
 from .projection import projection_element
 
 wp.set_module_options({"enable_backward": False})
@@ -33,16 +33,7 @@ def eval_tet_step_bound_seg(
 ):
     """:func:`nvmg_warp.kernels.barrier.eval_tet_step_bound` into ``alpha_out[shape_of_tet[t]]`` (one bound a shape)."""
     t = wp.tid()
-    i0 = tets[t, 0]
-    a = points[i0]
-    pa = direction[i0]
-    e1 = points[tets[t, 1]] - a
-    e2 = points[tets[t, 2]] - a
-    e3 = points[tets[t, 3]] - a
-    f1 = direction[tets[t, 1]] - pa
-    f2 = direction[tets[t, 2]] - pa
-    f3 = direction[tets[t, 3]] - pa
-    c0, c1, c2, c3 = det_cubic(e1, e2, e3, f1, f2, f3)
+    c0, c1, c2, c3 = tet_det_cubic(points, direction, tets, t)
     b = shape_of_tet[t]
     if c0 <= 0.0:
         wp.atomic_min(alpha_out, b, 0.0)
