@@ -630,22 +630,17 @@ def mesh_files_batch(inputs: Sequence, outdir, opts, *, batch_size: int = 64, wo
     """
     import os
 
-    from .jobs import _batch_item, is_done, job_record
+    from .jobs import _batch_item, job_record, split_done
     from .pipeline import load_source
 
     outdir = Path(outdir)
     if workers is None:
         workers = max(0, min(8, (os.cpu_count() or 1) - 1))
-    summaries, failures, todo = [], [], []
     for p in map(Path, inputs):
         if not batch_eligible(p, opts, require_cuda=require_cuda):
             raise ConfigError(f"{p}: not a batchable job (surface, --no-fit, no tet budget, CUDA device)")
-        if not opts.force and is_done(p, outdir, opts):
-            summaries.append({"input": str(p), "name": p.stem, "skipped": True})
-            if progress:
-                progress()
-        else:
-            todo.append(p)
+    summaries, todo = split_done(inputs, outdir, opts, progress)
+    failures = []
     pool = _process_pool(workers) if workers > 0 else None
     pending = []
 

@@ -174,6 +174,22 @@ def _batch_item(path: str, outdir: str, opts: MeshOptions) -> tuple[str, object]
         return "error", f"{type(exc).__name__}: {exc}"
 
 
+def split_done(inputs, outdir: Path, opts: MeshOptions, progress=None) -> tuple[list, list]:
+    """``(summaries of the items whose outputs are current ("skipped"), the inputs still to do)``.
+
+    Nothing is skipped under ``opts.force``; ``progress()`` is called once per skipped item.
+    """
+    summaries, todo = [], []
+    for p in map(Path, inputs):
+        if not opts.force and is_done(p, outdir, opts):
+            summaries.append({"input": str(p), "name": p.stem, "skipped": True})
+            if progress:
+                progress()
+        else:
+            todo.append(p)
+    return summaries, todo
+
+
 def run_batch(inputs: list[Path], outdir: str | os.PathLike, opts: MeshOptions, *, progress=None) -> tuple[list, list]:
     """Mesh many inputs on local processes or a Dask cluster; failed items are retried once.
 
@@ -195,14 +211,8 @@ def run_batch(inputs: list[Path], outdir: str | os.PathLike, opts: MeshOptions, 
         s2, f2 = run_batch(rest, outdir, opts, progress=progress) if rest else ([], [])
         return sorted(s1 + s2, key=lambda s: s["input"]), f1 + f2
     outdir = Path(outdir)
-    todo, summaries, failures = [], [], []
-    for p in inputs:
-        if not opts.force and is_done(p, outdir, opts):
-            summaries.append({"input": str(p), "name": p.stem, "skipped": True})
-            if progress:
-                progress()
-        else:
-            todo.append(p)
+    summaries, todo = split_done(inputs, outdir, opts, progress)
+    failures = []
     workers = opts.workers if opts.workers is not None else max(1, min(len(todo), os.cpu_count() or 1))
     with Runner(workers=workers, scheduler=opts.scheduler) as runner:
         for attempt in (1, 2):
