@@ -88,6 +88,8 @@ def main():
                          "DDPM, with and without the prior start) on this many grids per class -> study.json, "
                          "study_grids.npz")
     ap.add_argument("--ddpm-per-class", type=int, default=10, help="--study-per-class: grids per class for DDPM-1000")
+    ap.add_argument("--study-names", default=None,
+                    help="--study-per-class: comma list of STUDY / DDPM_STUDY names to run (default: all)")
     a = ap.parse_args()
     global UNET, PAPER
     n_ddim, n_ddpm = (1, 1) if a.tiny else (16, 8)
@@ -221,7 +223,7 @@ def continue_main(a, cfg, tp, channels_last, train, val, vsub, classes, work, ou
     try:
         if a.study_per_class:
             val_loss(work, val, summary)
-            sampler_study(out, classes, a.study_per_class, a.ddpm_per_class, summary)
+            sampler_study(out, classes, a.study_per_class, a.ddpm_per_class, summary, names=a.study_names)
         else:
             evaluate(work, val, channels_last, n_ddim, n_ddpm, summary, out, names=("main",))
             sample_eval(out, classes, a.eval_per_class, summary)
@@ -267,7 +269,7 @@ def _plausible_many(grids):
     return [(bool(is_plausible(g)), grid_plausibility(g)) for g in grids]
 
 
-def sampler_study(out, classes, per_class, ddpm_per_class, summary):
+def sampler_study(out, classes, per_class, ddpm_per_class, summary, names=None):
     """Plausibility without redraws and GPU time per shape of each sampler, through generate_voxels."""
     from concurrent.futures import ProcessPoolExecutor
 
@@ -288,9 +290,10 @@ def sampler_study(out, classes, per_class, ddpm_per_class, summary):
     study, packed = {}, {}
     pool = ProcessPoolExecutor(max(1, min(16, os.cpu_count() or 1)))
     try:
+        wanted = set(names.split(",")) if names else None
         for name, kw in list(STUDY.items()) + list(DDPM_STUDY.items()):
             n = ddpm_per_class if name in DDPM_STUDY else per_class
-            if n < 1:
+            if n < 1 or (wanted is not None and name not in wanted):
                 continue
             grids, t_total = [], 0.0
             for cat in classes:
