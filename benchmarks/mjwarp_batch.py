@@ -157,11 +157,16 @@ def batched_rate(mjm, mjw, wp, args, ncon: int, c_rate: float) -> list[dict]:
             wp.synchronize()
             dt = time.perf_counter() - t0
             q = d.qpos.numpy()
-            z = d.flexvert_xpos.numpy()[..., 2] if hasattr(d, "flexvert_xpos") else None
+            xw = d.flexvert_xpos.numpy()
+            z = xw[..., 2]
+            tets = mjm.flex_elem.reshape(-1, 4)[: int(mjm.flex_elemnum[0])] + int(mjm.flex_vertadr[0])
+            sign = np.sign(np.median(_tet_dets(mjd.flexvert_xpos, tets)))
+            inverted = int(sum((sign * _tet_dets(x, tets) <= 0).sum() for x in xw))
             row = {"engine": "MuJoCo Warp", "worlds": n, "steps_per_s": args.steps / dt,
                    "world_steps_per_s": n * args.steps / dt, "speedup_vs_c": n * args.steps / dt / c_rate,
                    "finite": bool(np.isfinite(q).all()),
-                   "min_vertex_z": float(z.min()) if z is not None else None}
+                   "min_vertex_z": float(z.min()), "inverted_tets_all_worlds": inverted,
+                   "simulated_s": args.steps * float(mjm.opt.timestep) + 2 * float(mjm.opt.timestep)}
         except Exception as exc:  # noqa: BLE001 - record the failure, try the next size
             row = {"engine": "MuJoCo Warp", "worlds": n, "error": f"{type(exc).__name__}: {exc}"[:300]}
         rows.append(row)
