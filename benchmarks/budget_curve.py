@@ -4,6 +4,7 @@ Run::
 
     nice python benchmarks/budget_curve.py [--budgets 1000,3000,10000,30000] [--meshes N | --all]
         [--peers nvmg,ftetwild,tetgen] [--timeout 300] [--out budget.json] [--report budget.json] [--no-ls]
+        [--peer-python /work/venvs/peers/bin/python]
 
 Meshes: the real-mesh corpus of ``benchmarks/corpus.py`` (package assets and CAD parts; see
 /work/notes/CORPUS.md); by default the first ``--meshes 30`` of it in a fixed order that mixes
@@ -226,7 +227,8 @@ def run_ours(v, f, target) -> dict:
 def run_peer(peer, mesh, target, history, args) -> dict:
     with tempfile.TemporaryDirectory() as d:
         res_path = os.path.join(d, "r.json")
-        cmd = [sys.executable, os.path.abspath(__file__), "--worker", peer, "--mesh", mesh, "--result", res_path,
+        cmd = [args.peer_python or sys.executable, os.path.abspath(__file__), "--worker", peer, "--mesh", mesh,
+               "--result", res_path,
                "--budget", str(target), "--tolerance", str(args.tolerance), "--threads", str(args.threads),
                "--history", json.dumps(history), "--deadline", str(0.8 * args.timeout)]
         timed_out = False
@@ -407,6 +409,10 @@ def main(argv=None) -> int:
     ap.add_argument("--no-ls", action="store_true",
                     help="ours without the close fit's least-squares stage (targets.fit_surface(ls=None)): the "
                          "mesher before it, for a before/after curve")
+    ap.add_argument("--peer-python", default=os.environ.get("NVMG_PEER_PYTHON"),
+                    help="interpreter of the peer workers (a venv with numpy, trimesh, pytetwild, tetgen: "
+                         "python3 -m venv /work/venvs/peers && pip install pytetwild tetgen trimesh); default "
+                         "$NVMG_PEER_PYTHON, else this one")
     ap.add_argument("--worker", choices=list(WORKERS), help=argparse.SUPPRESS)
     ap.add_argument("--mesh", help=argparse.SUPPRESS)
     ap.add_argument("--result", help=argparse.SUPPRESS)

@@ -6,7 +6,8 @@ before the pipeline wires them.  Prints one row per mesh and the median and wors
 
     python benchmarks/fidelity.py [--meshes DIR_OR_FILES ...] [--cad] [--corpus] [--only NAME ...]
         [--resolution 32] [--targets closest|flat|feature|fit] [--thin] [--set key=value ...]
-        [--qef key=value ... | --no-qef] [--ls key=value ... | --no-ls] [--trim 0|1|auto] [--diag] [--json out.json]
+        [--qef key=value ... | --no-qef] [--ls key=value ... | --no-ls] [--trim 0|1|auto]
+        [--trim-select main|final] [--diag] [--json out.json]
 
 With ``--targets fit`` the whole close-fit stage runs (``targets.fit_surface``); ``--no-qef`` turns its
 tangent-plane (QEF) stage off, ``--qef`` sets that stage's arguments (``targets.qef_stage``: steps,
@@ -292,6 +293,9 @@ def main(argv=None) -> int:
                     help="with --targets fit: least-squares stage arguments key=value (targets.ls_stage)")
     ap.add_argument("--no-ls", action="store_true", help="with --targets fit: no least-squares stage")
     ap.add_argument("--trim", default=None, help="with --targets fit: fit_surface(trim=...) (0/1/auto)")
+    ap.add_argument("--trim-select", choices=("main", "final"), default=None,
+                    help="with --trim auto: choose after the main deformations (default) or after the whole fits "
+                         "(targets.TRIM_SELECT; session 5: final)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
@@ -307,6 +311,10 @@ def main(argv=None) -> int:
 
     if args.trim is not None:
         FIT_ARGS["trim"] = "auto" if args.trim == "auto" else bool(int(args.trim))
+    if args.trim_select is not None:
+        import nvmg_warp.targets as targets_mod
+
+        targets_mod.TRIM_SELECT = args.trim_select
     if args.no_qef:
         FIT_ARGS["qef"] = None
     elif args.qef is not None:

@@ -4,6 +4,7 @@ Run::
 
     nice python benchmarks/process_speed.py [--meshes 24] [--resolution 32] [--repeat 2]
                                             [--side ours|ftetwild|both] [--out run.json]
+                                            [--baseline-tree DIR] [--bytecode DIR] [--mesh-args '--trim off']
     python benchmarks/process_speed.py --report before.json [after.json] [--peer ftetwild.json]
     python benchmarks/process_speed.py --memory 32,64,128 [--meshes 5]   # peak RSS per resolution
 
@@ -77,12 +78,33 @@ _ENTRY = ("import os, sys, time\nfrom nvmg_warp.cli import main\nrc = main(sys.a
           "open(os.environ['NVMG_BENCH_MAIN_CPU'], 'w').write(repr(time.thread_time()))\nsys.exit(rc)\n")
 
 
-def ours_once(path: str, resolution: int, timeout: float, *, importtime: bool = False) -> dict:
+#: Extra environment of every timed process (``--tree`` / ``--bytecode`` of :func:`main`).
+CHILD_ENV: dict = {}
+
+
+def child_env(tree: str | None = None, bytecode: str | None = None) -> dict:
+    """The environment of a timed ``nvmg-warp`` process: ``os.environ`` + :data:`CHILD_ENV`, and with ``tree``
+    the package imported from that source tree (``PYTHONPATH``); with ``bytecode`` (a folder) the bytecode
+    cache kept there (``PYTHONPYCACHEPREFIX``, ``PYTHONDONTWRITEBYTECODE`` dropped): a user's install has
+    its ``.pyc`` files, a process run with ``PYTHONDONTWRITEBYTECODE=1`` recompiles every module it imports."""
+    env = {**os.environ, **CHILD_ENV}
+    if tree:
+        env["PYTHONPATH"] = os.pathsep.join([str(tree)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    if bytecode:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        env["PYTHONPYCACHEPREFIX"] = str(bytecode)
+    return env
+
+
+def ours_once(path: str, resolution: int, timeout: float, *, importtime: bool = False, env: dict | None = None,
+              args: tuple = ()) -> dict:
     with tempfile.TemporaryDirectory() as d, tempfile.TemporaryDirectory() as scratch:
         main_cpu = os.path.join(scratch, "main_cpu")
         cmd = [sys.executable] + (["-X", "importtime"] if importtime else []) + \
-              ["-c", _ENTRY, "mesh", path, "-o", d, "--resolution", str(resolution), "--quiet", "--device", "cpu"]
-        r = timed_process(cmd, timeout, env={**os.environ, "NVMG_BENCH_MAIN_CPU": main_cpu})
+              ["-c", _ENTRY, "mesh", path, "-o", d, "--resolution", str(resolution), "--quiet", "--device", "cpu"] + \
+              list(args)
+        r = timed_process(cmd, timeout, env={**(env if env is not None else child_env()),
+                                             "NVMG_BENCH_MAIN_CPU": main_cpu})
         if os.path.exists(main_cpu):
             r["main_cpu_s"] = float(Path(main_cpu).read_text())
         if importtime:
@@ -229,6 +251,23 @@ def peer_table(run: dict, peer: dict, label: str) -> str:
     return "\n".join(out)
 
 
+def paired_table(run: dict) -> str:
+    """Baseline tree vs this one, mesh by mesh (``--baseline-tree``): process CPU, main-thread CPU, and ratios."""
+    rows = [r for r in run["rows"] if r.get("ours", {}).get("ok") and r.get("baseline", {}).get("ok")]
+    if not rows:
+        return "(no paired rows)"
+    out = ["| | meshes | baseline process CPU [s] median / worst | this tree | ratio median (this / baseline) | "
+           "baseline main-thread CPU [s] | this tree |", "|---|---|---|---|---|---|---|"]
+    b = np.array([r["baseline"]["cpu_s"] for r in rows])
+    o = np.array([r["ours"]["cpu_s"] for r in rows])
+    bm = np.array([r["baseline"].get("main_cpu_s", np.nan) for r in rows], dtype=float)
+    om = np.array([r["ours"].get("main_cpu_s", np.nan) for r in rows], dtype=float)
+    out.append(f"| paired | {len(rows)} | {np.median(b):.2f} / {b.max():.2f} | {np.median(o):.2f} / {o.max():.2f} | "
+               f"{np.median(o / b):.3f} | {np.nanmedian(bm):.2f} / {np.nanmax(bm):.2f} | "
+               f"{np.nanmedian(om):.2f} / {np.nanmax(om):.2f} |")
+    return "\n".join(out)
+
+
 def memory_table(run: dict) -> str:
     out = ["| resolution | meshes | tets (median) | peak RSS median [MB] | peak RSS max [MB] | "
            "process CPU median [s] |",
@@ -260,7 +299,18 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None)
     ap.add_argument("--report", nargs="*", default=None, help="tables of earlier --out files (ours runs)")
     ap.add_argument("--peer", nargs="*", default=None, help="with --report: earlier --side ftetwild files (merged)")
+    ap.add_argument("--baseline-tree", default=None,
+                    help="a source tree (e.g. `git archive REV | tar -x -C DIR`) run alternately with this one, mesh "
+                         "by mesh, under the same load: rows get a 'baseline' run beside 'ours'")
+    ap.add_argument("--bytecode", default=None,
+                    help="a folder for the bytecode cache of the timed processes (PYTHONPYCACHEPREFIX; "
+                         "PYTHONDONTWRITEBYTECODE dropped): as an installed package runs")
+    ap.add_argument("--mesh-args", default="", help="extra `nvmg-warp mesh` arguments, e.g. '--trim off'")
     args = ap.parse_args(argv)
+    if args.bytecode:
+        CHILD_ENV.update({k: v for k, v in child_env(bytecode=args.bytecode).items() if k == "PYTHONPYCACHEPREFIX"})
+        os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+    extra = tuple(args.mesh_args.split())
     if args.report is not None:
         runs = {Path(p).stem: json.loads(Path(p).read_text()) for p in args.report}
         print(stage_table(runs))
@@ -300,17 +350,32 @@ def main(argv=None) -> int:
     for name, path in items:
         row = {"mesh": name, "faces": faces.get(name), "path": path}
         if args.side in ("ours", "both"):
-            row["ours"] = best_of([ours_once(path, args.resolution, args.timeout) for _ in range(args.repeat)])
+            runs, base = [], []
+            for k in range(args.repeat):
+                # alternate the order, so neither tree always runs first after the other's cache misses
+                order = ("ours", "baseline") if k % 2 == 0 else ("baseline", "ours")
+                for which in order:
+                    if which == "ours":
+                        runs.append(ours_once(path, args.resolution, args.timeout, args=extra))
+                    elif args.baseline_tree:
+                        base.append(ours_once(path, args.resolution, args.timeout, args=extra,
+                                              env=child_env(tree=args.baseline_tree)))
+            row["ours"] = best_of(runs)
+            if base:
+                row["baseline"] = best_of(base)
         if args.side in ("ftetwild", "both"):
             row["ftetwild"] = ftetwild_once(path, args.resolution, args.threads, args.timeout)
         meta["rows"].append(row)
         msg = "  ".join(f"{k} wall {row[k].get('wall_s', np.nan):6.2f} cpu {row[k].get('cpu_s', np.nan):6.2f}"
-                        f" {row[k].get('error', '')}" for k in ("ours", "ftetwild") if k in row)
+                        f" {row[k].get('error', '')}" for k in ("ours", "baseline", "ftetwild") if k in row)
         print(f"{name:30s} {msg}", file=sys.stderr, flush=True)
         save()
     save()
     if args.side in ("ours", "both"):
         print(stage_table({"run": meta}))
+        if args.baseline_tree:
+            print()
+            print(paired_table(meta))
     if args.side == "both":
         print(peer_table(meta, meta, "run"))
     return 0

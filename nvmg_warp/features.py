@@ -13,7 +13,7 @@ solved by a truncated eigen-decomposition around the vertex's closest point ``c`
 ``cutoff`` x the largest are dropped, so on a flat region the pull is point-to-plane and the vertex keeps
 its tangential place; two planes put it on their edge, three on their corner; the truncation is smooth,
 ``lam / (lam^2 + (cutoff top)^2)``, so the targets are continuous in the input).  The move from ``c`` is
-capped at ``max_move`` cells.  numpy + scipy's KD-tree + the Warp BVH; lengths in the input's units.
+capped at ``max_move`` cells.  numpy + a Warp hash grid (``kernels.knn``) + the Warp BVH; lengths in the input's units.
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ class QEFTargets(ReleasableRows):
         blend: Width [cells] around the bisector of two vertices where a sample is shared between them.
         refresh: Re-solve only when the points moved by more than this many cells (mean) since the
             last solve; otherwise the last targets are returned (a late optimisation step moves them by
-            hundredths of a cell, and a solve costs a KD-tree query of the whole sample).
+            hundredths of a cell, and a solve costs a nearest-vertex query of the whole sample).
     """
 
     def __init__(self, vertices, faces, *, cell_size: float, samples_per_vertex: int = 40, radius: float = 1.0,
@@ -144,7 +144,7 @@ class QEFTargets(ReleasableRows):
 
     def solve(self, x: np.ndarray, c: np.ndarray) -> np.ndarray:
         """QEF minimisers of the vertices at ``x`` (S, 3) with closest points ``c`` (S, 3) -> (S, 3)."""
-        from scipy.spatial import cKDTree
+        from .kernels.knn import nearest_within
 
         S = len(x)
         vn = vertex_normals(x, self.surface_faces, np.arange(S))
@@ -153,7 +153,7 @@ class QEFTargets(ReleasableRows):
         # near their bisector (within ``blend`` cells), with weights that fall off smoothly to 0 at the
         # radius and for vertices facing away: the targets are continuous in the vertex positions
         # (a hard assignment flips on round-off, and the fit then differs from frame to frame)
-        d, own = cKDTree(x).query(self.samples, k=2, distance_upper_bound=R)
+        d, own = nearest_within(x, self.samples, R, k=2)
         d2 = np.where(np.isfinite(d[:, 1]), d[:, 1], R)
         t = np.clip((d2 - d[:, 0]) / (self.blend * self.cell), 0.0, 1.0)
         w_pair = np.stack([0.5 + 0.5 * t, 0.5 - 0.5 * t], axis=1)

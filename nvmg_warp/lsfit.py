@@ -15,8 +15,9 @@ triangle, barycentric weights fixed), ``q_k`` samples of the output triangles at
 positions and ``c(q_k)`` their closest input points (input normal ``m_k``): the two directions of the
 Chamfer distance, point-to-plane, each direction's weights summing to one.  A sample further than
 ``trust`` cells from the other surface, or whose triangles face away from each other, is left out
-(a missing part is not pulled on).  A few Gauss-Newton rounds re-project the samples.  numpy + scipy
-(sparse conjugate gradients) + a Warp BVH query for the faces of the closest points.
+(a missing part is not pulled on).  A few Gauss-Newton rounds re-project the samples.  numpy + Warp
+(kernels of the normal-equation products for conjugate gradients, ``kernels.lsq``) + a Warp BVH query for
+the faces of the closest points (no scipy).
 """
 
 from __future__ import annotations
@@ -141,9 +142,6 @@ class LSFit:
 
         ``movable`` (S,) bool: only these vertices move (others keep ``x``).  Returns (S, 3) float64.
         """
-        import scipy.sparse as sp
-        from scipy.sparse.linalg import LinearOperator, cg
-
         x = np.asarray(x, dtype=np.float64).copy()
         fr = np.asarray(faces_rows, dtype=np.int64)
         S = len(x)
@@ -195,19 +193,13 @@ class LSFit:
             cols = (3 * V[:, :, None] + np.arange(3)[None, None, :]).reshape(K, 9)
             sw = np.sqrt(W)
             vals = (B[:, :, None] * Nn[:, None, :]).reshape(K, 9) * sw[:, None]
-            # nine entries a row, in row order: CSR straight from the arrays (no COO sort)
-            J = sp.csr_matrix((vals.ravel(), cols.ravel(), np.arange(0, 9 * K + 1, 9)), shape=(K, 3 * S))
-            JT = J.T.tocsr()
             # Tikhonov weight: mu x a vertex's share of the data weight (at least the mean share)
             share = np.bincount(V.ravel(), np.repeat(W, 3) * B.ravel(), minlength=S)
             reg = self.mu * np.maximum(share, share[share > 0].mean() if (share > 0).any() else 1.0)
             reg = np.repeat(np.where(mov, reg, 1e6 * reg.max()), 3)
             # normal equations (J^T J + reg) d = -J^T r - reg (x - x0), matrix-free (drift is penalised
             # against the original positions, not the last iteration's)
-            A = LinearOperator((3 * S, 3 * S), matvec=lambda u: JT @ (J @ u) + reg * u, dtype=np.float64)
-            rhs = -(JT @ (r0 * sw)) - reg * (x - x0).ravel()
-            diag = np.bincount(cols.ravel(), (vals * vals).ravel(), minlength=3 * S) + reg
-            d, _ = cg(A, rhs, rtol=1e-5, maxiter=150, M=sp.diags(1.0 / diag))
+            d = _solve_normal(vals, cols, r0 * sw, reg, -reg * (x - x0).ravel(), 3 * S)
             d = d.reshape(S, 3)
             d[~mov] = 0.0
             x = x + d
@@ -215,6 +207,59 @@ class LSFit:
             ln = np.linalg.norm(tot, axis=1)
             x = x0 + tot * np.minimum(1.0, cap / np.maximum(ln, 1e-300))[:, None]
         return x
+
+
+def _solve_normal(vals: np.ndarray, cols: np.ndarray, r: np.ndarray, reg: np.ndarray, extra: np.ndarray, n: int, *,
+                  rtol: float = 1e-5, maxiter: int = 150) -> np.ndarray:
+    """``d`` of ``(J^T J + diag(reg)) d = -J^T r + extra`` by Jacobi-preconditioned conjugate gradients from 0.
+
+    ``J`` (K, n) has nine entries a row, ``vals`` (K, 9) at columns ``cols`` (K, 9); the products are Warp
+    kernels (``kernels.lsq``, float64, CPU).  The iteration is ``scipy.sparse.linalg.cg``'s (stop when the
+    residual norm is below ``rtol`` x the right-hand side's, at most ``maxiter`` steps).
+    """
+    from ._warp import init_warp
+    from .kernels.lsq import launch_normal_matvec, launch_transpose_matvec
+
+    init_warp()
+    dev = "cpu"
+    wv = wp.array(np.ascontiguousarray(vals, dtype=np.float64), dtype=wp.float64, device=dev)
+    wc = wp.array(np.ascontiguousarray(cols, dtype=np.int32), dtype=wp.int32, device=dev)
+    out = wp.zeros(n, dtype=wp.float64, device=dev)
+    launch_transpose_matvec(wv, wc, wp.array(np.ascontiguousarray(r, dtype=np.float64), dtype=wp.float64,
+                                             device=dev), out)
+    b = -out.numpy() + extra
+    diag = np.bincount(cols.ravel(), (vals * vals).ravel(), minlength=n) + reg
+    minv = 1.0 / diag
+    u = wp.zeros(n, dtype=wp.float64, device=dev)
+    u_np = u.numpy()  # a view of the kernel's input on the CPU
+
+    def matvec(v):
+        u_np[:] = v
+        launch_normal_matvec(wv, wc, u, out)
+        return out.numpy() + reg * v
+
+    x = np.zeros(n)
+    atol = rtol * float(np.linalg.norm(b))
+    if atol == 0.0:
+        return x
+    rres = b.copy()
+    rho_prev = p = None
+    for it in range(maxiter):
+        if np.linalg.norm(rres) < atol:
+            break
+        z = minv * rres
+        rho = float(np.dot(rres, z))
+        if it > 0:
+            p *= rho / rho_prev
+            p += z
+        else:
+            p = z.copy()
+        q = matvec(p)
+        alpha = rho / float(np.dot(p, q))
+        x += alpha * p
+        rres -= alpha * q
+        rho_prev = rho
+    return x
 
 
 def surface_rows(template) -> np.ndarray:

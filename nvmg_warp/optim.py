@@ -216,6 +216,35 @@ def problem_topology(tets: np.ndarray, faces: np.ndarray, surface_vertices: np.n
     return edges, off_v, nb_v, off_s, nb_s, pairs
 
 
+_TOPOLOGY_CACHE: dict = {}
+#: templates remembered by :func:`_cached_topology` (the close fit's runs of one template come one after another)
+_TOPOLOGY_CACHE_SIZE = 1
+#: larger templates are not remembered (their topology is hundreds of MB at 128^3)
+_TOPOLOGY_CACHE_MAX_TETS = 1_500_000
+
+
+def _cached_topology(tets: np.ndarray, faces: np.ndarray, surface_vertices: np.ndarray, vertex_count: int) -> tuple:
+    """:func:`problem_topology`, remembered for the last template.
+
+    The close fit deforms one template 4-10 times in a row (main run, QEF stage, least-squares rounds, re-runs).
+    Keyed by the arrays' contents (CRC-32, shape, dtype), so a changed template is never served another's
+    topology; the cached arrays are only read (uploaded to the device).
+    """
+    import zlib
+
+    if len(tets) > _TOPOLOGY_CACHE_MAX_TETS:
+        return problem_topology(tets, faces, surface_vertices, vertex_count)
+    arrs = [np.ascontiguousarray(a) for a in (tets, faces, surface_vertices)]
+    key = (int(vertex_count),) + tuple((a.shape, a.dtype.str, zlib.crc32(a.view(np.uint8))) for a in arrs)
+    hit = _TOPOLOGY_CACHE.get(key)
+    if hit is None:
+        hit = problem_topology(tets, faces, surface_vertices, vertex_count)
+        if len(_TOPOLOGY_CACHE) >= _TOPOLOGY_CACHE_SIZE:
+            _TOPOLOGY_CACHE.pop(next(iter(_TOPOLOGY_CACHE)))
+        _TOPOLOGY_CACHE[key] = hit
+    return hit
+
+
 class DeformProblem:
     """Warp arrays of one template and the energy/gradient evaluation (topology uploaded once).
 
@@ -267,7 +296,7 @@ class DeformProblem:
             raise InvertedTetError(f"template has {bad.size} non-positive tets (first {int(bad[0])})", indices=bad)
         self.vertex_count, self.tet_count = len(p), len(t)
         self.surface_vertices_np = s
-        edges, off_v, nb_v, off_s, nb_s, pairs = topology if topology is not None else problem_topology(t, f, s, len(p))
+        edges, off_v, nb_v, off_s, nb_s, pairs = topology if topology is not None else _cached_topology(t, f, s, len(p))
         dev = self.device
         i32 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=wp.int32, device=dev)  # noqa: E731
         i32_2d = lambda a: wp.array(  # noqa: E731
@@ -542,6 +571,31 @@ def _tet_quality(x: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return ar, np.degrees(np.arccos(np.clip(cmax, -1.0, 1.0)))
 
 
+class _TetQuality:
+    """:func:`_tet_quality` of fixed tets as a Warp kernel (``kernels.tetquality``).
+
+    Called with the optimiser's float32 positions: ``(aspect ratio, smallest dihedral [deg])`` float64, as
+    :func:`_tet_quality` of their float64 copy (to round-off).
+    """
+
+    def __init__(self, tets: np.ndarray, device):
+        from .kernels.tetquality import launch_tet_quality
+
+        self._launch = launch_tet_quality
+        self.tets = wp.array(np.asarray(tets, dtype=np.int32).reshape(-1, 4), dtype=wp.vec4i, device=device)
+        self.aspect = wp.empty(len(tets), dtype=wp.float64, device=device)
+        self.min_cos = wp.empty(len(tets), dtype=wp.float64, device=device)
+
+    def __call__(self, x: wp.array) -> tuple[np.ndarray, np.ndarray]:
+        if self.tets.shape[0] == 0:
+            return np.zeros(0), np.zeros(0)
+        self._launch(x, self.tets, self.aspect, self.min_cos)
+        c = self.min_cos.numpy()
+        with np.errstate(invalid="ignore"):
+            dh = np.where(c > 1.5, np.nan, np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+        return self.aspect.numpy().copy(), dh  # (a copy: on a CPU .numpy() is a view of the reused buffer)
+
+
 def _quality_snap(prob: DeformProblem, dloc: np.ndarray, tets: np.ndarray, faces: np.ndarray,
                   cfg: DeformConfig) -> None:
     """Final snap that keeps the tet quality: vertices of tets it would spoil move less.
@@ -563,7 +617,8 @@ def _quality_snap(prob: DeformProblem, dloc: np.ndarray, tets: np.ndarray, faces
     moving = np.zeros(len(x_pre), dtype=bool)
     moving[prob.surface_vertices_np] = True
     t = tets[moving[tets].any(axis=1)]
-    ar0, dh0 = _tet_quality(x_pre.astype(np.float64), t)
+    quality = _TetQuality(t, prob.device)
+    ar0, dh0 = quality(prob.x)
     scale = np.ones(len(x_pre), dtype=np.float32)
     rounds = max(int(cfg.snap_iterations), 1)
 
@@ -577,7 +632,7 @@ def _quality_snap(prob: DeformProblem, dloc: np.ndarray, tets: np.ndarray, faces
     ok = False
     for it in range(rounds + 6):
         x = run(scale)
-        ar, dh = _tet_quality(x, t)
+        ar, dh = quality(prob.x)
         bad = ((ar > cfg.snap_max_aspect) & (ar > ar0)) | ((dh < cfg.snap_min_dihedral) & (dh < dh0))
         if bad.any():
             verts = np.unique(t[bad])

@@ -273,23 +273,46 @@ def _candidate_pairs(cen: np.ndarray, rad: np.ndarray) -> np.ndarray:
     return np.concatenate(out).astype(np.int64)
 
 
-def self_intersections(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+#: :func:`self_intersections` runs the Warp kernel (``kernels.selfint``, float64, about 10x faster on a CPU)
+#: from this many triangles on; below, and where Warp cannot start, the numpy reference.
+SELF_INTERSECTION_KERNEL_MIN_FACES = 256
+
+
+def self_intersections(points: np.ndarray, faces: np.ndarray, *, method: str = "auto") -> np.ndarray:
     """Pairs of surface triangles that intersect or touch, other than at what they share.
 
-    Candidate pairs come from bounding-sphere overlaps (a grid hash); each is tested exactly (closed triangles,
-    so touching counts). Triangles sharing an edge intersect only when folded onto each other
-    (coplanar on the same side); triangles sharing one vertex are tested with their opposite edges.
+    Candidate pairs are the triangles whose bounding spheres and boxes overlap; each is tested exactly
+    (closed triangles, so touching counts). Triangles sharing an edge intersect only when folded onto
+    each other (coplanar on the same side); triangles sharing one vertex are tested with their opposite
+    edges.  ``method``: ``"warp"`` (``kernels.selfint``: one CPU thread per triangle over a BVH, the same
+    float64 predicate), ``"numpy"`` (the reference: a grid hash and vectorised tests) or ``"auto"`` (Warp
+    from :data:`SELF_INTERSECTION_KERNEL_MIN_FACES` triangles on).
 
     Returns:
-        (k, 2) int64 array of face index pairs ``i < j``.
+        (k, 2) int64 array of face index pairs ``i < j``, sorted (rows in lexicographic order).
     """
     p = np.asarray(points, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     if len(f) < 2:
         return np.zeros((0, 2), dtype=np.int64)
+    if method not in ("auto", "warp", "numpy"):
+        raise ValueError(f"self_intersections: method must be 'auto', 'warp' or 'numpy', got {method!r}")
     tri = p[f]
     cen = tri.mean(axis=1)
     rad = np.linalg.norm(tri - cen[:, None], axis=2).max(axis=1)
+    if method == "warp" or (method == "auto" and len(f) >= SELF_INTERSECTION_KERNEL_MIN_FACES):
+        from ._warp import init_warp
+
+        init_warp()
+        from .kernels.selfint import self_intersection_pairs
+
+        return self_intersection_pairs(p, f, cen, rad, tri.min(axis=1), tri.max(axis=1))
+    out = _self_intersections_numpy(p, f, tri, cen, rad)
+    return out[np.lexsort((out[:, 1], out[:, 0]))] if len(out) > 1 else out
+
+
+def _self_intersections_numpy(p, f, tri, cen, rad) -> np.ndarray:
+    """The numpy reference of :func:`self_intersections` (rows in candidate order)."""
     pairs = _candidate_pairs(cen, rad)
     i, j = pairs[:, 0], pairs[:, 1]
     near = np.linalg.norm(cen[i] - cen[j], axis=1) <= rad[i] + rad[j] + 1e-12

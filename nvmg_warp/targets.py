@@ -190,7 +190,7 @@ class FeatureTargets:
 
     def bind(self, template: Template) -> FeatureTargets:
         """Assign feature points to ``template``'s surface vertices (at their template positions)."""
-        from scipy.spatial import cKDTree
+        from .kernels.knn import nearest_within
 
         xs = template.mesh.points[template.surface_vertices]
         S = len(xs)
@@ -200,9 +200,10 @@ class FeatureTargets:
         self.relaxation_weights = np.ones(S, dtype=np.float32)
         if len(self.segments) == 0 or S == 0:
             return self
-        tree = cKDTree(xs)
         pts, sid = self._samples(0.1 * self.cell)
-        dist, owner = tree.query(pts)
+        # (only the nearest vertex within the claim radius counts: a radius-bounded query)
+        dist, owner = nearest_within(xs, pts, self.claim_radius * self.cell)
+        owner = np.minimum(owner, S - 1)  # none within the radius: dist is inf, never near
         # a feature claims only a vertex facing the same way (not one across a thin wall or gap)
         vn = _template_normals(template)
         facing = np.einsum("ij,ij->i", vn[owner], self.segment_normals[sid]) > 0
@@ -220,7 +221,8 @@ class FeatureTargets:
         if len(owner):
             claim[owner[first]] = d[first]
         if len(self.corners):
-            dc, oc = tree.query(self.corners)
+            dc, oc = nearest_within(xs, self.corners, 1.5 * self.claim_radius * self.cell)
+            oc = np.minimum(oc, S - 1)
             ok = (dc < 1.5 * self.claim_radius * self.cell) & (np.einsum("ij,ij->i", vn[oc], self.corner_normals) > 0)
             self.fixed[oc[ok]] = True
             self.fixed_points[oc[ok]] = self.corners[ok]
@@ -228,8 +230,10 @@ class FeatureTargets:
         self._release_collinear(template, claim)
         # no relaxation near a feature: it would slide the vertices across the edge
         all_pts, _ = self._samples(0.5 * self.cell)
-        dn, _ = cKDTree(all_pts).query(self.closest(xs))
-        self.relaxation_weights = (dn > self.feature_radius * self.cell).astype(np.float32)
+        r = self.feature_radius * self.cell
+        # (the nearest feature sample within r, or at 0 distance when r is 0: beyond it the weight is 1)
+        dn, _ = nearest_within(all_pts, self.closest(xs), r if r > 0 else 1e-9 * self.cell)
+        self.relaxation_weights = (dn > r).astype(np.float32)
         return self
 
     def _release_collinear(self, template: Template, claim: np.ndarray, *, min_area: float = 0.1) -> None:
@@ -630,9 +634,137 @@ def _sample_chamfer(points, surface_faces, vertices, faces, *, samples: int = 40
 #: ``trim='auto'`` of :func:`fit_surface`: the trimmed fit is tried when more than this share of the
 #: untrimmed fit's input -> output Chamfer comes from input points over half a cell away (:func:`bridged_share`)
 TRIM_GATE = 0.05
+#: When ``trim='auto'`` of :func:`fit_surface` chooses between the untrimmed and the trimmed grid: ``"main"``
+#: after the main deformation of each (the gate and the comparison on those surfaces; the QEF and
+#: least-squares stages then run once, on the one kept), ``"final"`` after the whole fit of each but the
+#: least-squares stage (session 5: the QEF stage ran on both).
+TRIM_SELECT = "main"
 #: default ``trim`` of :func:`fit_surface` (``'auto'`` changes the tet count, so a tet budget counted on the
 #: untrimmed template, ``pipeline.fit_tet_budget``, would not hold: opt-in)
 TRIM_DEFAULT = False
+
+
+def _fit_main(grid: VoxelGrid, vertices, faces, *, cfg, qef, device, seed, callback, retries) -> dict:
+    """The first part of :func:`fit_surface` on one grid: template, targets and the main deformation.
+
+    With ``qef`` the main run is ``cfg``'s schedule less the QEF stage's steps, without its snap (the QEF
+    stage continues it); without, :func:`deform_fitted` runs the whole fit.  Returns a dict for
+    :func:`_fit_finish` (``template``, ``targets``, ``result``, ``runs``, ...).
+    """
+    from .optim import deform
+
+    template, targets = fit_template(grid, vertices, faces, device=device, trim=False)
+    if qef is None:
+        res, si, runs = deform_fitted(template, targets, config=cfg, device=device, seed=seed, callback=callback,
+                                      retries=retries)
+        return {"template": template, "targets": targets, "result": res, "si": si, "runs": runs, "qef": None}
+    qargs = dict(qef)
+    # the QEF stage's steps come out of the schedule: 60 -> 50 + 10 (the last 10 of 50 again)
+    k = min(int(qargs.get("steps", 10)), cfg.steps // 6)
+    qargs["steps"] = k
+    main_steps = int(qargs.pop("main_steps", cfg.steps - k))
+    # (no self-intersection test of this unsnapped surface: the stage tests its own result, and a fold
+    # there re-runs the fit with its pin and relaxation release below)
+    r1 = deform(template, targets, config=cfg.replace(snap_final=False, steps=main_steps), device=device,
+                seed=seed, callback=callback)
+    return {"template": template, "targets": targets, "result": r1, "si": None, "runs": 1, "qef": qargs,
+            "main_steps": main_steps}
+
+
+def _fit_finish(main: dict, vertices, faces, *, cfg, qef_snap, device, seed, callback, retries, trimmed):
+    """The rest of :func:`fit_surface` after :func:`_fit_main`: the QEF stage and its fold handling.
+
+    Returns ``(template, DeformResult, self_intersecting_pairs, runs)`` (runs counted from the main run on).
+    """
+    template, targets, runs = main["template"], main["targets"], main["runs"]
+    if main["qef"] is None:
+        return template, main["result"], main["si"], runs
+    qargs, main_steps, r1 = main["qef"], main["main_steps"], main["result"]
+    base_template = template
+    closest = getattr(targets, "closest", targets)
+    rw = getattr(targets, "relaxation_weights", None)
+    res, si = qef_stage(template, r1, vertices, faces, config=cfg.replace(steps=main_steps, snap_final=qef_snap),
+                        device=device, seed=seed, callback=callback, closest=closest, relaxation_weights=rw,
+                        **qargs)
+    runs += 1
+    if len(si) and release_fold(template, targets, si):  # a fold: the fit again without its pins there
+        r1, _, runs1 = deform_fitted(template, targets, config=cfg.replace(snap_final=False, steps=main_steps),
+                                     device=device, seed=seed, callback=callback, retries=retries)
+        rq, siq = qef_stage(template, r1, vertices, faces, config=cfg.replace(steps=main_steps), device=device,
+                            seed=seed, callback=callback, closest=closest,
+                            relaxation_weights=getattr(targets, "relaxation_weights", None), **qargs)
+        runs += runs1 + 1
+        if len(siq) < len(si):
+            res, si = rq, siq
+    if len(si) and not trimmed:
+        # folded: the pin-releasing re-runs of the fit with its own snap, the better one kept (a trimmed
+        # fit tries the untrimmed one instead, in fit_surface)
+        r2, si2, runs2 = deform_fitted(base_template, targets, config=cfg, device=device, seed=seed,
+                                       callback=callback, retries=retries)
+        runs += runs2
+        if len(si2) < len(si):
+            res, si, template = r2, si2, base_template
+    return template, res, si, runs
+
+
+def _fit_auto_trim(grid: VoxelGrid, vertices, faces, *, config, device, seed, callback, retries, fallback, qef, ls):
+    """``fit_surface(trim='auto')`` with the choice made after the main deformations (:data:`TRIM_SELECT` "main").
+
+    The main run of the untrimmed grid (:func:`_fit_main`) first; where more than :data:`TRIM_GATE` of its input
+    -> output distance comes from points over half a cell away (:func:`bridged_share`), the main run of the
+    trimmed grid too, and the one nearer the input (:func:`_sample_chamfer`) goes on through the QEF stage
+    (:func:`_fit_finish`) and the least-squares stage; a trimmed fit that folds there is replaced by the
+    untrimmed one (finished from its main run), then the plain stage as in :func:`fit_surface`.
+    """
+    from .config import DeformConfig
+    from .optim import deform
+    from .quality import self_intersections
+    from .thin import trim_band
+
+    cfg = config if config is not None else fit_config()
+    ls = dict(ls) if ls is not None else None
+    qef_snap = bool(ls.pop("qef_snap", True)) if ls is not None else True
+    kw = dict(cfg=cfg, qef=qef, device=device, seed=seed, callback=callback, retries=retries)
+    m0 = _fit_main(grid, vertices, faces, **kw)
+    share = bridged_share(m0["result"].points, m0["template"].surface_faces, vertices, faces,
+                          m0["template"].cell_size)
+    runs, chosen, trimmed = m0["runs"], m0, False
+    if share > TRIM_GATE:
+        trimmed_grid = trim_band(grid, vertices, faces, device=device)
+        if trimmed_grid is not grid:
+            m1 = _fit_main(trimmed_grid, vertices, faces, **kw)
+            runs += m1["runs"]
+            c0 = _sample_chamfer(m0["result"].points, m0["template"].surface_faces, vertices, faces)
+            c1 = _sample_chamfer(m1["result"].points, m1["template"].surface_faces, vertices, faces)
+            if c1 < c0:
+                chosen, trimmed = m1, True
+
+    def finish(m, is_trimmed):
+        t, r, si, n = _fit_finish(m, vertices, faces, cfg=cfg, qef_snap=qef_snap, device=device, seed=seed,
+                                  callback=callback, retries=retries, trimmed=is_trimmed)
+        n -= m["runs"]  # (the main run is counted already)
+        if ls is not None and len(si) == 0:
+            r, si = ls_stage(t, r, vertices, faces, config=cfg, device=device, seed=seed, callback=callback, **ls)
+            n += 1
+        return t, r, si, n
+
+    template, res, si, n = finish(chosen, trimmed)
+    runs += n
+    if len(si) and trimmed:  # the trimmed fit folded: the untrimmed one, from its main run
+        t2, r2, si2, n2 = finish(m0, False)
+        runs += n2
+        if len(si2) < len(si):
+            template, res, si, trimmed = t2, r2, si2, False
+    info = {"runs": runs, "fallback": False, "untrimmed": False, "bridged": share, "trimmed": trimmed}
+    if len(si) and fallback:
+        plain = voxels_to_tets(grid)
+        r0 = deform(plain, SurfaceClosestPoint(vertices, faces, device=device), config=DeformConfig(), device=device,
+                    seed=seed, callback=callback)
+        si0 = self_intersections(r0.points, plain.surface_faces)
+        info["runs"] += 1
+        if len(si0) < len(si):
+            return plain, r0, si0, dict(info, fallback=True, trimmed=False)
+    return template, res, si, info
 
 
 def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, seed: int = 0, callback=None,
@@ -673,6 +805,9 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
     if isinstance(trim, str):
         if trim != "auto":
             raise ValueError(f"fit_surface: trim must be True, False or 'auto', got {trim!r}")
+        if TRIM_SELECT == "main":
+            return _fit_auto_trim(grid, vertices, faces, config=config, device=device, seed=seed, callback=callback,
+                                  retries=retries, fallback=fallback, qef=qef, ls=ls)
         # both candidates without the least-squares stage; the one kept then takes it (one stage, not two)
         kw = dict(config=config, device=device, seed=seed, callback=callback, retries=retries, fallback=fallback,
                   qef=qef, ls=None)
@@ -699,50 +834,14 @@ def fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, s
         return tb, rb, sib, dict(infob, runs=runs)
     fit_grid = trim_band(grid, vertices, faces, device=device) if trim else grid
     trimmed = fit_grid is not grid  # trim_band returns the grid itself when it empties nothing
-    template, targets = fit_template(fit_grid, vertices, faces, device=device, trim=False)
     cfg = config if config is not None else fit_config()
     ls = dict(ls) if ls is not None else None
     # with the least-squares stage after it, the QEF stage can leave its snap to that stage's (one snap less)
     qef_snap = bool(ls.pop("qef_snap", True)) if ls is not None else True
-    if qef is not None:
-        # the fit without its snap, then the QEF stage (a few more steps toward the tangent planes, the snap)
-        qargs = dict(qef)
-        # the QEF stage's steps come out of the schedule: 60 -> 50 + 10 (the last 10 of 50 again)
-        k = min(int(qargs.get("steps", 10)), cfg.steps // 6)
-        qargs["steps"] = k
-        main_steps = int(qargs.pop("main_steps", cfg.steps - k))
-        # (no self-intersection test of this unsnapped surface: the stage tests its own result, and a fold
-        # there re-runs the fit with its pin and relaxation release below)
-        r1 = deform(template, targets, config=cfg.replace(snap_final=False, steps=main_steps), device=device,
-                    seed=seed, callback=callback)
-        runs = 1
-        base_template = template
-        closest = getattr(targets, "closest", targets)
-        rw = getattr(targets, "relaxation_weights", None)
-        res, si = qef_stage(template, r1, vertices, faces, config=cfg.replace(steps=main_steps, snap_final=qef_snap),
-                            device=device, seed=seed, callback=callback, closest=closest, relaxation_weights=rw,
-                            **qargs)
-        runs += 1
-        if len(si) and release_fold(template, targets, si):  # a fold: the fit again without its pins there
-            r1, _, runs1 = deform_fitted(template, targets, config=cfg.replace(snap_final=False, steps=main_steps),
-                                         device=device, seed=seed, callback=callback, retries=retries)
-            rq, siq = qef_stage(template, r1, vertices, faces, config=cfg.replace(steps=main_steps), device=device,
-                                seed=seed, callback=callback, closest=closest,
-                                relaxation_weights=getattr(targets, "relaxation_weights", None), **qargs)
-            runs += runs1 + 1
-            if len(siq) < len(si):
-                res, si = rq, siq
-        if len(si) and not trimmed:
-            # folded: the pin-releasing re-runs of the fit with its own snap, the better one kept (a trimmed
-            # fit tries the untrimmed one instead, below)
-            r2, si2, runs2 = deform_fitted(base_template, targets, config=cfg, device=device, seed=seed,
-                                           callback=callback, retries=retries)
-            runs += runs2
-            if len(si2) < len(si):
-                res, si, template = r2, si2, base_template
-    else:
-        res, si, runs = deform_fitted(template, targets, config=cfg, device=device, seed=seed, callback=callback,
-                                      retries=retries)
+    main = _fit_main(fit_grid, vertices, faces, cfg=cfg, qef=qef, device=device, seed=seed, callback=callback,
+                     retries=retries)
+    template, res, si, runs = _fit_finish(main, vertices, faces, cfg=cfg, qef_snap=qef_snap, device=device, seed=seed,
+                                          callback=callback, retries=retries, trimmed=trimmed)
     if ls is not None and len(si) == 0:
         res, si = ls_stage(template, res, vertices, faces, config=cfg, device=device, seed=seed, callback=callback,
                            **ls)

@@ -1,0 +1,82 @@
+"""Aspect ratio and smallest dihedral angle of tets, float64, one thread per tet (warp only).
+
+The quality-kept snap (:func:`nvmg_warp.optim._quality_snap`) measures the tets touching the surface
+after every round; this is :func:`nvmg_warp.optim._tet_quality_numpy` (the same measures as
+:func:`nvmg_warp.quality.tet_aspect_ratio` / ``dihedral_angles``) as a kernel reading the float32
+positions straight from the optimiser's array, every product in float64.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+_F0 = wp.constant(wp.float64(0.0))
+
+
+@wp.func
+def _d(v: wp.vec3):
+    return wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
+
+
+@wp.func
+def _face_n(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d):
+    return wp.cross(b - a, c - a)
+
+
+@wp.kernel
+def tet_quality_kernel(x: wp.array(dtype=wp.vec3), tets: wp.array(dtype=wp.vec4i),
+                       aspect: wp.array(dtype=wp.float64), min_cos: wp.array(dtype=wp.float64)):
+    """Tet ``t``: aspect ratio and the cosine of its smallest dihedral angle.
+
+    ``aspect[t]`` = h_max / (2 sqrt(6) r_in) (inf if flat); ``min_cos[t]`` = the largest cosine of a dihedral
+    angle (that of the smallest angle; 2 where a face is degenerate).
+    """
+    t = wp.tid()
+    q = tets[t]
+    p0 = _d(x[q[0]])
+    p1 = _d(x[q[1]])
+    p2 = _d(x[q[2]])
+    p3 = _d(x[q[3]])
+    # faces as TET_FACES: (1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1), outward
+    n0 = _face_n(p1, p2, p3)
+    n1 = _face_n(p0, p3, p2)
+    n2 = _face_n(p0, p1, p3)
+    n3 = _face_n(p0, p2, p1)
+    l0 = wp.length(n0)
+    l1 = wp.length(n1)
+    l2 = wp.length(n2)
+    l3 = wp.length(n3)
+    vol = wp.abs(wp.dot(p1 - p0, wp.cross(p2 - p0, p3 - p0))) / wp.float64(6.0)
+    h2 = wp.length_sq(p1 - p0)
+    h2 = wp.max(h2, wp.length_sq(p2 - p0))
+    h2 = wp.max(h2, wp.length_sq(p3 - p0))
+    h2 = wp.max(h2, wp.length_sq(p2 - p1))
+    h2 = wp.max(h2, wp.length_sq(p3 - p1))
+    h2 = wp.max(h2, wp.length_sq(p3 - p2))
+    rin = wp.float64(3.0) * vol / (wp.float64(0.5) * (((l0 + l1) + l2) + l3))
+    if rin > _F0:
+        aspect[t] = wp.sqrt(h2) / (wp.float64(2.0) * wp.sqrt(wp.float64(6.0)) * rin)
+    else:
+        aspect[t] = wp.float64(1.0e300) * wp.float64(1.0e300)  # inf
+    if l0 > _F0 and l1 > _F0 and l2 > _F0 and l3 > _F0:
+        u0 = n0 / l0
+        u1 = n1 / l1
+        u2 = n2 / l2
+        u3 = n3 / l3
+        c = wp.float64(-1.0)
+        c = wp.max(c, -wp.dot(u0, u1))
+        c = wp.max(c, -wp.dot(u0, u2))
+        c = wp.max(c, -wp.dot(u0, u3))
+        c = wp.max(c, -wp.dot(u1, u2))
+        c = wp.max(c, -wp.dot(u1, u3))
+        c = wp.max(c, -wp.dot(u2, u3))
+        min_cos[t] = c
+    else:
+        min_cos[t] = wp.float64(2.0)
+
+
+def launch_tet_quality(x: wp.array, tets: wp.array, aspect: wp.array, min_cos: wp.array) -> None:
+    """Fill ``aspect`` and ``min_cos`` (T,) float64 for ``tets`` (T,) vec4i of ``x`` (V,) vec3."""
+    wp.launch(tet_quality_kernel, dim=tets.shape[0], inputs=[x, tets], outputs=[aspect, min_cos], device=x.device)
