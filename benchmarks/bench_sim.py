@@ -9,6 +9,16 @@ category of nvmg_warp.data.procedural (seed 0), and trimesh primitives (torus, c
 
 Run:
     python benchmarks/bench_sim.py --target-tets 1000 --steps 2000 --out bench_out [--markdown table.md]
+
+``--files DIR [DIR ...]`` (issue 11 item 3, session 6): instead of meshing, check the files a CLI run
+wrote (e.g. ``nvmg-warp generate --category chair -n 1 --seed 3 -o DIR --for-sim``): every scene
+``NAME.xml`` as written, and ``NAME.body.xml`` included unedited in a user's model with MuJoCo's default
+options (``<mujoco><include file=NAME.body.xml/>`` + a floor 5 cm below the body: the same 5 cm drop).
+Both are compiled by ``mujoco.MjModel.from_xml_path`` (``--loader plain``, what a user's own code does)
+or :func:`nvmg_warp.export.mjcf.load_model` (``--loader ours``: honours a Stable Neo-Hookean request).
+Reports inverted tets, the minimum tet volume ratio, finite state and MuJoCo warnings per file.
+
+    python benchmarks/bench_sim.py --files /tmp/gen/chair_3 /tmp/gen/lamp_4 --steps 2000 --markdown t.md
 """
 
 from __future__ import annotations
@@ -36,6 +46,114 @@ def shapes(dev_dir: Path):
     yield "capsule", trimesh.creation.capsule(height=1.0, radius=0.3)
 
 
+USER_MODEL = """<mujoco model="user_{name}">
+  <include file="{body}"/>
+  <worldbody>
+    <geom name="user_floor" type="plane" size="{floor} {floor} 0.1" pos="0 0 {z}"/>
+  </worldbody>
+</mujoco>
+"""
+
+
+def user_model_xml(body_xml: Path, drop: float = 0.05) -> Path:
+    """A user's model beside ``body_xml``: the body file included, MuJoCo's default options, a floor.
+
+    The body file places the body with its lowest point at its ``pos`` (``--origin bottom``); the floor
+    goes ``drop`` + the contact radius below that lowest point, so the body falls ``drop``.
+    """
+    import re
+
+    import numpy as np
+
+    from nvmg_warp.export.mjcf import load_model
+
+    text = body_xml.read_text()
+    radius = float(re.search(r'radius="([^"]+)"', text).group(1))
+    # the body's own lowest vertex (the include may not be at the origin): compile it alone with a floor far away
+    probe = body_xml.with_name(body_xml.stem + ".probe.xml")
+    probe.write_text(USER_MODEL.format(name="probe", body=body_xml.name, floor=1, z=-1e3))
+    try:
+        import mujoco
+
+        m = load_model(probe)
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        zmin = float(np.min(d.flexvert_xpos[:, 2]))
+        size = float(np.ptp(d.flexvert_xpos, axis=0).max())
+    finally:
+        probe.unlink()
+    out = body_xml.with_name(body_xml.name.replace(".body.xml", ".user.xml"))
+    out.write_text(USER_MODEL.format(name=body_xml.stem, body=body_xml.name, floor=max(1.0, 5 * size),
+                                     z=zmin - radius - drop))
+    return out
+
+
+def check_files(dirs: list[str], steps: int, loader: str, body_steps: int | None = None) -> list[dict]:
+    """The scene and the included body file of every CLI output folder in ``dirs``: one row per file."""
+    import mujoco
+
+    from nvmg_warp.export import mjcf
+    from nvmg_warp.export.mujoco_check import check_in_mujoco
+
+    real_load = mjcf.load_model
+    if loader == "plain":  # what a user's own MjModel.from_xml_path gets (check_in_mujoco uses load_model)
+        mjcf.load_model = lambda path=None, *, xml=None: (mujoco.MjModel.from_xml_path(str(path)) if xml is None
+                                                          else mujoco.MjModel.from_xml_string(xml))
+    rows = []
+    try:
+        for d in dirs:
+            for scene in sorted(Path(d).rglob("*.xml")):
+                if scene.name.endswith((".body.xml", ".user.xml", ".probe.xml")):
+                    continue
+                body_xml = scene.with_name(scene.stem + ".body.xml")
+                cases = [("scene", scene, steps)]
+                if body_xml.exists() and body_steps != 0:
+                    cases.append(("body file, default options", user_model_xml(body_xml), body_steps or steps))
+                for kind, path, n in cases:
+                    row = {"name": f"{Path(d).name}/{scene.stem}", "file": kind, "loader": loader, "steps_asked": n}
+                    try:
+                        t0 = time.process_time()
+                        rep = check_in_mujoco(None, steps=n, xml_path=path)
+                        m = real_load(path)
+                        row.update(tets=rep.get("tet_count"), loaded=rep["loaded"], error=rep["error"],
+                                   finite=rep.get("finite"), inverted=rep.get("inverted_tets_max"),
+                                   min_vr=rep.get("min_volume_ratio"), steps=rep.get("steps"),
+                                   warnings={k: v for k, v in rep.get("warnings", {}).items() if v},
+                                   cpu_ms=rep.get("cpu_per_step_ms"), ms=rep.get("time_per_step_ms"),
+                                   timestep_ms=1e3 * float(m.opt.timestep), integrator=int(m.opt.integrator),
+                                   elastic3d=int(m.flex_elastic3d[0]) if hasattr(m, "flex_elastic3d") else None,
+                                   young=float(m.flex_young[0]) if hasattr(m, "flex_young") else None,
+                                   cpu_s=time.process_time() - t0)
+                        row["ok"] = bool(rep["loaded"] and rep.get("finite") and rep.get("inverted_tets_max") == 0
+                                         and not row["warnings"])
+                    except Exception as exc:  # noqa: BLE001 - a benchmark row records the failure
+                        row.update(ok=False, error=f"{type(exc).__name__}: {exc}"[:200])
+                        traceback.print_exc()
+                    rows.append(row)
+                    print(json.dumps(row, default=str), flush=True)
+    finally:
+        mjcf.load_model = real_load
+    return rows
+
+
+def files_table(rows: list[dict], note: str) -> str:
+    hdr = "| shape | file | tets | dt ms | finite | inverted tets | min tet vol ratio | warnings | CPU ms/step |"
+    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
+    for r in rows:
+        if "finite" not in r:
+            lines.append(f"| {r['name']} | {r['file']} | - | - | no | - | - | {r.get('error', '')[:60]} | - |")
+            continue
+        w = ", ".join(f"{k} {v}" for k, v in r["warnings"].items()) or "none"
+        vr = "nan" if r["min_vr"] != r["min_vr"] else f"{r['min_vr']:.2f}"
+        lines.append(f"| {r['name']} | {r['file']} | {r['tets']} | {r['timestep_ms']:g} | "
+                     f"{'yes' if r['finite'] else 'no (step %d)' % r['steps']} | {r['inverted']} | {vr} | {w} | "
+                     f"{r['cpu_ms']:.1f} |")
+    ok = sum(bool(r.get("ok")) for r in rows)
+    inv = sum((r.get("inverted") or 0) > 0 for r in rows)
+    lines.append(f"\n{ok}/{len(rows)} files stable with no inverted tet ({inv} invert a tet); {note}.")
+    return "\n".join(lines)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dev-dir", default="/work/shared/data/dev-meshes")
@@ -47,7 +165,24 @@ def main() -> int:
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--start", type=int, default=0, help="skip the first shapes (to split runs)")
     ap.add_argument("--limit", type=int, default=None, help="stop before this shape index")
+    ap.add_argument("--files", nargs="+", default=None, help="check the scene + body files in these CLI output folders")
+    ap.add_argument("--loader", default="plain", choices=("plain", "ours"),
+                    help="--files: mujoco.MjModel.from_xml_path (plain) or nvmg_warp.export.mjcf.load_model")
+    ap.add_argument("--body-steps", type=int, default=None,
+                    help="--files: steps of the included body file (default --steps; 0: scene only)")
+    ap.add_argument("--json", default=None, help="--files: write the rows here")
     args = ap.parse_args()
+
+    if args.files:
+        rows = check_files(args.files, args.steps, args.loader, args.body_steps)
+        table = files_table(rows, f"{args.steps} steps (body files {args.body_steps or args.steps}), 5 cm drop, "
+                                 f"loader {args.loader}")
+        print(table)
+        if args.markdown:
+            Path(args.markdown).write_text(table + "\n")
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1, default=str))
+        return 0 if all(r.get("ok") for r in rows) else 1
 
     from nvmg_warp.export.bundle import write_sim_outputs
     from nvmg_warp.export.mujoco_check import check_in_mujoco

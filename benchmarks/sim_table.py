@@ -13,6 +13,11 @@ what to compare on a shared machine).
 searched for the same tet budget) through the same scene (same material, contact rule and time step
 as ours), with the two drops timed alternately in one process.
 
+``--material-model svk,snh`` (session 6): the same body (meshed once) dropped and pressed with each
+material model in turn (Saint Venant-Kirchhoff, MJCF's own; Stable Neo-Hookean, carried out by
+``load_model``); the rows are named ``MESH`` for the first model and ``MESH@snh`` for the others.
+``--bodies DIR`` keeps the meshed bodies (``MESH.npz``: points, tets) and reuses them on the next run.
+
 Run:
     python benchmarks/sim_table.py [--target-tets 3000] [--size 0.08] [--steps 2000] [--limit 40]
         [--peer 10] [--dof full] [--markdown sim_table.md] [--json rows.json]
@@ -136,6 +141,11 @@ def main() -> int:
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--peer", type=int, default=0, help="fTetWild beside ours for the first N meshes")
     ap.add_argument("--dev", action="store_true", help="also the 15 pybullet dev meshes")
+    ap.add_argument("--material-model", default=None,
+                    help="comma-separated svk, snh: each on the same body (default: FlexMaterial's)")
+    ap.add_argument("--young", type=float, default=None, help="Young's modulus [Pa] (default FlexMaterial's)")
+    ap.add_argument("--bodies", default=None, help="folder caching the meshed bodies (MESH.npz)")
+    ap.add_argument("--only", default=None, help="comma-separated corpus names")
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--json", default=None)
     ap.add_argument("--render", nargs="+", default=None, help="only print the table of these --json files / logs")
@@ -144,27 +154,45 @@ def main() -> int:
         print(render(read_rows(args.render), f"size {args.size} m, {args.steps} drop steps, dof {args.dof}"))
         return 0
 
+    import numpy as np
     from corpus import load_corpus
 
     from nvmg_warp.export.mjcf import FlexMaterial
     from nvmg_warp.export.mujoco_check import check_in_mujoco
     from nvmg_warp.export.physics_check import run_press
+    from nvmg_warp.mesh import boundary_faces
     from nvmg_warp.pipeline import generate_sim_body
+    from nvmg_warp.sim import SimBody
 
-    mat = FlexMaterial(dof=args.dof)
-    items = load_corpus(include_dev=args.dev)[args.start: args.limit]
+    base = FlexMaterial(dof=args.dof).with_(young=args.young)
+    models = {"svk": 0, "snh": 1}
+    chosen = args.material_model.split(",") if args.material_model else [None]
+    items = load_corpus(include_dev=args.dev)
+    if args.only:
+        items = [it for it in items if it[0] in args.only.split(",")]
+    items = items[args.start: args.limit]
     rows = []
-    for i, (name, path) in enumerate(items):
-        row = {"mesh": name, "target": args.target_tets}
+    for i, ((name, path), model) in enumerate((it, m) for it in items for m in chosen):
+        mat = base if model is None else base.with_(elastic3d=models[model])
+        label = name if model in (None, chosen[0]) else f"{name}@{model}"
+        row = {"mesh": label, "target": args.target_tets, "elastic3d": mat.material_model, "young": mat.young}
         try:
             t0 = time.perf_counter()
-            body = generate_sim_body(path, target_tets=args.target_tets, size=args.size, device="cpu",
-                                     check=False, material=mat, name=name)
+            cache = Path(args.bodies) / f"{name}.npz" if args.bodies else None
+            if cache is not None and cache.exists():
+                z = np.load(cache)
+                body = SimBody(z["points"], z["tets"], boundary_faces(z["tets"]), material=mat, name=name)
+            else:
+                body = generate_sim_body(path, target_tets=args.target_tets, size=args.size, device="cpu",
+                                         check=False, material=mat, name=name)
+                if cache is not None:
+                    cache.parent.mkdir(parents=True, exist_ok=True)
+                    np.savez(cache, points=body.points, tets=body.tets)
             row["gen_s"] = time.perf_counter() - t0
             row["tets"] = body.tet_count
             row["tets_err"] = (body.tet_count - args.target_tets) / args.target_tets
             peer = None
-            if i < args.peer:
+            if i < args.peer * len(chosen) and model in (None, chosen[0]):
                 try:
                     pp, pt = ftetwild_tets(path, args.size, args.target_tets)
                     peer = (pp, pt)
@@ -183,8 +211,9 @@ def main() -> int:
                 # time ours again right after the peer: the machine's load drifts
                 row["ms_again"] = float(check_in_mujoco(body, steps=min(args.steps, 500))["time_per_step_ms"])
             if args.press > 0:
-                pr = run_press(body.points, body.tets, material=mat, duration=args.press)
+                pr = run_press(body.points, body.tets, material=mat, duration=args.press, elastic3d=mat.material_model)
                 row.update(press_ok=bool(pr["passes"]), squeeze=float(pr["squeeze"]),
+                           press_inverted=int(pr["inverted_tets_max"]), press_cpu_ms=float(pr["cpu_ms_per_step"]),
                            above=float(pr["above_plate_frac"]), sink=float(pr["floor_sink_frac"]),
                            press_min_vr=float(pr["min_volume_ratio"]), dt_ms=1e3 * pr["timestep_s"])
         except Exception as exc:  # noqa: BLE001 - a benchmark row records the failure
@@ -192,7 +221,8 @@ def main() -> int:
             traceback.print_exc()
         rows.append(row)
         print(json.dumps(row, default=str), flush=True)
-    table = render(rows, f"target {args.target_tets}, size {args.size} m, {args.steps} drop steps, dof {args.dof}")
+    table = render(rows, f"target {args.target_tets}, size {args.size} m, {args.steps} drop steps, dof {args.dof}, "
+                         f"young {base.young:g} Pa, material {args.material_model or 'default'}")
     print(table)
     if args.markdown:
         Path(args.markdown).write_text(table + "\n")

@@ -13,7 +13,8 @@ Variants (``--variants``, comma-separated; each changes one thing of the scene's
 ``base`` (CG, tolerance 1e-8, iterations 2000), ``tol5`` / ``tol6`` (tolerance 1e-5 / 1e-6),
 ``newton``, ``newton_tol5``, ``ls5`` (ls_iterations 5), ``passive`` (flex ``<contact passive="true">``),
 ``nocontact``, ``noelastic`` (elasticity off: young 1 Pa), ``it50`` (iterations 50), ``pgs``, ``snh``
-(MuJoCo's Stable Neo-Hookean, ``FlexMaterial(elastic3d=1)``), ``snh_tol5``.
+(MuJoCo's Stable Neo-Hookean, ``FlexMaterial(elastic3d=1)``), ``snh_tol5``, ``svk``, ``svk_tol5`` (Saint
+Venant-Kirchhoff, ``elastic3d=0``; ``base`` is ``FlexMaterial()``'s material: SNH from session 6).
 
 On a quiet machine without this package (e.g. the device machine, mujoco wheels only): write the
 scenes here with ``--write-xml DIR --label NAME`` (any number of bodies into one folder), then time
@@ -36,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 VARIANTS = ("base", "tol5", "tol6", "newton", "newton_tol5", "ls5", "passive", "nocontact", "noelastic", "it50",
-            "pgs", "newton_passive", "tol5_passive", "snh", "snh_tol5")
+            "pgs", "newton_passive", "tol5_passive", "snh", "snh_tol5", "svk", "svk_tol5")
 
 
 def scene_xml(points, tets, variant: str, *, dof: str = "full") -> str:
@@ -48,6 +49,8 @@ def scene_xml(points, tets, variant: str, *, dof: str = "full") -> str:
         mat = mat.with_(young=1.0)
     if variant.startswith("snh"):
         mat = mat.with_(elastic3d=1)
+    if variant.startswith("svk"):  # Saint Venant-Kirchhoff, the default until session 6
+        mat = mat.with_(elastic3d=0)
     kw = {}
     if "tol5" in variant:
         kw["tolerance"] = 1e-5

@@ -53,7 +53,7 @@ class Example:
     def __init__(self, *, device=None, output_dir="example_output", iters=160, target_tets=1500):
         import mujoco
 
-        from nvmg_warp.export.mjcf import SceneOptions
+        from nvmg_warp.export.mjcf import SceneOptions, load_model
         from nvmg_warp.export.scene import GripperControl, ParallelGripper, Scene
 
         self.output_dir = Path(output_dir)
@@ -77,7 +77,7 @@ class Example:
             reach=self.height - zc + 0.01, finger_force=max(3 * weight, 5.0), lift_force=20.0,
             lift_range=(-0.01, 0.1)))
         self.paths = scene.write(self.output_dir)
-        self.model = mujoco.MjModel.from_xml_path(str(self.paths["xml"]))
+        self.model = load_model(str(self.paths["xml"]))  # honours the body's material request (Stable Neo-Hookean)
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
         self.control = GripperControl(self.model, self.gripper)

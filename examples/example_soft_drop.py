@@ -38,10 +38,12 @@ class Example:
     def __init__(self, *, device=None, output_dir="example_output", target_tets=400):
         import mujoco
 
+        from nvmg_warp.export.mjcf import load_model
+
         self.output_dir = Path(output_dir)
         self.body = generate_sim_body(peanut(), target_tets=target_tets, device=device, name="peanut")
         self.paths = self.body.save(self.output_dir, "peanut")
-        self.model = mujoco.MjModel.from_xml_path(str(self.paths["xml"]))
+        self.model = load_model(str(self.paths["xml"]))  # honours the body's material request (Stable Neo-Hookean)
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
         self.watch = FlexVolumeWatch(self.model, self.data)

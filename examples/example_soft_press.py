@@ -37,6 +37,7 @@ class Example:
         import mujoco
         import trimesh
 
+        from nvmg_warp.export.mjcf import load_model
         from nvmg_warp.export.scene import Scene
 
         self.output_dir = Path(output_dir)
@@ -55,7 +56,7 @@ class Example:
                       joint="slide", axis=(0, 0, 1), kp=2000.0, force_limit=self.force,
                       ctrlrange=(-self.depth - 0.01, 0.05), damping=50.0, gravcomp=True, mass=0.2)
         self.paths = scene.write(self.output_dir)
-        self.model = mujoco.MjModel.from_xml_path(str(self.paths["xml"]))
+        self.model = load_model(str(self.paths["xml"]))  # honours the body's material request (Stable Neo-Hookean)
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
         self.plate = self.model.body("plate").id

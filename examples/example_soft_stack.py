@@ -27,7 +27,7 @@ class Example:
         import mujoco
         import trimesh
 
-        from nvmg_warp.export.mjcf import FlexMaterial
+        from nvmg_warp.export.mjcf import FlexMaterial, load_model
         from nvmg_warp.export.scene import Scene
         from nvmg_warp.voxelize import VoxelGrid
 
@@ -46,7 +46,7 @@ class Example:
         scene.add_soft(self.cube, pos=(0.01, 0.0, top + 0.03))
         self.paths = scene.write(self.output_dir)
         self.xml_path = self.paths["xml"]
-        self.model = mujoco.MjModel.from_xml_path(str(self.xml_path))
+        self.model = load_model(str(self.xml_path))  # honours the body's material request (Stable Neo-Hookean)
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
         self.watch = FlexVolumeWatch(self.model, self.data)

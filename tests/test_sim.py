@@ -64,15 +64,16 @@ def test_box_scene_1000_steps(box_body):
     assert rep["rest_height_m"] < 0.02, "body did not fall to the floor"
 
 
-def test_deformed_sphere_written_files_1500_steps(tmp_path, sphere_body):
-    """Files from write_sim_outputs: NAME.xml loaded from disk (gmsh 4.1 file), 1500 steps, all checks.
+def test_deformed_sphere_written_files_2000_steps(tmp_path, sphere_body):
+    """Files from write_sim_outputs: NAME.xml loaded from disk (gmsh 4.1 file), 2000 steps, all checks.
 
-    1500 steps (3 s): the dropped sphere rocks on its facets until ~1300 steps with the flex contact
-    winning by priority (0.054 m/s at step 1000, 0.0003 at 1500, MuJoCo 4.0.1 and 4.1.0 alike).
+    2000 steps (4 s): the dropped sphere rolls on its facets for a while with the flex contact winning by
+    priority. Saint Venant-Kirchhoff (the default until session 6): 0.022 m/s at step 1000, 0.0001 at 1500;
+    Stable Neo-Hookean (the default now): 0.139 at 1000, 0.076 at 1500, 0.004 at 2000 (MuJoCo 4.1.0).
     """
     assert sphere_body.meta["method"] == "nvmg"
     assert abs(sphere_body.tet_count - 400) <= 0.2 * 400
-    paths = write_sim_outputs(sphere_body, tmp_path, "sphere", check_steps=1500)
+    paths = write_sim_outputs(sphere_body, tmp_path, "sphere", check_steps=2000)
     for key in ("msh", "xml", "body_xml", "vtu", "surface", "quality", "png"):
         assert paths[key].is_file() and paths[key].stat().st_size > 0, key
     q = json.loads(paths["quality"].read_text())

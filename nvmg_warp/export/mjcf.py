@@ -117,10 +117,15 @@ class FlexMaterial:
             Stable Neo-Hookean, which MuJoCo offers through mjSpec alone (``mjsFlex.elastic3d``); the body
             file then carries a ``<custom><text name="nvmg_elastic3d_NAME" data="1"/>`` request, honoured by
             :func:`load_model` / :func:`apply_elastic3d` (a plain ``MjModel.from_xml_path`` ignores it and
-            simulates SVK). Measured (session 5, MuJoCo 4.1.0, 8 cm, 3000 tets, 5 N press on the 7 thin press
+            simulates SVK; the file's comment says so). ``None`` (default): Stable Neo-Hookean with
+            ``dof="full"``, SVK with the interpolated dofs (where MuJoCo refuses SNH); :attr:`material_model`
+            is the one used. Measured (session 5, MuJoCo 4.1.0, 8 cm, 3000 tets, 5 N press on the 7 thin press
             failures of docs/sim_table.md): SVK inverts tets in 6/7; SNH in 1/7 (the thin rod, 9 tets);
             SNH at E = 3 MPa in 0/7. It carries the stated modulus (4-cell cube 0.996x the analytic strain
-            at 1 %, 0.94x at 10 %; SVK 1.02x / 1.22x).
+            at 1 %, 0.94x at 10 %; SVK 1.02x / 1.22x). SVK's energy is zero for a mirrored tet (its Green
+            strain ignores the sign of det F), so a tet pushed through its opposite face stays inverted
+            at rest (session 6: the ``dm_dog_skin`` tip tet of the 5 cm drop, volume ratio -1.00); SNH's
+            volume term resists it. Session 6 made SNH the default (docs/session6_sim.md).
     """
 
     young: float = 1e6
@@ -140,7 +145,14 @@ class FlexMaterial:
     dof: str = "full"
     priority: int = 1
     cellcount: tuple[int, int, int] | None = None
-    elastic3d: int = 0
+    elastic3d: int | None = None
+
+    @property
+    def material_model(self) -> int:
+        """The 3-D material used: :attr:`elastic3d`, or for ``None`` SNH (1) with full dofs, SVK (0) otherwise."""
+        if self.elastic3d is not None:
+            return int(self.elastic3d)
+        return 1 if self.dof == "full" else 0
 
     def validate(self) -> FlexMaterial:
         """Raise ``ValueError`` naming the first out-of-range parameter; return ``self``."""
@@ -179,10 +191,10 @@ class FlexMaterial:
                 raise ValueError(f"cellcount must be 3 integers >= 1, got {self.cellcount!r}")
             if self.dof == "full":
                 raise ValueError("cellcount needs dof='trilinear' or 'quadratic' (a grid of interpolation cells)")
-        if self.elastic3d not in (0, 1):
-            raise ValueError(f"elastic3d must be 0 (Saint Venant-Kirchhoff) or 1 (Stable Neo-Hookean), "
-                             f"got {self.elastic3d!r}")
-        if self.elastic3d and self.dof != "full":
+        if self.elastic3d is not None and (isinstance(self.elastic3d, bool) or self.elastic3d not in (0, 1)):
+            raise ValueError(f"elastic3d must be 0 (Saint Venant-Kirchhoff), 1 (Stable Neo-Hookean) or None "
+                             f"(SNH with full dofs), got {self.elastic3d!r}")
+        if self.elastic3d == 1 and self.dof != "full":
             raise ValueError("elastic3d=1 (Stable Neo-Hookean) needs dof='full' (MuJoCo: non-interpolated flexes)")
         if self.dof not in DOF_CHOICES:
             raise ValueError(f"dof must be one of {', '.join(DOF_CHOICES)}, got {self.dof!r}")
@@ -444,12 +456,12 @@ def flex_solmix_supported() -> bool:
 
 def _elastic3d_custom(root: ET.Element, name: str, mat: FlexMaterial) -> None:
     """Add the Stable Neo-Hookean request of flex ``name`` (:data:`ELASTIC3D_TEXT`) to ``root``."""
-    if not mat.elastic3d:
+    if not mat.material_model:
         return
     custom = root.find("custom")
     if custom is None:
         custom = ET.SubElement(root, "custom")
-    ET.SubElement(custom, "text", {"name": ELASTIC3D_TEXT + name, "data": str(int(mat.elastic3d))})
+    ET.SubElement(custom, "text", {"name": ELASTIC3D_TEXT + name, "data": str(mat.material_model)})
 
 
 def apply_elastic3d(spec) -> list[str]:
@@ -532,11 +544,13 @@ def body_mjcf(name: str, points: np.ndarray, tets: np.ndarray, *, file: str | No
         f"the M+K solve; the <option> below sets both in the including model unless a later <option> "
         f"overrides them. Contact made for timestep <= {c.timestep:g} s (solref timeconst = 2 steps; "
         f"MuJoCo raises it to 2 x a larger timestep, softening the contact). "))
-    if mat.elastic3d:
+    if mat.material_model:
         root.append(ET.Comment(
             f" Material: Stable Neo-Hookean requested (custom text {ELASTIC3D_TEXT}{name}); MJCF cannot express it, "
             f"so compile with nvmg_warp.export.mjcf.load_model(path) or call apply_elastic3d(spec) on a "
-            f"mujoco.MjSpec; a plain MjModel.from_xml_path simulates Saint Venant-Kirchhoff instead. "))
+            f"mujoco.MjSpec; a plain MjModel.from_xml_path simulates Saint Venant-Kirchhoff instead, whose "
+            f"tets can invert where a thin part folds or a tip is pushed through (SVK's energy is zero for a "
+            f"mirrored tet). "))
     if option:
         ET.SubElement(root, "option", dict(BODY_OPTION))
     wb = ET.SubElement(root, "worldbody")
