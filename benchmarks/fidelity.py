@@ -178,6 +178,69 @@ def chamfer_parts(out, ref, cell: float, *, samples=20000, seed=0) -> dict:
         row["far_" + key] = float(d[d > 0.5 * cell].sum() / max(d.sum(), 1e-300))
         row["p50_" + key] = float(np.median(d) / cell)
         row["p90_" + key] = float(np.percentile(d, 90) / cell)
+    row.update(tail_attribution(out, (rv, rf), pa, da, pb, db, cell))
+    return row
+
+
+def tail_attribution(out, ref, pa, da, pb, db, cell: float) -> dict:
+    """What the Hausdorff tail is made of (``--diag``): the points more than half a cell off, by kind.
+
+    Input points far from the output: the share lying *inside* the output (``in_far_inside``: a groove, gap or
+    hole that the voxel band filled and the surface bridges) and the share within ``cell`` of an input
+    sharp edge (``in_far_edge``, normal turn > 60 deg); output points far from the input: the share nearer
+    an open boundary of the input than half a cell further than the input itself (``out_far_open``: the
+    output closes a hole of an open input).  ``hd_in`` / ``hd_out`` [cells]: the largest distance each way.
+    """
+    import warp as wp
+
+    from nvmg_warp.quality import edge_face_incidence
+
+    row = {"hd_in": float(db.max() / cell) if len(db) else 0.0, "hd_out": float(da.max() / cell) if len(da) else 0.0}
+    far_b = db > 0.5 * cell
+    far_a = da > 0.5 * cell
+    row["in_far_n"], row["out_far_n"] = int(far_b.sum()), int(far_a.sum())
+    if far_b.any():
+        ov, of = np.asarray(out[0], np.float64), np.asarray(out[1])
+        c0 = ov.mean(axis=0)
+        mesh = wp.Mesh(points=wp.array((ov - c0).astype(np.float32), dtype=wp.vec3, device="cpu"),
+                       indices=wp.array(of.astype(np.int32).ravel(), dtype=wp.int32, device="cpu"),
+                       support_winding_number=True)
+        from nvmg_warp.kernels.winding import launch_point_occupancy
+
+        q = pb[far_b]
+        inside = wp.zeros(len(q), dtype=wp.int32, device="cpu")
+        dist = wp.zeros(len(q), dtype=float, device="cpu")
+        launch_point_occupancy(mesh, wp.array((q - c0).astype(np.float32), dtype=wp.vec3, device="cpu"), 1e6,
+                               inside, dist)
+        row["in_far_inside"] = float(inside.numpy().mean())
+        edges = sharp_edges(*ref)
+        if len(edges):
+            from nvmg_warp.kernels.knn import nearest_within
+
+            pts = np.concatenate([a + np.linspace(0, 1, max(int(np.ceil(np.linalg.norm(b - a) / (0.1 * cell))), 1)
+                                                  + 1)[:, None] * (b - a) for a, b in edges])
+            d_e, _ = nearest_within(pts, q, cell)
+            row["in_far_edge"] = float(np.isfinite(d_e).mean())
+        else:
+            row["in_far_edge"] = 0.0
+    if far_a.any():
+        from nvmg_warp.targets import weld
+
+        rv, rf = weld(*ref)  # (STL parts share no vertices: every edge would look open)
+        e, counts, _ = edge_face_incidence(rf)
+        open_e = e[counts == 1]
+        if len(open_e):
+            from nvmg_warp.kernels.knn import nearest_within
+
+            a, b = rv[open_e[:, 0]], rv[open_e[:, 1]]
+            pts = np.concatenate([a[i] + np.linspace(0, 1, max(int(np.ceil(np.linalg.norm(b[i] - a[i]) /
+                                                                               (0.1 * cell))), 1) + 1)[:, None]
+                                  * (b[i] - a[i]) for i in range(len(a))])
+            q, dq = pa[far_a], da[far_a]
+            d_o, _ = nearest_within(pts, q, float(dq.max()) + cell)
+            row["out_far_open"] = float((d_o <= dq + 0.5 * cell).mean())
+        else:
+            row["out_far_open"] = 0.0
     return row
 
 
@@ -382,7 +445,11 @@ def main(argv=None) -> int:
                  if "feature_cells" in row else "")
               + (f" 2-thick {row['two_thick']:.2f}" if "two_thick" in row else "")
               + (f" out/in {row['cd_out']:.1e}/{row['cd_in']:.1e} far {row['far_out']:.2f}/{row['far_in']:.2f}"
-                 f" p50 {row['p50_out']:.2f}/{row['p50_in']:.2f}" if "cd_out" in row else "")
+                 f" p50 {row['p50_out']:.2f}/{row['p50_in']:.2f} HD out/in {row['hd_out']:.2f}/{row['hd_in']:.2f}"
+                 + (f" in-far: inside {row['in_far_inside']:.2f} edge {row['in_far_edge']:.2f}"
+                    if "in_far_inside" in row else "")
+                 + (f" out-far: open {row['out_far_open']:.2f}" if "out_far_open" in row else "")
+                 if "cd_out" in row else "")
               + f" deform {row['deform_s']:.2f}s mesh {row['mesh_s']:.2f}s (cpu {row['mesh_cpu_s']:.2f}s)", flush=True)
     print(f"\nresolution {args.resolution}, targets {args.targets}, thin {args.thin}, peel {args.peel}, "
           f"fit {FIT_ARGS}, "
@@ -399,6 +466,11 @@ def main(argv=None) -> int:
             ("share of in->out from > 0.5 cell", "far_in", max, "{:.2f}"),
             ("median distance out->in [cells]", "p50_out", max, "{:.3f}"),
             ("median distance in->out [cells]", "p50_in", max, "{:.3f}"),
+            ("largest distance out->in [cells]", "hd_out", max, "{:.2f}"),
+            ("largest distance in->out [cells]", "hd_in", max, "{:.2f}"),
+            ("far input points inside the output", "in_far_inside", min, "{:.2f}"),
+            ("far input points within a cell of a sharp edge", "in_far_edge", max, "{:.2f}"),
+            ("far output points at an open input boundary", "out_far_open", min, "{:.2f}"),
             ("sharp-feature error [cells]", "feature_cells", max, "{:.2f}"),
             ("sharp-edge points within 0.1 cell", "feature_within", min, "{:.2f}"),
             ("two-tets-thick fraction", "two_thick", min, "{:.2f}"),

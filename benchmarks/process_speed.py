@@ -42,11 +42,11 @@ sys.path.insert(0, HERE)
 from peer_speed import _machine  # noqa: E402
 
 
-def timed_process(cmd: list[str], timeout: float, env: dict | None = None) -> dict:
+def timed_process(cmd: list[str], timeout: float, env: dict | None = None, cwd: str | None = None) -> dict:
     """Run ``cmd``; ``{ok, wall_s, cpu_s, rss_mb, stdout, stderr[, error]}`` measured by ``os.wait4``."""
     out, err = tempfile.TemporaryFile(), tempfile.TemporaryFile()
     t = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env)
+    proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env, cwd=cwd)
     deadline = t + timeout
     status = ru = None
     while True:
@@ -101,10 +101,12 @@ def ours_once(path: str, resolution: int, timeout: float, *, importtime: bool = 
     with tempfile.TemporaryDirectory() as d, tempfile.TemporaryDirectory() as scratch:
         main_cpu = os.path.join(scratch, "main_cpu")
         cmd = [sys.executable] + (["-X", "importtime"] if importtime else []) + \
-              ["-c", _ENTRY, "mesh", path, "-o", d, "--resolution", str(resolution), "--quiet", "--device", "cpu"] + \
-              list(args)
+              ["-c", _ENTRY, "mesh", os.path.abspath(path), "-o", d, "--resolution", str(resolution), "--quiet",
+               "--device", "cpu"] + list(args)
+        # (run in an empty folder: ``python -c`` puts the working directory first on sys.path, which would
+        # shadow --baseline-tree's PYTHONPATH when run from a source tree)
         r = timed_process(cmd, timeout, env={**(env if env is not None else child_env()),
-                                             "NVMG_BENCH_MAIN_CPU": main_cpu})
+                                             "NVMG_BENCH_MAIN_CPU": main_cpu}, cwd=scratch)
         if os.path.exists(main_cpu):
             r["main_cpu_s"] = float(Path(main_cpu).read_text())
         if importtime:

@@ -529,6 +529,30 @@ def _jsonable(x):
     return x
 
 
+#: :func:`quality_report` measures the tets with the Warp kernel (``kernels.tetquality.tet_report_kernel``,
+#: float64) from this many tets on; below, and where Warp cannot start, with the numpy functions above.
+TET_KERNEL_MIN_TETS = 2048
+
+
+def _tet_measures(p: np.ndarray, t: np.ndarray):
+    """``(signed volumes, h_max, aspect ratios, dihedral (T, 3): min / max / sum [deg])`` of every tet, float64."""
+    p = np.asarray(p, dtype=np.float64)
+    t = np.asarray(t)
+    if len(t) >= TET_KERNEL_MIN_TETS:
+        from ._warp import init_warp
+
+        init_warp()
+        from .kernels.tetquality import tet_report_measures
+
+        return tet_report_measures(p, t)
+    vol = signed_volumes(p, t)
+    e = p[t[:, TET_EDGES[:, 1]]] - p[t[:, TET_EDGES[:, 0]]]
+    hmax = np.linalg.norm(e, axis=2).max(axis=1)
+    dih = dihedral_angles(p, t)
+    dih3 = np.stack([dih.min(axis=1), dih.max(axis=1), dih.sum(axis=1)], axis=1) if len(t) else np.zeros((0, 3))
+    return vol, hmax, tet_aspect_ratio(p, t), dih3
+
+
 def quality_report(mesh: TetMesh, *, reference: tuple[np.ndarray, np.ndarray] | None = None,
                    template_points: np.ndarray | None = None, chamfer_samples: int = 20000,
                    seed: int = 0) -> QualityReport:
@@ -544,11 +568,8 @@ def quality_report(mesh: TetMesh, *, reference: tuple[np.ndarray, np.ndarray] | 
     """
     p, t = mesh.points, mesh.tets
     faces = mesh.surface_faces if mesh.surface_faces is not None else mesh.boundary_faces()
-    vol = signed_volumes(p, t)
-    e = p[t[:, TET_EDGES[:, 1]]] - p[t[:, TET_EDGES[:, 0]]]
-    hmax = np.linalg.norm(e, axis=2).max(axis=1)
+    vol, hmax, tet_ar, dih3 = _tet_measures(p, t)
     degenerate = np.abs(vol) <= DEGENERATE_REL * hmax**3
-    dih = dihedral_angles(p, t)
     topo = surface_topology(faces)
     si = self_intersections(p, faces)
     flipped = None
@@ -565,9 +586,10 @@ def quality_report(mesh: TetMesh, *, reference: tuple[np.ndarray, np.ndarray] | 
         degenerate_tets=int(degenerate.sum()),
         min_volume=float(vol.min()) if len(vol) else 0.0,
         total_volume=float(vol.sum()),
-        tet_aspect_ratio=_stats(tet_aspect_ratio(p, t)),
+        tet_aspect_ratio=_stats(tet_ar),
         tri_aspect_ratio=_stats(tri_aspect_ratio(p, faces)),
-        dihedral_deg={"min": float(dih.min()), "max": float(dih.max()), "mean": float(dih.mean())},
+        dihedral_deg={"min": float(dih3[:, 0].min()), "max": float(dih3[:, 1].max()),
+                      "mean": float(dih3[:, 2].sum() / (6 * len(dih3)))},
         self_intersections=int(len(si)),
         self_intersecting_triangles=int(len(np.unique(si))) if len(si) else 0,
         flipped_triangles=flipped,
