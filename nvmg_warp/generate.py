@@ -58,7 +58,12 @@ def _load_full(path: str, device: str):
             raise CheckpointError(f"{path}: prior_mean must be a tensor of shape {want}, got "
                                   f"{getattr(prior, 'shape', type(prior).__name__)}")
         prior = prior.float()
-    return model.to(device), diffusion, ckpt["config"], prior
+    model = model.to(device)
+    if str(device) == "cpu":
+        from .networks.unet3d import prefer_onednn_convs
+
+        prefer_onednn_convs(model)  # batch-1 convolutions: ~1 CPU-s less a shape, the same grids
+    return model, diffusion, ckpt["config"], prior
 
 
 def class_prior_mean(occupancy: np.ndarray, labels: np.ndarray, class_count: int) -> np.ndarray:
@@ -252,10 +257,11 @@ def generate_voxels(
         retry = []
         for (i, k), g in zip(batch, result):
             grids[i] = g
-            if redraw and k + 1 < MAX_TRIES and not is_plausible(g):
+            bad = redraw and not is_plausible(g)  # checked once a draw
+            if bad and k + 1 < MAX_TRIES:
                 retry.append((i, k + 1))
             else:
-                if redraw and not is_plausible(g):
+                if bad:
                     warnings.warn(f"{category} sample {i}: still implausible after {MAX_TRIES} draws",
                                   RuntimeWarning, stacklevel=2)
                 done += 1
@@ -268,6 +274,41 @@ def generate_voxels(
     if clean:
         grids = np.stack([keep_largest_component(g) for g in grids])
     return grids
+
+
+#: Modules the ``--for-sim`` path imports after sampling (meshing, MuJoCo check, writing, previews).
+SIM_MODULES = ("scipy.ndimage", "scipy.spatial", "nvmg_warp.pipeline", "nvmg_warp.optim", "nvmg_warp.neural_closest",
+               "nvmg_warp.networks.closest_net", "nvmg_warp.sim", "nvmg_warp.export.bundle",
+               "nvmg_warp.export.mujoco_check", "mujoco", "meshio", "nvmg_warp.export.preview", "matplotlib.pyplot",
+               "mpl_toolkits.mplot3d.art3d")
+
+
+def prefetch_modules(modules: Sequence[str] = SIM_MODULES):
+    """Import ``modules`` on a background thread (returned, started; ``join()`` it before using them).
+
+    While the diffusion model samples on one core the import of the meshing and export stack (about
+    1-2 s of CPU: scipy, mujoco, meshio, matplotlib) can run on the other one: the convolutions
+    release the GIL. Nothing else runs in the thread; an import that fails there is left for the
+    caller's own import to raise. ``matplotlib`` gets the Agg backend first, as
+    :func:`nvmg_warp.export.preview.render_preview` sets it.
+    """
+    import importlib
+    import threading
+
+    def work():
+        for name in modules:
+            try:
+                if name.startswith("matplotlib"):
+                    import matplotlib
+
+                    matplotlib.use("Agg", force=False)
+                importlib.import_module(name)
+            except Exception:  # noqa: BLE001 - the caller's own import reports it
+                pass
+
+    thread = threading.Thread(target=work, name="nvmg-prefetch", daemon=True)
+    thread.start()
+    return thread
 
 
 def render_voxels(

@@ -323,3 +323,41 @@ def build_model(config: dict) -> nn.Module:
 def parameter_count(model: nn.Module) -> int:
     """Number of trainable parameters."""
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def _onednn_conv3d_forward(self: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
+    """``Conv3d.forward`` through oneDNN whenever it can run there (see :func:`prefer_onednn_convs`)."""
+    if (x.device.type == "cpu" and x.dtype == torch.float32 and self.weight.dtype == torch.float32
+            and torch.backends.mkldnn.enabled and not (torch.is_grad_enabled() and (
+                x.requires_grad or self.weight.requires_grad))):
+        return torch.mkldnn_convolution(x, self.weight, self.bias, self.padding, self.stride, self.dilation,
+                                        self.groups)
+    return nn.Conv3d.forward(self, x)
+
+
+def prefer_onednn_convs(model: nn.Module) -> int:
+    """Run the model's ``Conv3d`` layers through oneDNN on the CPU at every size, for inference.
+
+    torch routes a float32 CPU convolution of batch 1 to its im2col fallback (``slow_conv3d_forward``)
+    when ``channels * depth * height`` of the input is at most 20480: in the shipped UNet every 3x3x3
+    layer at 16^3 and below. oneDNN runs them faster: one call of the UNet at batch 1 takes 0.28
+    instead of 0.34-0.36 CPU-s (one thread, 2-core VM; ``benchmarks/gen_speed.py``), i.e. ~1 CPU-s of
+    the 15 calls of a ``generate`` shape. The sums run in another order, so the network's outputs move
+    in their last bits (~1e-6); the sampled grids were the same voxel for voxel on every sample
+    compared (``benchmarks/gen_speed.py --onednn-check``). Layers with another padding mode, other
+    dtypes or devices, and anything that needs a gradient keep torch's own path.
+
+    Returns:
+        The number of layers switched (their instances' ``forward`` is replaced; weights untouched).
+    """
+    import types
+
+    if not (torch.backends.mkldnn.is_available() and hasattr(torch, "mkldnn_convolution")):
+        return 0
+    count = 0
+    for mod in model.modules():
+        if (type(mod) is nn.Conv3d and mod.padding_mode == "zeros" and isinstance(mod.padding, tuple)
+                and "forward" not in mod.__dict__):
+            mod.forward = types.MethodType(_onednn_conv3d_forward, mod)
+            count += 1
+    return count
