@@ -86,3 +86,24 @@ def test_trim_auto_both_selections_are_flip_free(select, monkeypatch):
     np.testing.assert_array_equal(si, self_intersections(res.points, tpl.surface_faces))
     full = len(voxels_to_tets(grid).mesh.tets)
     assert (len(tpl.mesh.tets) < full) if info["trimmed"] else (len(tpl.mesh.tets) <= full)
+
+
+def test_close_fit_imports_no_scipy():
+    """The mesh path (voxelize, close fit with trim='auto', quality report) runs without importing scipy (0.3 s of
+    CPU a process): the KD-tree, sparse CG and grid-hash parts are Warp kernels or numpy."""
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np\n"
+            "from nvmg_warp.pipeline import mesh_surface\n"
+            "from tests.test_fidelity import box\n"
+            "v, f = box()\n"
+            "r = mesh_surface(v, f, resolution=12, device='cpu', trim='auto')\n"
+            "assert r.report is not None and r.report.inverted_tets == 0\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))\n")
+    import os
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
