@@ -106,7 +106,7 @@ def check_files(dirs: list[str], steps: int, loader: str, body_steps: int | None
                 if scene.name.endswith((".body.xml", ".user.xml", ".probe.xml")):
                     continue
                 body_xml = scene.with_name(scene.stem + ".body.xml")
-                cases = [("scene", scene, steps)]
+                cases = [("scene", scene, steps)] if steps > 0 else []
                 if body_xml.exists() and body_steps != 0:
                     cases.append(("body file, default options", user_model_xml(body_xml), body_steps or steps))
                 for kind, path, n in cases:
@@ -169,7 +169,8 @@ def main() -> int:
     ap.add_argument("--loader", default="plain", choices=("plain", "ours"),
                     help="--files: mujoco.MjModel.from_xml_path (plain) or nvmg_warp.export.mjcf.load_model")
     ap.add_argument("--body-steps", type=int, default=None,
-                    help="--files: steps of the included body file (default --steps; 0: scene only)")
+                    help="--files: steps of the included body file (default --steps; 0: scene only; --steps 0: "
+                         "body files only)")
     ap.add_argument("--json", default=None, help="--files: write the rows here")
     args = ap.parse_args()
 
