@@ -24,14 +24,14 @@ from .options import MeshOptions, options_to_toml
 
 __all__ = ["list_inputs", "job_record", "is_done", "mesh_job", "run_batch", "prefetch_imports"]
 
-#: Modules a job needs after voxelization (the deformation's kernels; the quality report's scipy;
-#: export's meshio) whose import takes ~0.35 s of CPU: imported in a background thread while the main
-#: thread runs the Warp kernels of voxelization and deformation (a Warp CPU launch releases the GIL),
-#: so on two cores their import time is hidden. In the order they are needed. ``NVMG_PREFETCH=0``
-#: turns it off.
-LATE_IMPORTS = ("nvmg_warp.closest", "nvmg_warp.optim", "scipy.sparse.csgraph", "scipy.spatial", "meshio")
-#: ... and those of a ``--for-sim`` set (MuJoCo check, preview figure).
-LATE_IMPORTS_SIM = ("mujoco", "matplotlib")
+#: Modules a job needs after voxelization (the deformation's kernels; export's meshio; the mesh path
+#: itself needs no scipy since session 6) whose import takes CPU time: imported in a background thread
+#: while the main thread runs the Warp kernels of voxelization and deformation (a Warp CPU launch
+#: releases the GIL), so on two cores their import time is hidden. In the order they are needed.
+#: ``NVMG_PREFETCH=0`` turns it off.
+LATE_IMPORTS = ("nvmg_warp.closest", "nvmg_warp.optim", "meshio")
+#: ... and those of a ``--for-sim`` set (the sim mesh's components, MuJoCo check, preview figure).
+LATE_IMPORTS_SIM = ("scipy.sparse.csgraph", "mujoco", "matplotlib")
 
 
 def prefetch_imports(names) -> threading.Thread | None:
