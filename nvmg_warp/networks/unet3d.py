@@ -343,8 +343,9 @@ def prefer_onednn_convs(model: nn.Module) -> int:
     layer at 16^3 and below. oneDNN runs them faster: one call of the UNet at batch 1 takes 0.28
     instead of 0.34-0.36 CPU-s (one thread, 2-core VM; ``benchmarks/gen_speed.py``), i.e. ~1 CPU-s of
     the 15 calls of a ``generate`` shape. The sums run in another order, so the network's outputs move
-    in their last bits (~1e-6); the sampled grids were the same voxel for voxel on every sample
-    compared (``benchmarks/gen_speed.py --onednn-check``). Layers with another padding mode, other
+    in their last bits (~1e-6); the sampled grids were the same voxel for voxel: 100 of 100 at batch 1
+    (20 per class, seed 0; ``benchmarks/gen_speed.py --onednn-check 20``, ``docs/session6_gen_onednn.json``),
+    21-26 % less CPU a shape. Layers with another padding mode, other
     dtypes or devices, and anything that needs a gradient keep torch's own path.
 
     Returns:
