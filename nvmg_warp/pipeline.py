@@ -554,17 +554,18 @@ def mesh_source(src: Source, opts: MeshOptions, *, target: int | None, deform: b
         grid = src.grid
         r0 = int(max(grid.occupancy.shape))
         native = tet_count_of_grid(grid) if target is not None else None
+        neural_on_given = False
         if target is not None and abs(native - target) > BUDGET_TOLERANCE * target:
             if opts.closest == "neural" and closest_point is None:
-                raise ConfigError(f"closest='neural' needs the grid as given ({r0}^3, {native} tets); a budget "
-                                  f"of {target} tets needs it resampled: use closest='smooth' or no tet budget")
+                # the network reads the grid as given: condition it on that grid, query it on the surface of
+                # the resampled template
+                closest_point, neural_on_given = _neural_on_given_grid(src, opts), True
             fit = fit_tet_budget(src, target, device=opts.device)
             grid = fit["grid"]
             info.update(resample_factor=fit["factor"], budget_tries=len(fit["tried"]))
         elif opts.resolution is not None and int(opts.resolution) != r0:
             if opts.closest == "neural" and closest_point is None:
-                raise ConfigError(f"closest='neural' needs the grid as given ({r0}^3), not resampled to "
-                                  f"{int(opts.resolution)}^3; use closest='smooth' or resolution={r0}")
+                closest_point, neural_on_given = _neural_on_given_grid(src, opts), True
             grid = resample_grid(grid, int(opts.resolution) / r0)
         if deform:
             res = mesh_voxels(grid, closest_point, config=opts.deform, device=opts.device, seed=opts.seed,
@@ -575,8 +576,16 @@ def mesh_source(src: Source, opts: MeshOptions, *, target: int | None, deform: b
             template = voxels_to_tets(grid)
     info["resolution"] = int(max(template.grid.occupancy.shape))
     if src.kind == "grid":
-        info["closest"] = "callable" if closest_point is not None else opts.closest
+        info["closest"] = "callable" if closest_point is not None and not neural_on_given else opts.closest
     return res, template, info
+
+
+def _neural_on_given_grid(src: Source, opts: MeshOptions):
+    """The neural closest-point predictor conditioned on ``src.grid`` as given (for a template resampled from it)."""
+    from .neural_closest import NeuralClosestPoint, torch_device_for
+
+    return NeuralClosestPoint.from_grid(src.grid, opts.closest_weights, device=torch_device_for(opts.device),
+                                        rotation=src.closest_rotation)
 
 
 def frame_transform(points: np.ndarray, opts: MeshOptions, *, sim: bool = True) -> tuple[np.ndarray, np.ndarray]:

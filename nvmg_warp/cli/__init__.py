@@ -87,6 +87,10 @@ def main(argv: list[str] | None = None) -> int:
     # numpy's BLAS worker threads spin on the second core and buy nothing for this workload's small
     # matrices (measured: 0.34 s of CPU per run outside the main thread); set before numpy loads
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    # torch's OpenMP threads spin while they wait: on a loaded machine two of them burnt 2-3x the CPU of
+    # one (sampling 11-14 CPU-s a shape instead of 5); passive waits keep it at one thread's (set before
+    # torch loads)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from nvmg_warp._io import install_signal_cleanup, sigterm_received
     from nvmg_warp._warp import init_warp
 

@@ -75,9 +75,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _options(args) -> MeshOptions:
-    # a generated grid is meshed as generated (one Kuhn cell per voxel) with the neural closest points,
-    # unless a tet budget resamples it (then the smoothed voxel surface: the network reads 32^3 only)
-    closest = args.closest or ("smooth" if args.target_tets else "neural")
+    # a generated grid is meshed as generated (one Kuhn cell per voxel) with the neural closest points; a tet
+    # budget resamples the template and the network still reads the grid as generated
+    closest = args.closest or "neural"
     base = MeshOptions(closest=closest, placement=Placement())
     opts = options_from_args(args, base=base)
     if opts.resolution is None and opts.target_tets is None:
@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     """Generate, save, preview (and optionally mesh) the shapes; returns the exit code."""
     from nvmg_warp._io import write_atomic
     from nvmg_warp.export.bundle import prepare_output_dir
-    from nvmg_warp.generate import available_categories, generate_voxels, save_preview
+    from nvmg_warp.generate import available_categories, generate_voxels, prefetch_modules, save_preview
 
     opts = _options(args) if args.for_sim else None
     if not args.for_sim:
@@ -164,6 +164,8 @@ def run(args: argparse.Namespace) -> int:
     steps = args.steps if args.sampler != "ddpm" else 1000
     summary = {"categories": {}, "sampler": args.sampler, "steps": steps,
                "seed": seed, "device": device}
+    # the meshing/export modules import on the other core while the model samples
+    prefetch = prefetch_modules() if opts is not None else None
     for cat in cats:
         t0 = time.perf_counter()
         bar = None
@@ -184,6 +186,8 @@ def run(args: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
         seconds = time.perf_counter() - t0
+        if prefetch is not None:
+            prefetch.join()
         entries = []
         for i, g in enumerate(grids):
             path = write_atomic(outdir / f"{cat}_{i}.npy", lambda p, g=g: np.save(p, g))
