@@ -25,6 +25,17 @@ def _face_n(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d):
     return wp.cross(b - a, c - a)
 
 
+@wp.func
+def _longest_edge_sq(p0: wp.vec3d, p1: wp.vec3d, p2: wp.vec3d, p3: wp.vec3d):
+    """Squared length of a tet's longest edge (float64)."""
+    h2 = wp.length_sq(p1 - p0)
+    h2 = wp.max(h2, wp.length_sq(p2 - p0))
+    h2 = wp.max(h2, wp.length_sq(p3 - p0))
+    h2 = wp.max(h2, wp.length_sq(p2 - p1))
+    h2 = wp.max(h2, wp.length_sq(p3 - p1))
+    return wp.max(h2, wp.length_sq(p3 - p2))
+
+
 @wp.kernel
 def tet_quality_kernel(x: wp.array(dtype=wp.vec3), tets: wp.array(dtype=wp.vec4i),
                        aspect: wp.array(dtype=wp.float64), min_cos: wp.array(dtype=wp.float64)):
@@ -49,12 +60,7 @@ def tet_quality_kernel(x: wp.array(dtype=wp.vec3), tets: wp.array(dtype=wp.vec4i
     l2 = wp.length(n2)
     l3 = wp.length(n3)
     vol = wp.abs(wp.dot(p1 - p0, wp.cross(p2 - p0, p3 - p0))) / wp.float64(6.0)
-    h2 = wp.length_sq(p1 - p0)
-    h2 = wp.max(h2, wp.length_sq(p2 - p0))
-    h2 = wp.max(h2, wp.length_sq(p3 - p0))
-    h2 = wp.max(h2, wp.length_sq(p2 - p1))
-    h2 = wp.max(h2, wp.length_sq(p3 - p1))
-    h2 = wp.max(h2, wp.length_sq(p3 - p2))
+    h2 = _longest_edge_sq(p0, p1, p2, p3)
     rin = wp.float64(3.0) * vol / (wp.float64(0.5) * (((l0 + l1) + l2) + l3))
     if rin > _F0:
         aspect[t] = wp.sqrt(h2) / (wp.float64(2.0) * wp.sqrt(wp.float64(6.0)) * rin)
@@ -107,12 +113,7 @@ def tet_report_kernel(p: wp.array(dtype=wp.vec3d), tets: wp.array(dtype=wp.vec4i
     det = wp.dot(p1 - p0, wp.cross(p2 - p0, p3 - p0))
     vol = det / wp.float64(6.0)
     volume[t] = vol
-    h2 = wp.length_sq(p1 - p0)
-    h2 = wp.max(h2, wp.length_sq(p2 - p0))
-    h2 = wp.max(h2, wp.length_sq(p3 - p0))
-    h2 = wp.max(h2, wp.length_sq(p2 - p1))
-    h2 = wp.max(h2, wp.length_sq(p3 - p1))
-    h2 = wp.max(h2, wp.length_sq(p3 - p2))
+    h2 = _longest_edge_sq(p0, p1, p2, p3)
     h = wp.sqrt(h2)
     hmax[t] = h
     n0 = _face_n(p1, p2, p3)
