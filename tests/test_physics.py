@@ -243,7 +243,7 @@ def test_stable_neo_hookean_request_is_carried_and_honoured(tmp_path):
 
     p, t = box_tets((2, 2, 2), 0.02)
     xml_snh = scene_mjcf("cube", p, t, material=FlexMaterial(elastic3d=1))
-    xml_svk = scene_mjcf("cube", p, t)
+    xml_svk = scene_mjcf("cube", p, t, material=FlexMaterial(elastic3d=0))  # the default is SNH (session 6)
     assert ET.fromstring(xml_snh).find(f"custom/text[@name='{ELASTIC3D_TEXT}cube']").get("data") == "1"
     assert ELASTIC3D_TEXT not in xml_svk
 

@@ -87,9 +87,10 @@ def add_mesh_args(parser: argparse.ArgumentParser, *, batch: bool = True, steps_
                    help="contact solimp (default: flat 0.9999, MuJoCo's maximum impedance)")
     m.add_argument("--margin", type=float, default=None, help="contact margin [m] (default 0)")
     m.add_argument("--material-model", choices=tuple(_MATERIAL_MODELS), default=None,
-                   help="svk: Saint Venant-Kirchhoff (MJCF's, default); snh: Stable Neo-Hookean, no inverted tets "
-                        "in thin parts under a press, applied by nvmg_warp.export.mjcf.load_model (a plain "
-                        "MjModel.from_xml_path simulates svk; see README)")
+                   help="snh: Stable Neo-Hookean (default with --dof full), no inverted tets in thin parts under "
+                        "a press, applied by nvmg_warp.export.mjcf.load_model (a plain MjModel.from_xml_path "
+                        "simulates svk; see README); svk: Saint Venant-Kirchhoff (MJCF's own; the default with "
+                        "--dof trilinear/quadratic)")
     m.add_argument("--contact-priority", type=int, default=None,
                    help="flex contact priority (default 1: the body's solref/solimp and friction win against "
                         "priority-0 geoms such as a floor or a finger)")

@@ -257,7 +257,7 @@ def run_compression(*, cells: int = 4, side: float = 0.1, strain: float = 0.01, 
                      options=SceneOptions(gravity=(0.0, 0.0, 0.0), timestep=timestep, drop_height=0.0))
     root = ET.fromstring(xml)
     root.find(".//geom[@name='floor']").set("condim", "1")  # frictionless: the base may spread
-    model = mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+    model = _compile(ET.tostring(root, encoding="unicode"))  # the body's material (SNH by default)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     vb = model.flex_vertbodyid.copy()
@@ -301,7 +301,7 @@ def run_cantilever(*, cells: int = 4, width: float = 0.02, aspect: int = 5, youn
     root = ET.fromstring(xml)
     fc = root.find(".//flexcomp")
     ET.SubElement(fc, "pin", {"id": " ".join(str(int(i)) for i in np.flatnonzero(np.isclose(p[:, 0], 0.0)))})
-    model = mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+    model = _compile(ET.tostring(root, encoding="unicode"))  # the body's material (SNH by default)
     model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
