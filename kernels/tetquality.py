@@ -26,6 +26,12 @@ def _face_n(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d):
 
 
 @wp.func
+def _face_normals(p0: wp.vec3d, p1: wp.vec3d, p2: wp.vec3d, p3: wp.vec3d):
+    """A tet's four outward area normals (float64), faces as ``TET_FACES``: (1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1)."""
+    return _face_n(p1, p2, p3), _face_n(p0, p3, p2), _face_n(p0, p1, p3), _face_n(p0, p2, p1)
+
+
+@wp.func
 def _longest_edge_sq(p0: wp.vec3d, p1: wp.vec3d, p2: wp.vec3d, p3: wp.vec3d):
     """Squared length of a tet's longest edge (float64)."""
     h2 = wp.length_sq(p1 - p0)
@@ -50,11 +56,7 @@ def tet_quality_kernel(x: wp.array(dtype=wp.vec3), tets: wp.array(dtype=wp.vec4i
     p1 = _d(x[q[1]])
     p2 = _d(x[q[2]])
     p3 = _d(x[q[3]])
-    # faces as TET_FACES: (1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1), outward
-    n0 = _face_n(p1, p2, p3)
-    n1 = _face_n(p0, p3, p2)
-    n2 = _face_n(p0, p1, p3)
-    n3 = _face_n(p0, p2, p1)
+    n0, n1, n2, n3 = _face_normals(p0, p1, p2, p3)
     l0 = wp.length(n0)
     l1 = wp.length(n1)
     l2 = wp.length(n2)
@@ -116,10 +118,7 @@ def tet_report_kernel(p: wp.array(dtype=wp.vec3d), tets: wp.array(dtype=wp.vec4i
     h2 = _longest_edge_sq(p0, p1, p2, p3)
     h = wp.sqrt(h2)
     hmax[t] = h
-    n0 = _face_n(p1, p2, p3)
-    n1 = _face_n(p0, p3, p2)
-    n2 = _face_n(p0, p1, p3)
-    n3 = _face_n(p0, p2, p1)
+    n0, n1, n2, n3 = _face_normals(p0, p1, p2, p3)
     l0 = wp.length(n0)
     l1 = wp.length(n1)
     l2 = wp.length(n2)
