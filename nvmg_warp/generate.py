@@ -280,7 +280,7 @@ def generate_voxels(
 SIM_MODULES = ("scipy.ndimage", "scipy.spatial", "nvmg_warp.pipeline", "nvmg_warp.optim", "nvmg_warp.neural_closest",
                "nvmg_warp.networks.closest_net", "nvmg_warp.sim", "nvmg_warp.export.bundle",
                "nvmg_warp.export.mujoco_check", "mujoco", "meshio", "nvmg_warp.export.preview", "matplotlib.pyplot",
-               "mpl_toolkits.mplot3d.art3d")
+               "mpl_toolkits.mplot3d.art3d", "warp")
 
 
 def prefetch_modules(modules: Sequence[str] = SIM_MODULES):
@@ -290,7 +290,8 @@ def prefetch_modules(modules: Sequence[str] = SIM_MODULES):
     1-2 s of CPU: scipy, mujoco, meshio, matplotlib) can run on the other one: the convolutions
     release the GIL. Nothing else runs in the thread; an import that fails there is left for the
     caller's own import to raise. ``matplotlib`` gets the Agg backend first, as
-    :func:`nvmg_warp.export.preview.render_preview` sets it.
+    :func:`nvmg_warp.export.preview.render_preview` sets it; ``warp`` is initialised as well
+    (:func:`nvmg_warp._warp.init_warp`: about 1 s of CPU, loading its native library).
     """
     import importlib
     import threading
@@ -303,6 +304,10 @@ def prefetch_modules(modules: Sequence[str] = SIM_MODULES):
 
                     matplotlib.use("Agg", force=False)
                 importlib.import_module(name)
+                if name == "warp":
+                    from ._warp import init_warp
+
+                    init_warp()
             except Exception:  # noqa: BLE001 - the caller's own import reports it
                 pass
 

@@ -120,8 +120,12 @@ def mesh_job(path: str | os.PathLike, outdir: str | os.PathLike, opts: MeshOptio
     name = path.stem
     src = load_source(path, seed=opts.seed, device=opts.device)
     if opts.for_sim:
-        body = generate_sim_body(src, opts, name=name, callback=callback)
-        files = write_sim_outputs(body, outdir, name, formats=opts.formats, check_steps=opts.check_steps, job=job)
+        from .export.mujoco_check import COMPILE_CHECK_STEPS
+
+        # the compile check runs beside the file writing (write_sim_outputs), not before it
+        body = generate_sim_body(src, opts, name=name, callback=callback, check=False)
+        files = write_sim_outputs(body, outdir, name, formats=opts.formats, check_steps=opts.check_steps, job=job,
+                                  compile_steps=COMPILE_CHECK_STEPS)
         return job_summary(path, name, body.tet_count, body.meta.get("target_tets"), files,
                            time.perf_counter() - t0, body.quality, mass_kg=body.mass)
     res, _, info = mesh_source(src, opts, target=opts.target_tets, deform=True, quality=True, callback=callback)

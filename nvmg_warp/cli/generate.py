@@ -94,9 +94,12 @@ def _for_sim(grid: np.ndarray, name: str, outdir: Path, opts: MeshOptions) -> di
     if opts.resolution is not None and opts.resolution != int(max(grid.shape)):
         raise ConfigError(f"--resolution {opts.resolution}: generated grids are {int(max(grid.shape))}^3; "
                           "use --target-tets to resample them")
-    body = generate_sim_body(src, opts, name=name)
+    from nvmg_warp.export.mujoco_check import COMPILE_CHECK_STEPS
+
+    # the compile check runs beside the file writing (write_sim_outputs), not before it
+    body = generate_sim_body(src, opts, name=name, check=False)
     files = body.save(outdir, name, formats=opts.formats, check_steps=opts.check_steps,
-                      job={"generated": name, "seed": opts.seed})
+                      job={"generated": name, "seed": opts.seed}, compile_steps=COMPILE_CHECK_STEPS)
     return {"tet_count": int(body.tet_count), "files": {k: str(v) for k, v in files.items()}}
 
 

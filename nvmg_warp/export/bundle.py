@@ -91,9 +91,50 @@ def staged_outputs(outdir: str | os.PathLike, name: str):
         shutil.rmtree(stage, ignore_errors=True)
 
 
+class _ChecksThread:
+    """The MuJoCo checks of :func:`write_sim_outputs` on a second thread (started at construction).
+
+    ``compile_steps``: :func:`~nvmg_warp.export.mujoco_check.compile_check` of the body; ``check_steps``:
+    :func:`~nvmg_warp.export.mujoco_check.check_in_mujoco` of the written scene ``xml_path``.
+    ``result()`` (after ``join()``) returns both reports (``None`` for a check not asked for) or
+    re-raises the exception a check raised.
+    """
+
+    def __init__(self, body, xml_path: Path, *, check_steps: int, compile_steps: int):
+        import threading
+
+        self._out: tuple = (None, None)
+        self._error: BaseException | None = None
+        self._thread = None
+        if check_steps <= 0 and compile_steps <= 0:
+            return
+
+        def work():
+            from .mujoco_check import check_in_mujoco, compile_check
+
+            try:
+                compiled = compile_check(body, steps=compile_steps) if compile_steps > 0 else None
+                rep = check_in_mujoco(body, steps=check_steps, xml_path=xml_path) if check_steps > 0 else None
+                self._out = (compiled, rep)
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread by result()
+                self._error = exc
+
+        self._thread = threading.Thread(target=work, name="nvmg-mujoco-check", daemon=True)
+        self._thread.start()
+
+    def join(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+
+    def result(self) -> tuple:
+        if self._error is not None:
+            raise self._error
+        return self._out
+
+
 def write_sim_outputs(body, outdir: str | os.PathLike, name: str | None = None, *,
                       formats: tuple[str, ...] | None = None, check_steps: int = 0,
-                      preview: bool = True, job: dict | None = None) -> dict[str, Path]:
+                      preview: bool = True, job: dict | None = None, compile_steps: int = 0) -> dict[str, Path]:
     """Write the simulation files of ``body`` (a :class:`~nvmg_warp.sim.SimBody`) into ``outdir``.
 
     Files: ``NAME.msh`` (gmsh 4.1, MuJoCo-loadable), ``NAME.xml`` (stand-alone scene referencing
@@ -110,13 +151,19 @@ def write_sim_outputs(body, outdir: str | os.PathLike, name: str | None = None, 
             the report under ``sim.mujoco_check`` and raise :class:`ExportError` if it is not ``ok``.
         preview: Write ``NAME.png``.
         job: The job record stored under ``job`` in the report (hash, options).
+        compile_steps: If > 0, :func:`~nvmg_warp.export.mujoco_check.compile_check` of the body (compile
+            and step that many times; :class:`ExportError` if MuJoCo rejects it or it goes unstable),
+            stored under ``sim.compile_check``: what ``generate_sim_body(check=True)`` does, here.
+
+    Both MuJoCo checks run on a second thread while the other files are written (``mj_step`` releases
+    the GIL: on two cores the check costs no wall time beside the writing); nothing is committed until
+    they have passed.
 
     Returns:
         Mapping kind -> final path (``msh``, ``xml``, ``body_xml``, ``vtu``, ``surface``, ``quality``,
         ``png`` and the extra formats).
     """
     from .mjcf import check_msh_for_mujoco
-    from .mujoco_check import check_in_mujoco
 
     name = name or body.name
     mesh = body.to_tetmesh()
@@ -128,25 +175,31 @@ def write_sim_outputs(body, outdir: str | os.PathLike, name: str | None = None, 
         msh = staged["msh"].name
         staged["xml"] = write_text_atomic(stage / f"{name}.xml", body.to_mjcf(scene=True, msh_file=msh))
         staged["body_xml"] = write_text_atomic(stage / f"{name}.body.xml", body.to_mjcf(scene=False, msh_file=msh))
-        staged["vtu"] = export(mesh, stage / output_filename(name, "vtu"), "vtu")
-        staged["surface"] = export(mesh, stage / output_filename(name, "obj"), "obj")
-        for fmt in extra:
-            if fmt in ("gmsh", "vtu", "obj"):
-                continue  # already in the set
-            staged[fmt] = export(mesh, stage / output_filename(name, fmt), fmt)
+        checks = _ChecksThread(body, staged["xml"], check_steps=check_steps, compile_steps=compile_steps)
+        try:
+            staged["vtu"] = export(mesh, stage / output_filename(name, "vtu"), "vtu")
+            staged["surface"] = export(mesh, stage / output_filename(name, "obj"), "obj")
+            for fmt in extra:
+                if fmt in ("gmsh", "vtu", "obj"):
+                    continue  # already in the set
+                staged[fmt] = export(mesh, stage / output_filename(name, fmt), fmt)
+            if preview:
+                from .preview import render_preview
+
+                staged["png"] = render_preview(mesh, stage / f"{name}.png", title=name)
+        finally:
+            checks.join()  # whatever happened here: the checks read the staged files
+        compiled, rep = checks.result()  # re-raises what the checks raised
+        if compiled is not None:  # where generate_sim_body(check=True) keeps it
+            body.meta["compile_check"] = {k: compiled[k] for k in ("time_per_step_ms", "stiffness_finite", "finite")}
         report = dict(body.quality)
         sim = {"material": body.material.to_dict(), "mass_kg": body.mass, "volume_m3": body.volume,
                "tet_count": body.tet_count, "pos": list(body.pos), "meta": body.meta,
                "preparation": report.pop("preparation", None)}
-        if check_steps > 0:
-            rep = check_in_mujoco(body, steps=check_steps, xml_path=staged["xml"])
+        if rep is not None:
             sim["mujoco_check"] = rep
             if not rep["ok"]:
                 raise ExportError(f"{name}.xml fails the MuJoCo check: {rep}")
-        if preview:
-            from .preview import render_preview
-
-            staged["png"] = render_preview(mesh, stage / f"{name}.png", title=name)
         report["frame"] = body.meta.get("frame")
         report["sim"] = sim
         report["files"] = {k: p.name for k, p in staged.items()} | {"quality": f"{name}.quality.json"}

@@ -15,7 +15,7 @@ from nvmg_warp.mesh import signed_volumes
 
 from .mjcf import SceneOptions
 
-__all__ = ["check_in_mujoco", "compile_check", "flex_elements"]
+__all__ = ["COMPILE_CHECK_STEPS", "check_in_mujoco", "compile_check", "flex_elements"]
 
 
 def _mujoco():
@@ -133,7 +133,11 @@ def check_in_mujoco(body, *, steps: int = 1000, xml: str | None = None, xml_path
     return out
 
 
-def compile_check(body, *, steps: int = 50) -> dict:
+#: Steps of :func:`compile_check` (0.1 s at the scenes' 2 ms: the body falls, lands and must stay finite).
+COMPILE_CHECK_STEPS = 50
+
+
+def compile_check(body, *, steps: int = COMPILE_CHECK_STEPS) -> dict:
     """Compile + a few steps; raise :class:`ExportError` if MuJoCo rejects or destabilises the body."""
     rep = check_in_mujoco(body, steps=steps, sample_every=max(1, steps // 5))
     if not rep["loaded"]:
