@@ -31,6 +31,10 @@ SETTINGS = {
     "dpm15_g2": {"sampler": "dpm", "steps": 15, "guidance": 2.0},
     "dpm15_g3": {"sampler": "dpm", "steps": 15, "guidance": 3.0},
     "dpm25_g2": {"sampler": "dpm", "steps": 25, "guidance": 2.0},
+    "dpm10": {"sampler": "dpm", "steps": 10},
+    "dpm10_g2": {"sampler": "dpm", "steps": 10, "guidance": 2.0},
+    "ddim50": {"sampler": "ddim", "steps": 50, "eta": 1.0},
+    "ddpm1000": {"sampler": "ddpm"},
 }
 #: the 16-shape timing rows
 TIMED = {
@@ -59,7 +63,7 @@ def main() -> int:
             "n": a.n, "timed_n": a.timed_n, "settings": SETTINGS, "seconds_per_shape": {}, "batch16_seconds": {}}
     generate_voxels(classes[0], 2, steps=3, device=dev, redraw=False, clean=False)  # warm-up
     packed = {}
-    for name in a.settings.split(","):
+    for name in [t for t in a.settings.split(",") if t]:
         kw = SETTINGS[name]
         t_all = 0.0
         for c in classes:
@@ -73,7 +77,7 @@ def main() -> int:
         print(name, f"{info['seconds_per_shape'][name]:.4f} s a shape at batch {a.n}", flush=True)
         np.savez_compressed(out / "sampler_grids.npz", **packed)
         (out / "sampler_gpu.json").write_text(json.dumps(info, indent=1))
-    for name in a.timed.split(","):
+    for name in [t for t in a.timed.split(",") if t]:
         kw = TIMED[name]
         for _ in range(2):  # the second run is kept (the first may tune kernels for the batch shape)
             sync()
