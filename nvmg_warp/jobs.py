@@ -126,8 +126,11 @@ def mesh_job(path: str | os.PathLike, outdir: str | os.PathLike, opts: MeshOptio
         body = generate_sim_body(src, opts, name=name, callback=callback, check=False)
         files = write_sim_outputs(body, outdir, name, formats=opts.formats, check_steps=opts.check_steps, job=job,
                                   compile_steps=COMPILE_CHECK_STEPS)
+        prep = body.quality.get("preparation") or {}
         return job_summary(path, name, body.tet_count, body.meta.get("target_tets"), files,
-                           time.perf_counter() - t0, body.quality, mass_kg=body.mass)
+                           time.perf_counter() - t0, body.quality, mass_kg=body.mass,
+                           parts=prep.get("components", 1), dropped_tets=prep.get("dropped_tets", 0),
+                           dropped_volume_share=prep.get("dropped_volume_share", 0.0))
     res, _, info = mesh_source(src, opts, target=opts.target_tets, deform=True, quality=True, callback=callback)
     mesh, frame = framed_mesh(res.mesh, opts)
     report = res.report.to_dict()

@@ -87,7 +87,8 @@ def prepare_sim_mesh(points: np.ndarray, tets: np.ndarray, *, min_volume_ratio: 
 
     Returns:
         ``(mesh, info)``: the mesh (surface faces = its boundary) and a dict with ``welded_vertices``,
-        ``dropped_tets``, ``components``, ``volume_floor`` [m^3], ``min_volume`` [m^3].
+        ``dropped_tets``, ``dropped_volume_share`` (of the total volume), ``components``, ``volume_floor``
+        [m^3], ``min_volume`` [m^3].
 
     Raises:
         InvertedTetError: Tets with signed volume at or below the floor (``indices`` = offenders).
@@ -108,7 +109,7 @@ def prepare_sim_mesh(points: np.ndarray, tets: np.ndarray, *, min_volume_ratio: 
             f"MuJoCo would compute NaN stiffness for them.", indices=bad)
     labels = face_components(t)
     n_comp = int(labels.max()) + 1
-    dropped = 0
+    dropped, dropped_share = 0, 0.0
     if n_comp > 1:
         if not keep_largest:
             raise InvalidMeshError(f"mesh has {n_comp} face-connected parts; MuJoCo would simulate edge/corner "
@@ -116,10 +117,12 @@ def prepare_sim_mesh(points: np.ndarray, tets: np.ndarray, *, min_volume_ratio: 
         comp_vol = np.bincount(labels, weights=vol)
         keep = labels == int(np.argmax(comp_vol))
         dropped = int((~keep).sum())
+        dropped_share = float(vol[~keep].sum() / vol.sum())
         p, t, _, _ = weld_vertices(p, t[keep])
         vol = vol[keep]
     mesh = TetMesh(p, t, boundary_faces(t))
     info = {"welded_vertices": merged, "components": n_comp, "dropped_tets": dropped,
+            "dropped_volume_share": dropped_share,
             "volume_floor": floor, "min_volume": float(vol.min()), "mean_volume": float(vol.mean())}
     return mesh, info
 

@@ -100,7 +100,13 @@ def _for_sim(grid: np.ndarray, name: str, outdir: Path, opts: MeshOptions) -> di
     body = generate_sim_body(src, opts, name=name, check=False)
     files = body.save(outdir, name, formats=opts.formats, check_steps=opts.check_steps,
                       job={"generated": name, "seed": opts.seed}, compile_steps=COMPILE_CHECK_STEPS)
-    return {"tet_count": int(body.tet_count), "files": {k: str(v) for k, v in files.items()}}
+    prep = body.quality.get("preparation") or {}
+    if prep.get("dropped_tets"):
+        from .mesh import dropped_parts_warning
+
+        print(dropped_parts_warning(name, prep), file=sys.stderr)
+    return {"tet_count": int(body.tet_count), "files": {k: str(v) for k, v in files.items()},
+            "dropped_tets": int(prep.get("dropped_tets", 0))}
 
 
 def _run_image(args, opts: MeshOptions | None, seed: int, device: str) -> int:

@@ -38,6 +38,15 @@ def _line(s: dict) -> str:
             f"{s['wall_time_s']:.2f} s -> {', '.join(s['files'].values())}")
 
 
+def dropped_parts_warning(name: str, prep: dict) -> str:
+    """The stderr line for a sim body that kept only its largest face-connected part."""
+    return (f"warning: {name}: the mesh has {prep.get('parts', prep.get('components'))} face-connected parts; "
+            f"the soft body keeps the largest (dropped {prep['dropped_tets']} tets, "
+            f"{100 * prep.get('dropped_volume_share', 0.0):.1f} % of the volume; parts joined only at an edge "
+            "or a corner would move as hinges in MuJoCo): mesh the parts as separate files, e.g. into one "
+            "scene with `nvmg-warp scene`")
+
+
 def run(args: argparse.Namespace) -> int:
     """Mesh every input; print a summary."""
     from nvmg_warp.jobs import list_inputs, mesh_job, run_batch
@@ -75,6 +84,9 @@ def run(args: argparse.Namespace) -> int:
     elif not args.quiet:
         for s in summaries:
             print(_line(s))
+    for s in summaries:  # on stderr, even with --json/--quiet: a part of the input is not in the body
+        if s.get("dropped_tets"):
+            print(dropped_parts_warning(s["name"], s), file=sys.stderr)
     for f_ in failures:
         print(f"{Path(f_['input']).name}: FAILED: {f_['error']}", file=sys.stderr)
     return 1 if failures else 0

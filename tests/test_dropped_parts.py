@@ -1,0 +1,29 @@
+"""A sim body keeps its largest part: the CLI says so on stderr and the summary counts what was dropped."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import trimesh
+
+
+def test_mesh_for_sim_warns_about_dropped_part(tmp_path):
+    big = trimesh.creation.box((0.06, 0.06, 0.06))
+    small = trimesh.creation.box((0.02, 0.02, 0.02))
+    small.apply_translation((0.07, 0.0, 0.0))  # apart from the big box: a second part
+    src = tmp_path / "two_boxes.obj"
+    trimesh.util.concatenate([big, small]).export(src)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "nvmg_warp.cli", "mesh", str(src), "-o", str(out), "--for-sim",
+                        "--target-tets", "600", "--json"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)["results"][0]
+    assert res["parts"] == 2 and res["dropped_tets"] > 0
+    assert 0.0 < res["dropped_volume_share"] < 0.2  # the small box: (2/6)^3 = 3.6 % of the volume
+    assert "warning: two_boxes: the mesh has 2 face-connected parts" in r.stderr
+    rep = json.loads((out / "two_boxes.quality.json").read_text())
+    assert rep["sim"]["preparation"]["dropped_tets"] == res["dropped_tets"]
+    # what is kept is the big box alone
+    assert abs(rep["sim"]["volume_m3"] - 0.06**3) < 0.25 * 0.06**3
