@@ -38,6 +38,9 @@ ORIGINS = ("bottom", "centroid", "input")
 RESOLUTION_RANGE = (4, 512)
 #: Close-fit trim modes (MeshOptions.trim).
 TRIM_MODES = ("auto", "on", "off")
+#: How a tet budget is met (MeshOptions.budget_method): a coarser Kuhn grid, or a fine mesh coarsened by
+#: checked edge collapses (:mod:`nvmg_warp.coarsen`); "auto" picks per source (see pipeline.mesh_source).
+BUDGET_METHODS = ("grid", "coarsen", "auto")
 #: Tet budgets accepted: fewer than 48 tets is no longer a shape; more than 5e7 does not fit a host.
 TARGET_TETS_RANGE = (48, 50_000_000)
 MAX_SEED = 2**32 - 1
@@ -157,6 +160,9 @@ class MeshOptions:
             holes narrower than a cell stay open (:func:`nvmg_warp.thin.trim_band`). ``"auto"``: fit both
             ways when the untrimmed fit bridges over the input and keep the one nearer to it (not under a
             tet budget, which counts the untrimmed template); ``"on"``: always; ``"off"``: never.
+        budget_method: With ``target_tets``: ``"grid"`` (a coarser Kuhn grid, continuous cell size),
+            ``"coarsen"`` (a fine close fit coarsened by checked edge collapses, :mod:`nvmg_warp.coarsen`) or
+            ``"auto"``.
         check_steps: ``for_sim``: MuJoCo steps of the written scene as a check (0: compile check only).
         force: Batch reruns: redo items whose outputs exist with the same inputs and options.
         workers: Batch: local worker processes (``None``: all cores).
@@ -180,6 +186,7 @@ class MeshOptions:
     fit: bool = True
     thin_parts: bool = False
     trim: str = "auto"
+    budget_method: str = "grid"
     check_steps: int = 0
     force: bool = False
     workers: int | None = None
@@ -250,6 +257,8 @@ class MeshOptions:
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.trim not in TRIM_MODES:
             raise ConfigError(f"trim must be one of {', '.join(TRIM_MODES)}, got {self.trim!r}")
+        if self.budget_method not in BUDGET_METHODS:
+            raise ConfigError(f"budget_method must be one of {', '.join(BUDGET_METHODS)}, got {self.budget_method!r}")
         if self.trim == "on" and self.target_tets is not None:
             raise ConfigError("trim 'on' cannot hold a tet budget (the budget counts the untrimmed template): "
                               "use trim 'auto' or 'off' with target_tets")
@@ -365,7 +374,8 @@ def _material_from_tables(base, mat_table: dict, contact_table: dict):
 
 _MESH_KEYS = {"resolution": int, "target_tets": int, "for_sim": bool, "formats": list, "closest": str,
               "closest_weights": str, "up": str, "scale": float, "size": float, "seed": int, "device": str,
-              "check_steps": int, "workers": int, "fit": bool, "thin_parts": bool, "trim": str}
+              "check_steps": int, "workers": int, "fit": bool, "thin_parts": bool, "trim": str,
+              "budget_method": str}
 
 
 def load_options(path: str | Path | None = None, *, base: MeshOptions | None = None,

@@ -11,7 +11,7 @@ import argparse
 import dataclasses
 
 from nvmg_warp.errors import ConfigError
-from nvmg_warp.options import CLOSEST_KINDS, ORIGINS, TRIM_MODES, UP_AXES, MeshOptions, load_options
+from nvmg_warp.options import BUDGET_METHODS, CLOSEST_KINDS, ORIGINS, TRIM_MODES, UP_AXES, MeshOptions, load_options
 
 from . import int_in
 
@@ -49,6 +49,9 @@ def add_mesh_args(parser: argparse.ArgumentParser, *, batch: bool = True, steps_
     g.add_argument("--trim", choices=TRIM_MODES, default=None,
                    help="surfaces, close fit: keep grooves and gaps narrower than a cell open (auto: where the "
                         "untrimmed fit bridges over them, not under a tet budget; default auto)")
+    g.add_argument("--budget-method", dest="budget_method", choices=BUDGET_METHODS, default=None,
+                   help="with a tet budget: grid (a coarser voxel grid), coarsen (a fine close fit coarsened by "
+                        "checked edge collapses: tets near the surface, few inside) or auto (default grid)")
     g.add_argument("--thin-parts", action="store_true", default=None,
                    help="surfaces: make one-voxel-thin parts two voxels thick before meshing")
     g.add_argument("--closest", choices=CLOSEST_KINDS, default=None,
@@ -130,7 +133,7 @@ def options_from_args(args: argparse.Namespace, *, base: MeshOptions | None = No
             raise ConfigError(f"{flags} only apply to simulation bodies: add --for-sim")
     changes = {"for_sim": for_sim}
     for k in ("resolution", "target_tets", "closest", "closest_weights", "up", "scale", "size", "device",
-              "check_steps", "workers", "scheduler", "fit", "thin_parts", "trim"):
+              "check_steps", "workers", "scheduler", "fit", "thin_parts", "trim", "budget_method"):
         if given(k):
             changes[k] = getattr(args, k)
     if given("seed"):
