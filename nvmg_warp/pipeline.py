@@ -523,6 +523,16 @@ def mesh_source(src: Source, opts: MeshOptions, *, target: int | None, deform: b
     """Mesh a read source under ``opts`` (budget search included); returns (result | None, template, info)."""
     info: dict = {}
     res = None
+    if target is not None and deform and budget_method(src, opts) == "coarsen":
+        try:
+            res, cinfo = _mesh_coarsened(src, opts, target, quality=quality, callback=callback,
+                                         closest_point=closest_point)
+            info.update(cinfo)
+            info["resolution"] = int(max(res.template.grid.occupancy.shape))
+            return res, res.template, info
+        except NvmgError as exc:  # stalled above the budget: the grid method below holds it
+            info["coarsen_failed"] = str(exc)[:300]
+    info["budget_method"] = "grid" if target is not None else None
     if src.kind == "surface":
         v, f = src.surface
         pitch, phase, resolution = None, 0.0, opts.resolution
@@ -578,6 +588,75 @@ def mesh_source(src: Source, opts: MeshOptions, *, target: int | None, deform: b
     if src.kind == "grid":
         info["closest"] = "callable" if closest_point is not None and not neural_on_given else opts.closest
     return res, template, info
+
+
+#: Fine mesh of the coarsen budget method: about this many times the budget's tets, at most
+#: max(COARSEN_FINE_MAX, 2 x budget) (the collapses cost ~0.3 ms of CPU each, ~5 tets removed per collapse).
+COARSEN_FINE_FACTOR = 6.0
+COARSEN_FINE_MAX = 100_000
+
+
+def budget_method(src: Source, opts: MeshOptions) -> str:
+    """``"grid"`` or ``"coarsen"``: how :func:`mesh_source` meets a tet budget under ``opts.budget_method``."""
+    if opts.budget_method != "auto":
+        return opts.budget_method
+    return "coarsen" if src.kind == "surface" else "grid"
+
+
+def _mesh_coarsened(src: Source, opts: MeshOptions, target: int, *, quality: bool, callback,
+                    closest_point) -> tuple[MeshResult, dict]:
+    """A fine mesh (about :data:`COARSEN_FINE_FACTOR` x the budget) coarsened to ``target`` tets by checked edge
+    collapses (:func:`nvmg_warp.coarsen.coarsen_to_budget`); raises NvmgError when the result misses the budget."""
+    from .coarsen import coarsen_to_budget
+
+    t0 = time.perf_counter()
+    want = min(COARSEN_FINE_FACTOR * target, max(COARSEN_FINE_MAX, 2.0 * target))
+    if src.kind == "surface":
+        v, f = src.surface
+        n16 = tet_count_of_grid(_voxelize(v, f, resolution=16, pitch=None, padding=1, device=opts.device))
+        r = int(np.clip(round(16 * (want / max(n16, 1)) ** (1 / 3)), 12, 160))
+        for _ in range(3):
+            fine = mesh_surface(v, f, resolution=r, config=opts.deform, device=opts.device, seed=opts.seed,
+                                callback=callback, quality=False, fit=opts.fit, thin_parts=opts.thin_parts,
+                                trim={"on": True}.get(opts.trim, False))
+            n = fine.mesh.tet_count
+            if n > (1 + BUDGET_TOLERANCE) * target or r >= 160:
+                break
+            r = int(min(160, np.ceil(r * (want / n) ** (1 / 3)) + 1))
+        reference = (v, f)
+    else:
+        grid, neural = src.grid, None
+        if tet_count_of_grid(grid) < want / 2:
+            if opts.closest == "neural" and closest_point is None:
+                closest_point, neural = _neural_on_given_grid(src, opts), True
+            grid = fit_tet_budget(src, int(want), device=opts.device)["grid"]
+        fine = mesh_voxels(grid, closest_point, config=opts.deform, device=opts.device, seed=opts.seed,
+                           callback=callback, quality=False, closest=opts.closest,
+                           closest_weights=opts.closest_weights, closest_rotation=src.closest_rotation)
+        reference = fine.target  # the smoothed voxel surface, or None: the fine mesh's own boundary
+        r = int(max(grid.occupancy.shape))
+    timings = dict(fine.timings)
+    n = fine.mesh.tet_count
+    stats: dict = {}
+    if n > (1 + BUDGET_TOLERANCE) * target:
+        mesh = coarsen_to_budget(fine.mesh, target, reference=reference, stats=stats)
+    else:
+        mesh = fine.mesh
+    if abs(mesh.tet_count - target) > BUDGET_TOLERANCE * target:
+        raise NvmgError(f"coarsening from {n} tets (resolution {r}) stopped at {mesh.tet_count} tets, not within "
+                        f"{BUDGET_TOLERANCE:.0%} of {target}")
+    timings["coarsen"] = stats.get("cpu_s", 0.0)
+    tpl = fine.template
+    template = Template(mesh=mesh, surface_vertices=np.unique(mesh.surface_faces).astype(np.int64),
+                        surface_faces=mesh.surface_faces, cell_size=tpl.cell_size,
+                        voxel_index=np.zeros((mesh.tet_count, 3), dtype=np.int32), grid=tpl.grid)
+    report = None
+    if quality:
+        report = quality_report(mesh, reference=reference, seed=opts.seed)
+    timings["total"] = time.perf_counter() - t0
+    info = {"budget_method": "coarsen", "fine_tets": int(n), "fine_resolution": r,
+            "coarsen": {k: stats[k] for k in ("collapses", "cpu_s", "reached") if k in stats}}
+    return MeshResult(mesh=mesh, template=template, report=report, timings=timings, target=reference), info
 
 
 def _neural_on_given_grid(src: Source, opts: MeshOptions):
