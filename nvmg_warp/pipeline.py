@@ -532,7 +532,8 @@ def mesh_source(src: Source, opts: MeshOptions, *, target: int | None, deform: b
             return res, res.template, info
         except NvmgError as exc:  # stalled above the budget: the grid method below holds it
             info["coarsen_failed"] = str(exc)[:300]
-    info["budget_method"] = "grid" if target is not None else None
+    if target is not None:
+        info["budget_method"] = "grid"
     if src.kind == "surface":
         v, f = src.surface
         pitch, phase, resolution = None, 0.0, opts.resolution
@@ -654,6 +655,8 @@ def _mesh_coarsened(src: Source, opts: MeshOptions, target: int, *, quality: boo
     if quality:
         report = quality_report(mesh, reference=reference, seed=opts.seed)
     timings["total"] = time.perf_counter() - t0
+    if report is not None:
+        report.extra.update(timings=dict(timings), resolution=list(tpl.grid.resolution))
     info = {"budget_method": "coarsen", "fine_tets": int(n), "fine_resolution": r,
             "coarsen": {k: stats[k] for k in ("collapses", "cpu_s", "reached") if k in stats}}
     return MeshResult(mesh=mesh, template=template, report=report, timings=timings, target=reference), info
