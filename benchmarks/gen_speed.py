@@ -216,6 +216,37 @@ def onednn_check(classes, n: int, seed: int, threads: int, progress=None) -> dic
     return out
 
 
+def layout_check(classes, n: int, seed: int, threads: int, progress=None) -> dict:
+    """Grids with the UNet's weights in torch's default layout vs ``channels_last_3d`` (oneDNN both): differing
+    voxels, plausibility, CPU-s a shape at batch 1."""
+    import torch
+
+    from nvmg_warp import generate as G
+
+    torch.set_num_threads(threads)
+    model = G._load_full(str(G.default_weights_path()), "cpu")[0]
+    out = {}
+    for cat in classes:
+        grids, cpu = {}, {}
+        for kind in ("contiguous", "channels_last"):
+            fmt = torch.channels_last_3d if kind == "channels_last" else torch.contiguous_format
+            model.to(memory_format=fmt)
+            c = time.process_time()
+            grids[kind] = G.generate_voxels(cat, n, seed=seed, batch_size=1, redraw=False, clean=False)
+            cpu[kind] = (time.process_time() - c) / n
+        diff = (grids["contiguous"] != grids["channels_last"]).reshape(n, -1).sum(1)
+        out[cat] = {"n": n, "differing_voxels": diff.tolist(), "identical": int((diff == 0).sum()),
+                    "plausible_contiguous": int(sum(G.is_plausible(g) for g in grids["contiguous"])),
+                    "plausible_channels_last": int(sum(G.is_plausible(g) for g in grids["channels_last"])),
+                    "cpu_s_per_shape_contiguous": cpu["contiguous"],
+                    "cpu_s_per_shape_channels_last": cpu["channels_last"], "load_after": os.getloadavg()[0]}
+        print(f"{cat}: {out[cat]['identical']}/{n} identical, CPU-s a shape {cpu['contiguous']:.2f} -> "
+              f"{cpu['channels_last']:.2f}, load {os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
+        if progress is not None:
+            progress(out)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--classes", default=",".join(CLASSES))
@@ -227,8 +258,10 @@ def main(argv=None) -> int:
     ap.add_argument("--extra", default="", help="extra flags of generate, one string")
     ap.add_argument("--out", default=None)
     ap.add_argument("--onednn-check", type=int, default=0, metavar="N")
+    ap.add_argument("--layout-check", type=int, default=0, metavar="N",
+                    help="N grids per class with the UNet in the default vs channels_last_3d layout")
     a = ap.parse_args(argv)
-    if a.onednn_check:
+    if a.onednn_check or a.layout_check:
         res = {"n": a.onednn_check, "seed": a.seed, "threads": a.threads or 1, "batch_size": 1,
                "time": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
 
@@ -237,7 +270,11 @@ def main(argv=None) -> int:
             if a.out:
                 Path(a.out).write_text(json.dumps(res, indent=1))
 
-        onednn_check(a.classes.split(","), a.onednn_check, a.seed, a.threads or 1, progress=save)
+        if a.layout_check:
+            res["n"] = a.layout_check
+            layout_check(a.classes.split(","), a.layout_check, a.seed, a.threads or 1, progress=save)
+        else:
+            onednn_check(a.classes.split(","), a.onednn_check, a.seed, a.threads or 1, progress=save)
         return 0
     rows = []
     for _ in range(a.repeat):

@@ -60,9 +60,14 @@ def _load_full(path: str, device: str):
         prior = prior.float()
     model = model.to(device)
     if str(device) == "cpu":
+        import torch
+
         from .networks.unet3d import prefer_onednn_convs
 
         prefer_onednn_convs(model)  # batch-1 convolutions: ~1 CPU-s less a shape, the same grids
+        # oneDNN's own (channel-last) layout: no reorder of the weights and activations around every 3x3x3
+        # convolution; ~20 % less CPU a shape, the same grids (benchmarks/gen_speed.py --layout-check)
+        model = model.to(memory_format=torch.channels_last_3d)
     return model, diffusion, ckpt["config"], prior
 
 
