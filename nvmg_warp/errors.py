@@ -44,3 +44,11 @@ class ConfigError(NvmgError, ValueError):
 
 class EvalInputError(NvmgError, ValueError):
     """Bad input to an evaluation (missing folder, nothing to evaluate, unreadable report)."""
+
+
+class PartsDroppedWarning(UserWarning):
+    """A simulation body kept only the largest face-connected part of its mesh (the rest is not in it).
+
+    The CLI prints its own line for it (and silences this warning); library callers see it through
+    :mod:`warnings`, and the counts in the body's ``quality["preparation"]``.
+    """

@@ -758,6 +758,14 @@ def generate_sim_body(source, options: MeshOptions | None = None, *, name: str |
     points = points_in @ a.T + b
     _check_units(points, tets, opts)
     mesh, prep = prepare_sim_mesh(points, tets, min_volume_ratio=min_volume_ratio)
+    if prep["dropped_tets"]:
+        import warnings
+
+        from .errors import PartsDroppedWarning
+
+        warnings.warn(f"{name or src.name}: the body keeps the largest of {prep['components']} face-connected parts "
+                      f"(dropped {prep['dropped_tets']} tets, {100 * prep['dropped_volume_share']:.1f} % of the "
+                      "volume)", PartsDroppedWarning, stacklevel=2)
     reference = None
     if src.kind == "surface":
         reference = (src.surface[0] @ a.T + b, src.surface[1])

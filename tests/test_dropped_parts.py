@@ -23,7 +23,22 @@ def test_mesh_for_sim_warns_about_dropped_part(tmp_path):
     assert res["parts"] == 2 and res["dropped_tets"] > 0
     assert 0.0 < res["dropped_volume_share"] < 0.2  # the small box: (2/6)^3 = 3.6 % of the volume
     assert "warning: two_boxes: the mesh has 2 face-connected parts" in r.stderr
+    assert "PartsDroppedWarning" not in r.stderr  # the CLI's own line only, no Python warning text
     rep = json.loads((out / "two_boxes.quality.json").read_text())
     assert rep["sim"]["preparation"]["dropped_tets"] == res["dropped_tets"]
     # what is kept is the big box alone
     assert abs(rep["sim"]["volume_m3"] - 0.06**3) < 0.25 * 0.06**3
+
+
+def test_generate_sim_body_warns_about_dropped_part():
+    import pytest
+
+    from nvmg_warp.errors import PartsDroppedWarning
+    from nvmg_warp.pipeline import generate_sim_body
+
+    big = trimesh.creation.box((0.06, 0.06, 0.06))
+    small = trimesh.creation.box((0.02, 0.02, 0.02))
+    small.apply_translation((0.07, 0.0, 0.0))
+    with pytest.warns(PartsDroppedWarning, match="largest of 2 face-connected parts"):
+        body = generate_sim_body(trimesh.util.concatenate([big, small]), target_tets=600, check=False)
+    assert body.quality["preparation"]["dropped_tets"] > 0

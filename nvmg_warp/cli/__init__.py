@@ -91,8 +91,13 @@ def main(argv: list[str] | None = None) -> int:
     # one (sampling 11-14 CPU-s a shape instead of 5); passive waits keep it at one thread's (set before
     # torch loads)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    import warnings
+
     from nvmg_warp._io import install_signal_cleanup, sigterm_received
     from nvmg_warp._warp import init_warp
+    from nvmg_warp.errors import PartsDroppedWarning
+
+    warnings.simplefilter("ignore", PartsDroppedWarning)  # the commands print their own line for it
 
     argv = sys.argv[1:] if argv is None else list(argv)
     command = next((a for a in argv if not a.startswith("-")), None)
