@@ -110,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 1
     install_signal_cleanup()
-    init_warp()
+    if not getattr(args, "_warp_later", False):
+        init_warp()  # quiet, before anything can touch Warp; `generate` does it on its prefetch thread
     prog = f"nvmg-warp {args.command}"
     try:
         return int(args._run(args) or 0)

@@ -39,6 +39,8 @@ def _torch_device(device: str | None) -> str:
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     """Register the flags of ``generate``."""
+    # Warp is initialised on the prefetch thread while the model samples (--for-sim), not before it: ~1 s
+    parser.set_defaults(_warp_later=True)
     parser.add_argument("--category", default=None,
                         help="shape class of the model: chair, table, lamp, bench, airplane (or 'all'); "
                              "required unless --image is given")
