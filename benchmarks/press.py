@@ -13,7 +13,8 @@ listed there.
 
 Levers (issue 11, item 3): ``--dof``, ``--young``, ``--damping``, ``--timestep``, ``--solver``,
 ``--tolerance``, ``--elastic3d`` (MuJoCo's Stable Neo-Hookean model, mjSpec only), ``--poisson``,
-``--selfcollide``, ``--radius`` and ``--cellcount`` change one thing
+``--selfcollide``, ``--radius``, ``--cellcount`` and ``--budget-method`` (grid | coarsen: how the tet
+budget is met) change one thing
 at a time in the same scene; ms/step is this process's CPU time (the machine may be shared).
 
 Run:
@@ -61,6 +62,8 @@ def main() -> int:
     ap.add_argument("--radius", type=float, default=None, help="flex contact radius [m] (default 2 %% of the diagonal)")
     ap.add_argument("--cellcount", default=None, help="interpolated dofs: cells per axis, e.g. 2,2,8")
     ap.add_argument("--old-contact", action="store_true", help="solref 0.01 1, default solimp, 2 ms (before)")
+    ap.add_argument("--budget-method", default=None, choices=("grid", "coarsen", "auto"),
+                    help="how the tet budget is met (MeshOptions.budget_method; default the options' default)")
     ap.add_argument("--corpus", default=None, help="folder of more meshes")
     ap.add_argument("--only", default=None, help="comma-separated mesh stems")
     ap.add_argument("--markdown", default=None)
@@ -74,6 +77,11 @@ def main() -> int:
     except ImportError:  # before the restructure (issue 12)
         from nvmg_warp.sim import generate_sim_body
 
+    mesh_options = None
+    if args.budget_method:
+        from nvmg_warp.options import MeshOptions
+
+        mesh_options = MeshOptions(budget_method=args.budget_method)
     sizes = [float(s) for s in args.sizes.split(",")]
     cells = tuple(int(c) for c in args.cellcount.split(",")) if args.cellcount else None
     mat = FlexMaterial(dof=args.dof).with_(young=args.young, damping=args.damping, poisson=args.poisson,
@@ -90,8 +98,8 @@ def main() -> int:
         for size in sizes:
             row = {"mesh": path.stem, "size_m": size}
             try:
-                body = generate_sim_body(path, target_tets=args.target_tets, size=size, device="cpu", check=False,
-                                         material=mat)
+                body = generate_sim_body(path, mesh_options, target_tets=args.target_tets, size=size, device="cpu",
+                                         check=False, material=mat)
                 options = None
                 if not plain:
                     from nvmg_warp.export.mjcf import contact_for_body
@@ -126,7 +134,8 @@ def main() -> int:
     inv = sum(r.get("inverted_tets_max", 1) > 0 for r in rows)
     lines.append(f"\n{ok}/{len(rows)} pass, {inv} invert a tet; {contact}, dof {args.dof}, young {mat.young:g} Pa, "
                  f"damping {mat.damping:g} s, solver {args.solver}, tolerance {args.tolerance or 1e-8:g}, "
-                 f"elastic3d {args.elastic3d}, target {args.target_tets} tets, {args.duration} s.")
+                 f"elastic3d {args.elastic3d}, target {args.target_tets} tets, {args.duration} s, "
+                 f"budget method {args.budget_method or 'default'}.")
     table = "\n".join(lines)
     print(table)
     if args.markdown:

@@ -15,6 +15,17 @@ Variants (``--variants``, comma-separated; each changes one thing of the scene's
 ``nocontact``, ``noelastic`` (elasticity off: young 1 Pa), ``it50`` (iterations 50), ``pgs``, ``snh``
 (MuJoCo's Stable Neo-Hookean, ``FlexMaterial(elastic3d=1)``), ``snh_tol5``, ``svk``, ``svk_tol5`` (Saint
 Venant-Kirchhoff, ``elastic3d=0``; ``base`` is ``FlexMaterial()``'s material: SNH from session 6).
+Session 7: ``sleep`` (``<flag sleep="enable"/>``: the body's island sleeps once at rest; a separate row,
+it changes what a step does), ``threads2`` (``mju_threadpool(data, 2)``), ``shuffle`` (the same mesh with
+its vertices in random order: what a mesher's vertex order costs), ``dt1`` (1 ms step), ``poisson45``,
+``young3e6`` (material levers of the thin-part press), ``trilinear``, ``quadratic`` (reduced dofs; they
+do not carry the stated material: docs/session7_sim.md).
+
+Columns: CPU ms per step over all steps and over the second half (``rest``: the body has landed and
+settled in the 5 cm drop of 1000 steps), wall, solver iterations, contacts.
+
+Where the time goes inside MuJoCo (not timed here): ``perf record -F 1999 python benchmarks/step_time.py
+... --variants base --repeat 1`` then ``perf report --no-children --sort symbol`` (docs/session7_sim.md).
 
 On a quiet machine without this package (e.g. the device machine, mujoco wheels only): write the
 scenes here with ``--write-xml DIR --label NAME`` (any number of bodies into one folder), then time
@@ -37,14 +48,31 @@ from pathlib import Path
 import numpy as np
 
 VARIANTS = ("base", "tol5", "tol6", "newton", "newton_tol5", "ls5", "passive", "nocontact", "noelastic", "it50",
-            "pgs", "newton_passive", "tol5_passive", "snh", "snh_tol5", "svk", "svk_tol5")
+            "pgs", "newton_passive", "tol5_passive", "snh", "snh_tol5", "svk", "svk_tol5", "sleep", "threads2",
+            "shuffle", "dt1", "poisson45", "young3e6", "trilinear", "quadratic", "newton_tol6", "tol6_passive")
+
+
+def shuffled(points, tets, seed: int = 0):
+    """The same mesh with its vertices renumbered at random (``shuffle`` variant)."""
+    perm = np.random.default_rng(seed).permutation(len(points))
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(points))
+    return np.asarray(points)[perm], inv[np.asarray(tets)]
 
 
 def scene_xml(points, tets, variant: str, *, dof: str = "full") -> str:
     """The drop scene's MJCF with one change for ``variant``."""
     from nvmg_warp.export.mjcf import FlexMaterial, SceneOptions, scene_mjcf
 
+    if variant in ("trilinear", "quadratic"):
+        dof = variant
+    if variant == "shuffle":
+        points, tets = shuffled(points, tets)
     mat = FlexMaterial(dof=dof)
+    if variant == "poisson45":
+        mat = mat.with_(poisson=0.45)
+    if variant == "young3e6":
+        mat = mat.with_(young=3e6)
     if variant == "noelastic":
         mat = mat.with_(young=1.0)
     if variant.startswith("snh"):
@@ -54,8 +82,10 @@ def scene_xml(points, tets, variant: str, *, dof: str = "full") -> str:
     kw = {}
     if "tol5" in variant:
         kw["tolerance"] = 1e-5
-    if variant == "tol6":
+    if "tol6" in variant:
         kw["tolerance"] = 1e-6
+    if variant == "dt1":
+        kw["timestep"] = 1e-3
     if variant.startswith("newton"):
         kw["solver"] = "Newton"
     if variant == "pgs":
@@ -71,6 +101,10 @@ def scene_xml(points, tets, variant: str, *, dof: str = "full") -> str:
         ET.SubElement(opt, "flag", {"contact": "disable"})
     if "passive" in variant:
         root.find(".//flexcomp/contact").set("passive", "true")
+    if variant == "sleep":
+        ET.SubElement(opt, "flag", {"sleep": "enable"})
+    if variant == "threads2":  # read by run(): mju_threadpool(data, 2)
+        root.append(ET.Comment(" nvmg_threads=2 "))
     return ET.tostring(root, encoding="unicode")
 
 
@@ -94,16 +128,24 @@ def run(xml: str, steps: int, *, timers: bool = False) -> dict:
     else:
         model = mujoco.MjModel.from_xml_string(xml)
     data = mujoco.MjData(model)
+    if "nvmg_threads=2" in xml:
+        mujoco.mju_threadpool(data, 2)
     if timers:
         mujoco.set_mjcb_time(_Clock())
     niter = ncon = 0
+    half = steps // 2
     c0, t0 = time.process_time(), time.perf_counter()
-    for _ in range(steps):
+    ch = c0
+    for i in range(steps):
+        if i == half:
+            ch = time.process_time()
         mujoco.mj_step(model, data)
         niter += int(data.solver_niter.sum())
         ncon += int(data.ncon)
-    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    c1 = time.process_time()
+    cpu, wall = c1 - c0, time.perf_counter() - t0
     out = {"cpu_ms": 1e3 * cpu / steps, "wall_ms": 1e3 * wall / steps, "solver_iter": niter / steps,
+           "rest_cpu_ms": 1e3 * (c1 - ch) / max(steps - half, 1),
            "contacts": ncon / steps, "finite": bool(np.isfinite(data.qpos).all()),
            "warnings": {k[7:].lower(): int(data.warning[int(getattr(mujoco.mjtWarning, k))].number)
                         for k in dir(mujoco.mjtWarning) if k.startswith("mjWARN_")
@@ -115,6 +157,7 @@ def run(xml: str, steps: int, *, timers: bool = False) -> dict:
                            and data.timer[int(getattr(mujoco.mjtTimer, k))].number}
     x = data.flexvert_xpos
     out["min_z"] = float(x[:, 2].min())
+    out["max_speed"] = float(np.abs(data.qvel).max())
     return out
 
 
@@ -178,16 +221,17 @@ def main() -> int:
     load = os.getloadavg()
     print(f"MuJoCo {mujoco.__version__}, {args.mesh} ({len(tets)} tets, {args.size} m), {args.steps} steps, "
           f"dof {args.dof}, load {load[0]:.1f} / {load[1]:.1f}")
-    print("| variant | CPU ms/step (min of runs) | wall ms/step | solver it./step | contacts | warnings | finite |")
-    print("|---|---|---|---|---|---|---|")
+    print("| variant | CPU ms/step (min of runs) | rest: 2nd half | wall ms/step | solver it./step | contacts | "
+          "warnings | finite | max speed at end m/s |")
+    print("|---|---|---|---|---|---|---|---|---|")
     rows = []
     for v in variants:
         r = min(res[v], key=lambda d: d["cpu_ms"])
         rows.append({"variant": v, **r})
         runs = ", ".join(f"{d['cpu_ms']:.2f}" for d in res[v])
-        print(f"| {v} | {r['cpu_ms']:.2f} ({runs}) | "
+        print(f"| {v} | {r['cpu_ms']:.2f} ({runs}) | {r['rest_cpu_ms']:.2f} | "
               f"{r['wall_ms']:.2f} | {r['solver_iter']:.1f} | {r['contacts']:.0f} | "
-              f"{sum(r['warnings'].values())} | {r['finite']} |")
+              f"{sum(r['warnings'].values())} | {r['finite']} | {r['max_speed']:.1e} |")
     tm = timers.get("timer_ms", {})
     print(f"\nmj_step timer breakdown ({variants[0]}, ms/step): "
           + ", ".join(f"{k} {v:.2f}" for k, v in tm.items()))
@@ -215,15 +259,17 @@ def time_folder(folder: Path, args) -> int:
             res[k].append(run(x, args.steps))
     load = os.getloadavg()
     print(f"MuJoCo {mujoco.__version__}, {args.steps} steps, {os.cpu_count()} CPUs, load {load[0]:.1f}")
-    print("| body | variant | tets | CPU ms/step (min; runs) | wall ms/step | solver it. | contacts | warnings |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| body | variant | tets | CPU ms/step (min; runs) | rest: 2nd half | wall ms/step | solver it. | contacts | "
+          "warnings |")
+    print("|---|---|---|---|---|---|---|---|---|")
     rows = []
     for k in xmls:
         r = min(res[k], key=lambda d: d["cpu_ms"])
         label, _, variant = k.partition("__")
         rows.append({"body": label, "variant": variant, "tets": ntets[k], **r})
         runs = ", ".join(f"{d['cpu_ms']:.2f}" for d in res[k])
-        print(f"| {label} | {variant} | {ntets[k]} | {r['cpu_ms']:.2f} ({runs}) | {r['wall_ms']:.2f} | "
+        print(f"| {label} | {variant} | {ntets[k]} | {r['cpu_ms']:.2f} ({runs}) | {r['rest_cpu_ms']:.2f} | "
+              f"{r['wall_ms']:.2f} | "
               f"{r['solver_iter']:.1f} | {r['contacts']:.0f} | {sum(r['warnings'].values())} |")
     for k, tm in timers.items():
         print(f"timers {k} (ms/step): " + ", ".join(f"{a} {b:.2f}" for a, b in tm.items()))

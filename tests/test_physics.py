@@ -207,6 +207,16 @@ def test_reduced_order_dofs(bunny, dof, nv):
     assert not warnings and worst > 0.5 and np.isfinite(data.qpos).all()
 
 
+@pytest.mark.parametrize("dof", ["trilinear", "quadratic"])
+def test_reduced_order_dofs_do_not_carry_the_modulus(dof):
+    """The same 1 % compression with the reduced dofs (one cell): the cube compresses far less than sigma / E
+    (measured, MuJoCo 4.1.0: trilinear 0.017x, quadratic 0.16x; full 0.996x), so their faster steps
+    (docs/session7_sim.md) do not simulate the stated material."""
+    rep = run_compression(cells=4, strain=0.01, dof=dof)
+    assert rep["finite"] and rep["dof"] == dof
+    assert 0 < rep["axial_ratio"] < 0.5, rep
+
+
 def test_material_validation():
     """Bad dof / solref / solimp values name the field and what is allowed."""
     with pytest.raises(ValueError, match="dof must be one of full, trilinear, quadratic"):

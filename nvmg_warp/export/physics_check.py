@@ -235,7 +235,8 @@ def _tributary(points: np.ndarray, ids: np.ndarray, axes: tuple[int, int]) -> np
 
 
 def run_compression(*, cells: int = 4, side: float = 0.1, strain: float = 0.01, young: float = 1e6,
-                    poisson: float = 0.3, duration: float = 0.4, timestep: float = 0.002) -> dict:
+                    poisson: float = 0.3, duration: float = 0.4, timestep: float = 0.002, dof: str = "full",
+                    cellcount: tuple[int, int, int] | None = None) -> dict:
     """Uniaxial compression of a meshed cube against linear elasticity.
 
     The cube (``cells`` voxels a side, 6 Kuhn tets each) stands on a frictionless floor with gravity
@@ -243,7 +244,8 @@ def run_compression(*, cells: int = 4, side: float = 0.1, strain: float = 0.01, 
     tributary area and ramped up over the first third of ``duration``. Uniaxial stress
     ``sigma = strain * young`` gives the analytic axial strain ``strain`` and lateral strain
     ``poisson * strain``. Strains are measured between vertex layers (top minus bottom mean z, side
-    minus side mean x), so floor penetration does not enter.
+    minus side mean x), so floor penetration does not enter. ``dof`` / ``cellcount``: the flex
+    parametrisation (:class:`~nvmg_warp.export.mjcf.FlexMaterial`), to measure the reduced ones.
 
     Returns:
         dict with ``axial_strain``, ``axial_analytic``, ``axial_ratio`` (measured / analytic),
@@ -252,7 +254,8 @@ def run_compression(*, cells: int = 4, side: float = 0.1, strain: float = 0.01, 
     mujoco = _mujoco()
     p, t = box_tets((cells, cells, cells), side / cells)
     # overdamped Rayleigh damping (beta * omega_1 >> 2) settles every mode in a few beta
-    mat = FlexMaterial(young=young, poisson=poisson, damping=0.02, density=1000.0, condim=1, friction=0.0)
+    mat = FlexMaterial(young=young, poisson=poisson, damping=0.02, density=1000.0, condim=1, friction=0.0,
+                       dof=dof, cellcount=cellcount)
     xml = scene_mjcf("cube", p, t, material=mat,
                      options=SceneOptions(gravity=(0.0, 0.0, 0.0), timestep=timestep, drop_height=0.0))
     root = ET.fromstring(xml)
@@ -276,7 +279,8 @@ def run_compression(*, cells: int = 4, side: float = 0.1, strain: float = 0.01, 
     axial = (side - h) / side
     return {"axial_strain": float(axial), "axial_analytic": float(strain), "axial_ratio": float(axial / strain),
             "lateral_strain": float((w - side) / side), "lateral_analytic": float(poisson * strain),
-            "tets": int(len(t)), "finite": bool(np.isfinite(x).all()), "young": young, "poisson": poisson}
+            "tets": int(len(t)), "finite": bool(np.isfinite(x).all()), "young": young, "poisson": poisson,
+            "dof": dof}
 
 
 def run_cantilever(*, cells: int = 4, width: float = 0.02, aspect: int = 5, young: float = 1e6,
@@ -285,7 +289,8 @@ def run_cantilever(*, cells: int = 4, width: float = 0.02, aspect: int = 5, youn
     """A square cantilever clamped at x=0 sagging under its own weight, against beam theory.
 
     The beam is ``aspect * width`` long with ``cells`` voxels through its ``width`` (square section);
-    every vertex of the root face is pinned. Analytic tip deflection under the distributed weight
+    every vertex of the root face is pinned (full dofs only: with the interpolated ones flexcomp's ``<pin
+    id>`` names grid nodes, not vertices). Analytic tip deflection under the distributed weight
     ``w = density g width^2``: Euler-Bernoulli ``w L^4 / (8 E I)`` plus the Timoshenko shear term
     ``w L^2 / (2 kappa G A)`` (kappa 5/6).
 
