@@ -128,7 +128,8 @@ def coarsen_to_budget(mesh: TetMesh, target_tets: int, *, reference=None, max_as
                       min_dihedral: float = 10.0, feature_angle: float = 40.0, max_normal_turn: float = 45.0,
                       min_volume_ratio: float = 2e-3, interior_weight: float = 0.02, surface_weight: float = 0.05,
                       project: bool = False, keep_thickness: bool = True,
-                      max_tries_per_vertex: int = 6, smooth_rounds: int = 4, stats: dict | None = None) -> TetMesh:
+                      max_tries_per_vertex: int = 6, max_retries: int = 3,
+                      interior_first: bool = True, smooth_rounds: int = 4, stats: dict | None = None) -> TetMesh:
     """Coarsen ``mesh`` by edge collapses to at most ``target_tets`` tets (see the module docstring).
 
     Args:
@@ -150,8 +151,11 @@ def coarsen_to_budget(mesh: TetMesh, target_tets: int, *, reference=None, max_as
             default: on smooth shapes the fine mesh's vertices already sit where the Chamfer is smallest).
         keep_thickness: Refuse a collapse that makes a tet with four surface vertices and an edge through the
             inside (not on the surface): a part at least two tets thick stays so (a part one tet thick bends
-            badly and inverts in simulation, issue 11). When the budget cannot be met so, the coarsening starts
-            again without this rule (``stats["thickness_relaxed"]``).
+            badly and inverts in simulation, issue 11). When the budget cannot be met so, the collapses go on
+            without this rule (``stats["thickness_relaxed"]``).
+        interior_first: A first stage of interior collapses only (no surface error), then all.
+        max_retries: A vertex's refused collapses are tried again when its neighbourhood changes until it has been
+            refused this many times in a round (then at the next round, after the interior smoothing).
         max_tries_per_vertex: Collapse attempts per fine vertex (per stage) before giving up: bounds the time
             where the checks refuse nearly everything.
         smooth_rounds: When the collapses stall above the budget, smooth the interior vertices (checked, each
@@ -224,8 +228,8 @@ def coarsen_to_budget(mesh: TetMesh, target_tets: int, *, reference=None, max_as
         """Candidate positions of the merged vertex (u removed, v kept), or None when not allowed by type."""
         if not surf_l[u]:  # interior vertex removed: v stays, or both meet half-way when v is interior too
             return [P[v]] if surf_l[v] else [P[v], 0.5 * (P[u] + P[v])]
-        if not surf_l[v]:
-            return None  # a surface vertex never moves inside
+        if interior_only or not surf_l[v]:
+            return None  # a surface vertex never moves inside (and stays in the interior-first stage)
         if fdeg[u] not in (0, 2):
             return None  # a corner of the sharp edges stays
         if fdeg[u] == 2:  # on a sharp line: only along it, onto the line
@@ -482,14 +486,25 @@ def coarsen_to_budget(mesh: TetMesh, target_tets: int, *, reference=None, max_as
     tried = 0
     smoothed = 0
     keep_thick = False
+    interior_only = False
     st["setup_cpu_s"] = time.process_time() - t0
-    for stage in range(1):
-        keep_thick = keep_thickness
+    relaxed = False
+    interior_only = False
+    stages = [(interior_first, keep_thickness), (False, keep_thickness)] + ([(False, False)] if keep_thickness else [])
+    for stage, (interior_only, keep_thick) in enumerate(stages):
+        if interior_only is False and stage == 0:
+            continue  # no interior-first stage
         cap = tried + max_tries_per_vertex * nv
+        if keep_thickness and not keep_thick:
+            relaxed = True  # the budget needs parts one tet thick: go on without the rule
+            st["thickness_stage_tets"] = int(n_alive)
+        if stage == 1:
+            st["interior_stage_tets"] = int(n_alive)
         for rnd in range(smooth_rounds + 1):
             heap.clear()
             for r in rejected:
                 r.clear()
+            fails = [0] * nv  # refusals per vertex this round: after max_retries its refused edges wait a round
             for x in np.flatnonzero(alive_v).tolist():
                 ver[x] += 1
             for x in np.flatnonzero(alive_v).tolist():
@@ -513,30 +528,20 @@ def coarsen_to_budget(mesh: TetMesh, target_tets: int, *, reference=None, max_as
                         push(y, v)
                     for y in touched:  # a refused collapse near the change may pass now
                         r = rejected[y]
-                        if r:
+                        if r and fails[y] < max_retries:
                             for z, c in r.items():
                                 if alive_v[z]:
                                     heapq.heappush(heap, (c, y, z, ver[y], ver[z]))
                             r.clear()
                 else:
                     rejected[u][v] = cost
+                    fails[u] += 1
             if n_alive <= target or rnd == smooth_rounds or tried >= cap:
                 break
             smoothed += smooth_interior()
         if n_alive <= target:
             break
     st["collapse_cpu_s"] = time.process_time() - t0 - st["setup_cpu_s"]
-    if keep_thickness and n_alive > target:
-        # the budget needs parts one tet thick: start again from the fine mesh without the rule
-        st2: dict = {}
-        out = coarsen_to_budget(mesh, target, reference=reference, max_aspect=max_aspect, min_dihedral=min_dihedral,
-                                feature_angle=feature_angle, max_normal_turn=max_normal_turn,
-                                min_volume_ratio=min_volume_ratio, interior_weight=interior_weight,
-                                surface_weight=surface_weight, project=project, keep_thickness=False,
-                                max_tries_per_vertex=max_tries_per_vertex, smooth_rounds=smooth_rounds, stats=st2)
-        st.update(st2, thickness_relaxed=True, first_stage_tets=int(n_alive), first_stage_tries=tried,
-                  cpu_s=time.process_time() - t0)
-        return out
     keep = np.flatnonzero(alive_t)
     T2 = np.array([TL[i] for i in keep.tolist()], dtype=np.int64).reshape(-1, 4)
     used = np.unique(T2)
@@ -549,7 +554,7 @@ def coarsen_to_budget(mesh: TetMesh, target_tets: int, *, reference=None, max_as
         P2 = project_to_reference(P2, T2, ref, min_volume=vmin, max_aspect=max_aspect, min_dihedral=min_dihedral)
     out = TetMesh(P2, T2, boundary_faces(T2))
     out.validate(min_volume=0.0)
-    st.update(collapses=collapses, tried=tried, smoothed=smoothed, thickness_relaxed=False, rejects=rejects, tets=int(len(T2)), vertices=int(len(P2)),
+    st.update(collapses=collapses, tried=tried, smoothed=smoothed, thickness_relaxed=relaxed, rejects=rejects, tets=int(len(T2)), vertices=int(len(P2)),
               surface_vertices=int(len(np.unique(out.surface_faces))), reached=bool(len(T2) <= target),
               cpu_s=time.process_time() - t0)
     return out

@@ -83,13 +83,18 @@ def test_thin_plate_stays_two_tets_thick():
     assert len(spanning_tets(loose.tets)) > len(spanning_tets(out.tets))
 
 
-def test_budget_below_thickness_relaxes_and_still_meets_it():
+def test_plate_at_a_tenth_of_its_tets_still_two_thick():
     occ = np.zeros((12, 12, 4), bool)
     occ[1:11, 1:11, 1:3] = True
+    fine = _grid_mesh(occ)
     st = {}
-    out = coarsen_to_budget(_grid_mesh(occ), 300, stats=st)
+    out = coarsen_to_budget(fine, 100, stats=st)
     out.validate()
-    assert st["thickness_relaxed"] and 270 <= out.tet_count <= 300
+    assert 90 <= out.tet_count <= 100 and not st["thickness_relaxed"]
+    assert len(spanning_tets(out.tets)) <= len(spanning_tets(fine.tets)) // 10
+    interior = np.setdiff1d(np.arange(len(out.points)), np.unique(out.surface_faces))
+    assert len(interior) > 0  # the mid layer keeps vertices
+    assert abs(out.volumes().sum() - 200.0) < 1e-9
 
 
 def test_parts_are_kept():
