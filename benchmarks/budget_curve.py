@@ -46,7 +46,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 BUDGETS = (1000, 3000, 10000, 30000)
-PEERS = ("nvmg", "ftetwild", "tetgen")
+PEERS = ("nvmg", "nvmg_coarsen", "ftetwild", "tetgen")
+#: Our rows: the budget method each runs (MeshOptions.budget_method).
+OURS = {"nvmg": "grid", "nvmg_coarsen": "coarsen"}
 SIZE = 0.1  # [m] longest side of the normalised input (a body of hand size: no unit warning)
 SAMPLES = 20000
 MAX_RUNS = 5
@@ -209,11 +211,18 @@ def generate_sim_body_fn():
     return generate_sim_body
 
 
-def run_ours(v, f, target) -> dict:
+def run_ours(v, f, target, method: str = "grid") -> dict:
     gen = generate_sim_body_fn()
     t = time.perf_counter()
-    body = gen((v, f), target_tets=int(target), check=False)
+    c = time.process_time()
+    if method == "grid":
+        body = gen((v, f), target_tets=int(target), check=False)
+    else:
+        from nvmg_warp.options import MeshOptions
+
+        body = gen((v, f), MeshOptions(target_tets=int(target), budget_method=method), check=False)
     dt = time.perf_counter() - t
+    cpu = time.process_time() - c
     p = np.asarray(body.points, np.float64)
     frame = np.asarray(body.meta.get("frame", np.eye(4)), np.float64)
     p = (p - frame[:3, 3]) @ np.linalg.inv(frame[:3, :3]).T  # back into the input frame
@@ -221,7 +230,8 @@ def run_ours(v, f, target) -> dict:
     # the sim body keeps only the largest face-connected part (topology.prepare_sim_mesh): on a multi-part
     # input the Chamfer then also counts the parts it dropped
     return dict(points=p, tets=np.asarray(body.tets, np.int64), faces=np.asarray(body.surface_faces, np.int64),
-                wall_s=dt, dropped_tets=int(prep.get("dropped_tets", 0) or 0))
+                wall_s=dt, cpu_s=cpu, dropped_tets=int(prep.get("dropped_tets", 0) or 0),
+                coarsen=body.meta.get("coarsen"), fine_tets=body.meta.get("fine_tets"))
 
 
 def run_peer(peer, mesh, target, history, args) -> dict:
@@ -282,8 +292,8 @@ def summarise(runs: list[dict], budgets, peers) -> str:
     lines = ["Medians over the runs within the budget (ours +-10 %, peers +-tolerance); 'meshed' counts all "
              "successful runs, 'in budget' those within it.", "",
              "| budget | peer | meshed | in budget | tets (median) | Chamfer/L (median) | max tet AR (median) | "
-             "min dihedral ° (median) | inverted (sum) | wall s (median) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "min dihedral ° (median) | inverted (sum) | wall s (median) | CPU s (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for n in budgets:
         for peer in peers:
             rs = [r for r in runs if r["budget"] == n and r["peer"] == peer]
@@ -297,24 +307,25 @@ def summarise(runs: list[dict], budgets, peers) -> str:
             inv = sum(r["inverted"] for r in ok) if ok else None
             lines.append(f"| {n} | {peer} | {len(meshed)}/{len(rs)} | {len(ok)} | {_f(med('tet_count'), '.0f')} | "
                          f"{_f(med('chamfer'), '.2e')} | {_f(med('tet_ar_max'), '.2f')} | "
-                         f"{_f(med('min_dihedral'), '.1f')} | {_f(inv, 'd')} | {_f(med('wall_s'), '.2f')} |")
+                         f"{_f(med('min_dihedral'), '.1f')} | {_f(inv, 'd')} | {_f(med('wall_s'), '.2f')} | "
+                         f"{_f(med('cpu_s'), '.2f')} |")
     lines += ["", "Ours against each peer, mesh by mesh (meshes both meshed, the peer within its budget "
               "tolerance):", "",
-              "| budget | vs | meshes | Chamfer ours / peer (median) | within 3× of the peer | "
-              "better max tet AR | better min dihedral |", "|---|---|---|---|---|---|---|"]
-    for n in budgets:
-        for peer in [p for p in peers if p != "nvmg"]:
+              "| budget | ours | vs | meshes | Chamfer ours / peer (median) | within 3× of the peer | "
+              "better max tet AR | better min dihedral |", "|---|---|---|---|---|---|---|---|"]
+    for n, ours, peer in [(n, o, p) for n in budgets for o in peers if o in OURS for p in peers if p != o]:
+        if True:
             pairs = []
             for m in sorted({r["mesh"] for r in runs}):
-                a = next((r for r in runs if r["mesh"] == m and r["budget"] == n and r["peer"] == "nvmg"), None)
+                a = next((r for r in runs if r["mesh"] == m and r["budget"] == n and r["peer"] == ours), None)
                 b = next((r for r in runs if r["mesh"] == m and r["budget"] == n and r["peer"] == peer), None)
                 if a and b and a.get("ok") and b.get("ok") and b.get("in_budget", True):
                     pairs.append((a, b))
             if not pairs:
-                lines.append(f"| {n} | {peer} | 0 | - | - | - | - |")
+                lines.append(f"| {n} | {ours} | {peer} | 0 | - | - | - | - |")
                 continue
             ratio = [a["chamfer"] / b["chamfer"] for a, b in pairs]
-            lines.append(f"| {n} | {peer} | {len(pairs)} | {np.median(ratio):.2f} | "
+            lines.append(f"| {n} | {ours} | {peer} | {len(pairs)} | {np.median(ratio):.2f} | "
                          f"{sum(x <= 3 for x in ratio)}/{len(pairs)} | "
                          f"{sum(a['tet_ar_max'] < b['tet_ar_max'] for a, b in pairs)}/{len(pairs)} | "
                          f"{sum(a['min_dihedral'] > b['min_dihedral'] for a, b in pairs)}/{len(pairs)} |")
@@ -462,8 +473,8 @@ def main(argv=None) -> int:
                     continue
                 row = {"mesh": name, "budget": n, "peer": peer, "ok": False}
                 try:
-                    if peer == "nvmg":
-                        out = run_ours(v, f, n)
+                    if peer in OURS:
+                        out = run_ours(v, f, n, OURS[peer])
                     else:
                         out = run_peer(peer, path, n, history[peer], args)
                         if not out.get("ok"):
@@ -473,9 +484,10 @@ def main(argv=None) -> int:
                         row["timed_out"] = out.get("timed_out", False)
                     row.update(measure(out["points"], out["tets"], v, f, out.get("faces")))
                     row["wall_s"] = out["wall_s"]
-                    if "dropped_tets" in out:
-                        row["dropped_tets"] = out["dropped_tets"]
-                    tol = 0.10 if peer == "nvmg" else args.tolerance
+                    for k in ("dropped_tets", "cpu_s", "coarsen", "fine_tets"):
+                        if out.get(k) is not None:
+                            row[k] = out[k]
+                    tol = 0.10 if peer in OURS else args.tolerance
                     row["in_budget"] = abs(row["tet_count"] - n) <= tol * n + 1e-9
                     row["ok"] = True
                 except Exception as exc:  # recorded; the benchmark goes on
