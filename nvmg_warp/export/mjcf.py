@@ -6,7 +6,8 @@ Facts about MuJoCo 4.0.1 this module respects (measured, see issue 4):
   element block with node tags 1..N (:func:`check_msh_for_mujoco` enforces it before a file is
   referenced). meshio's 2.2 binary output fails to load.
 * Flex elasticity needs ``integrator="discrete"`` (``implicit``/``implicitfast`` are compile errors,
-  ``Euler``/``RK4`` go unstable at 2 ms); the CG solver is 2-30x faster than Newton.
+  ``Euler``/``RK4`` go unstable at 2 ms); the CG solver is faster than Newton for a body dropped or at
+  rest, Newton under a sustained hard contact (a press or a grasp; :class:`SceneOptions`).
 * ``mass`` is spread uniformly over the vertices; we pass ``mass = density * volume``.
 * ``damping="0"`` triggers the warning "flex is not rigid and has no ... passive forces"; the
   default damping is positive.
@@ -217,7 +218,11 @@ class SceneOptions:
         timestep: Simulation step [s]; ``None``: the step :func:`contact_for_body` chooses for the
             body (2 ms for most bodies; smaller for small light bodies, whose contacts need it).
         integrator: Must be ``"discrete"`` for flex elasticity in MuJoCo 4.0.
-        solver: ``"CG"`` (2-30x faster than Newton on flex bodies).
+        solver: ``"CG"`` (default) or ``"Newton"``. Measured (MuJoCo 4.1.0, 8 cm, 3000 tets, session 7,
+            docs/session7_sim.md): in the 5 cm drop (mostly at rest) CG is 1.1-3.3x faster on 6 of 8 corpus
+            bodies (Newton 2.3-2.8x faster on a thin skin and a wing); under a sustained hard contact (the
+            5 N press, a grasp) Newton reaches the same result in 2-6 iterations where CG takes 800-1800,
+            1.4-4.3x less CPU on 4 of 5 bodies. Use Newton for a body held in a gripper.
         gravity: Gravity vector [m/s^2].
         drop_height: Gap between the lowest vertex (minus radius) and the floor at t=0 [m].
         floor_size: Half-size of the floor plane [m]; ``None``: 5x the body size, at least 1 m.
@@ -232,6 +237,11 @@ class SceneOptions:
             (measured, 3000-tet 8 cm cube, 2 ms: 2.4 ms/step without elasticity and contact, 8.4 ms with
             elasticity, 10 ms with both); 1e-5 saves 15-20 % of a drop step (10.1 -> 8.4 ms CPU, loaded
             machine) with the same drop and press outcome on the 3 bodies checked; not the default.
+            Session 7: 1e-6 is 7-23 % cheaper on 8 of 8 corpus bodies with the same drop (and press on
+            the two thin failures), for a 5-10x larger residual speed at rest (up to 0.3 mm/s); not the
+            default either. The step's floor is MuJoCo's per-element work (~1.4 us a tet on this CPU:
+            stiffness assembly and the Stable Neo-Hookean Hessians, rebuilt every step) plus the
+            effective-metric solve; threads (``mju_threadpool``) do not help a single body.
     """
 
     timestep: float | None = None
