@@ -252,7 +252,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=16, help="grids denoised together")
     ap.add_argument("--sampler", choices=("dpm", "ddim", "ddpm"), default="dpm",
                     help="sampler of generate_voxels (default dpm: DPM-Solver++ from the data prior)")
-    ap.add_argument("--steps", type=int, default=15, help="network calls of dpm/ddim (default 15)")
+    ap.add_argument("--steps", type=int, default=None, help="network calls of dpm/ddim (default: generate's)")
     ap.add_argument("--closest", choices=("smooth", "neural"), default="smooth",
                     help="closest-point targets of the NVMG mesher: smooth voxel surface (default) or neural")
     ap.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1),
@@ -263,6 +263,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write OUT.md and OUT.json")
     args = ap.parse_args(argv)
+    if args.steps is None:
+        from nvmg_warp.generate import DEFAULT_STEPS
+
+        args.steps = DEFAULT_STEPS
     args.rows = [r.strip() for r in args.rows.split(",") if r.strip()]
     for r in args.rows:
         if r not in ROWS:

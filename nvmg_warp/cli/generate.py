@@ -49,8 +49,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-weights", default=None, help="--image: checkpoint of the image model")
     parser.add_argument("-n", type=int_in(1, 100_000), default=8, help="number of shapes per category (default 8)")
     parser.add_argument("-o", "--output", required=True, help="output folder")
-    parser.add_argument("--steps", type=int_in(1, 1000), default=15,
-                        help="network calls of dpm/ddim (default 15; ddpm runs 1000)")
+    from nvmg_warp.generate import DEFAULT_STEPS  # numpy only at import: the CLI start stays light
+
+    parser.add_argument("--steps", type=int_in(1, 1000), default=DEFAULT_STEPS,
+                        help=f"network calls of dpm/ddim (default {DEFAULT_STEPS}; ddpm runs 1000)")
     parser.add_argument("--sampler", choices=("dpm", "ddim", "ddpm"), default="dpm",
                         help="dpm: DPM-Solver++(2M), deterministic, 10-20 steps (default); ddim: --eta sets its "
                              "noise; ddpm: 1000 ancestral steps (paper)")
