@@ -178,73 +178,67 @@ def run_with_rusage(cat, seed, extra, **kw) -> dict:
     return json.loads(b"".join(chunks))
 
 
-def onednn_check(classes, n: int, seed: int, threads: int, progress=None) -> dict:
-    """Grids of torch's convolutions vs oneDNN's at batch 1: differing voxels, plausibility, CPU-s a shape."""
+def compare_settings(classes, n: int, seed: int, threads: int, kinds: tuple[str, str], apply, progress=None) -> dict:
+    """Grids sampled under two settings of the shipped UNet, at batch 1: differing voxels, plausibility, CPU-s a shape.
+
+    ``apply(model, kind)`` puts the model into setting ``kind`` (one of ``kinds``) before its grids are drawn;
+    the model is left in the second setting.
+    """
     import torch
 
     from nvmg_warp import generate as G
 
     torch.set_num_threads(threads)
     model = G._load_full(str(G.default_weights_path()), "cpu")[0]
-    convs = [m for m in model.modules() if isinstance(m, torch.nn.Conv3d)]
-    patched = {m: m.__dict__["forward"] for m in convs if "forward" in m.__dict__}
+    a, b = kinds
     out = {}
     for cat in classes:
         grids, cpu = {}, {}
-        for kind in ("torch", "onednn"):
-            for m, f in patched.items():
-                if kind == "onednn":
-                    m.forward = f
-                else:
-                    m.__dict__.pop("forward", None)
+        for kind in kinds:
+            apply(model, kind)
             c = time.process_time()
             grids[kind] = G.generate_voxels(cat, n, seed=seed, batch_size=1, redraw=False, clean=False)
             cpu[kind] = (time.process_time() - c) / n
-        diff = (grids["torch"] != grids["onednn"]).reshape(n, -1).sum(1)
+        diff = (grids[a] != grids[b]).reshape(n, -1).sum(1)
         out[cat] = {"n": n, "differing_voxels": diff.tolist(), "identical": int((diff == 0).sum()),
-                    "plausible_torch": int(sum(G.is_plausible(g) for g in grids["torch"])),
-                    "plausible_onednn": int(sum(G.is_plausible(g) for g in grids["onednn"])),
-                    "cpu_s_per_shape_torch": cpu["torch"], "cpu_s_per_shape_onednn": cpu["onednn"],
-                    "load_after": os.getloadavg()[0]}
-        print(f"{cat}: {out[cat]['identical']}/{n} identical, plausible {out[cat]['plausible_torch']} / "
-              f"{out[cat]['plausible_onednn']}, CPU-s a shape {cpu['torch']:.2f} -> {cpu['onednn']:.2f}, "
+                    **{f"plausible_{k}": int(sum(G.is_plausible(g) for g in grids[k])) for k in kinds},
+                    **{f"cpu_s_per_shape_{k}": cpu[k] for k in kinds}, "load_after": os.getloadavg()[0]}
+        print(f"{cat}: {out[cat]['identical']}/{n} identical, plausible {out[cat][f'plausible_{a}']} / "
+              f"{out[cat][f'plausible_{b}']}, CPU-s a shape {cpu[a]:.2f} -> {cpu[b]:.2f}, "
               f"load {os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
         if progress is not None:
             progress(out)
-    for m, f in patched.items():
-        m.forward = f
     return out
 
 
-def layout_check(classes, n: int, seed: int, threads: int, progress=None) -> dict:
-    """Grids with the UNet's weights in torch's default layout vs ``channels_last_3d`` (oneDNN both): differing
-    voxels, plausibility, CPU-s a shape at batch 1."""
+def onednn_check(classes, n: int, seed: int, threads: int, progress=None) -> dict:
+    """torch's own convolutions vs oneDNN's (:func:`~nvmg_warp.networks.unet3d.prefer_onednn_convs`)."""
     import torch
 
     from nvmg_warp import generate as G
 
-    torch.set_num_threads(threads)
     model = G._load_full(str(G.default_weights_path()), "cpu")[0]
-    out = {}
-    for cat in classes:
-        grids, cpu = {}, {}
-        for kind in ("contiguous", "channels_last"):
-            fmt = torch.channels_last_3d if kind == "channels_last" else torch.contiguous_format
-            model.to(memory_format=fmt)
-            c = time.process_time()
-            grids[kind] = G.generate_voxels(cat, n, seed=seed, batch_size=1, redraw=False, clean=False)
-            cpu[kind] = (time.process_time() - c) / n
-        diff = (grids["contiguous"] != grids["channels_last"]).reshape(n, -1).sum(1)
-        out[cat] = {"n": n, "differing_voxels": diff.tolist(), "identical": int((diff == 0).sum()),
-                    "plausible_contiguous": int(sum(G.is_plausible(g) for g in grids["contiguous"])),
-                    "plausible_channels_last": int(sum(G.is_plausible(g) for g in grids["channels_last"])),
-                    "cpu_s_per_shape_contiguous": cpu["contiguous"],
-                    "cpu_s_per_shape_channels_last": cpu["channels_last"], "load_after": os.getloadavg()[0]}
-        print(f"{cat}: {out[cat]['identical']}/{n} identical, CPU-s a shape {cpu['contiguous']:.2f} -> "
-              f"{cpu['channels_last']:.2f}, load {os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
-        if progress is not None:
-            progress(out)
-    return out
+    patched = {m: m.__dict__["forward"] for m in model.modules()
+               if isinstance(m, torch.nn.Conv3d) and "forward" in m.__dict__}
+
+    def apply(_model, kind):
+        for m, f in patched.items():
+            if kind == "onednn":
+                m.forward = f
+            else:
+                m.__dict__.pop("forward", None)
+
+    return compare_settings(classes, n, seed, threads, ("torch", "onednn"), apply, progress)
+
+
+def layout_check(classes, n: int, seed: int, threads: int, progress=None) -> dict:
+    """The UNet's weights in torch's default layout vs ``channels_last_3d`` (oneDNN convolutions both)."""
+    import torch
+
+    def apply(model, kind):
+        model.to(memory_format=torch.channels_last_3d if kind == "channels_last" else torch.contiguous_format)
+
+    return compare_settings(classes, n, seed, threads, ("contiguous", "channels_last"), apply, progress)
 
 
 def main(argv=None) -> int:
