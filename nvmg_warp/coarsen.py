@@ -308,7 +308,7 @@ def coarsen_to_budget(mesh: TetMesh, target_tets: int, *, reference=None, max_as
         ku = len(changed_u)
         # each changed tet holds exactly one of u, v (the shared ones go): its new volume is linear in the
         # merged vertex's position p, n . p + d with n the inward normal of the face opposite it
-        which = np.empty(len(changed), dtype=np.int64)
+        which = np.zeros(len(changed), dtype=np.int64)
         which[:ku] = u
         which[ku:] = v
         loc = np.argmax(idx == which[:, None], axis=1)
@@ -554,7 +554,8 @@ def coarsen_to_budget(mesh: TetMesh, target_tets: int, *, reference=None, max_as
         P2 = project_to_reference(P2, T2, ref, min_volume=vmin, max_aspect=max_aspect, min_dihedral=min_dihedral)
     out = TetMesh(P2, T2, boundary_faces(T2))
     out.validate(min_volume=0.0)
-    st.update(collapses=collapses, tried=tried, smoothed=smoothed, thickness_relaxed=relaxed, rejects=rejects, tets=int(len(T2)), vertices=int(len(P2)),
+    st.update(collapses=collapses, tried=tried, smoothed=smoothed, thickness_relaxed=relaxed, rejects=rejects,
+              tets=int(len(T2)), vertices=int(len(P2)),
               surface_vertices=int(len(np.unique(out.surface_faces))), reached=bool(len(T2) <= target),
               cpu_s=time.process_time() - t0)
     return out

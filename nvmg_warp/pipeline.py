@@ -606,8 +606,11 @@ def budget_method(src: Source, opts: MeshOptions) -> str:
 
 def _mesh_coarsened(src: Source, opts: MeshOptions, target: int, *, quality: bool, callback,
                     closest_point) -> tuple[MeshResult, dict]:
-    """A fine mesh (about :data:`COARSEN_FINE_FACTOR` x the budget) coarsened to ``target`` tets by checked edge
-    collapses (:func:`nvmg_warp.coarsen.coarsen_to_budget`); raises NvmgError when the result misses the budget."""
+    """A fine mesh (about :data:`COARSEN_FINE_FACTOR` x the budget) coarsened to ``target`` tets.
+
+    Checked edge collapses (:func:`nvmg_warp.coarsen.coarsen_to_budget`); raises NvmgError when the result
+    misses the budget.
+    """
     from .coarsen import coarsen_to_budget
 
     t0 = time.perf_counter()
@@ -626,10 +629,10 @@ def _mesh_coarsened(src: Source, opts: MeshOptions, target: int, *, quality: boo
             r = int(min(160, np.ceil(r * (want / n) ** (1 / 3)) + 1))
         reference = (v, f)
     else:
-        grid, neural = src.grid, None
+        grid = src.grid
         if tet_count_of_grid(grid) < want / 2:
             if opts.closest == "neural" and closest_point is None:
-                closest_point, neural = _neural_on_given_grid(src, opts), True
+                closest_point = _neural_on_given_grid(src, opts)
             grid = fit_tet_budget(src, int(want), device=opts.device)["grid"]
         fine = mesh_voxels(grid, closest_point, config=opts.deform, device=opts.device, seed=opts.seed,
                            callback=callback, quality=False, closest=opts.closest,

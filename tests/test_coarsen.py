@@ -60,7 +60,6 @@ def test_box_coarsened_flip_free_in_budget_with_quality_and_corners():
     assert _closed_manifold(sf)
     assert len(q.self_intersections(out.points, sf)) == 0
     # Chamfer to the box (12 triangles) ~ 0
-    bv = corners
     bf = boundary_faces(_grid_mesh(np.ones((1, 1, 1), bool)).tets)  # faces of a unit cube's Kuhn split
     cube = _grid_mesh(np.ones((1, 1, 1), bool))
     ref = (cube.points * 6.0 + 1.0, bf)

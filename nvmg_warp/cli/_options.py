@@ -40,7 +40,8 @@ def add_mesh_args(parser: argparse.ArgumentParser, *, batch: bool = True, steps_
     g.add_argument("--resolution", type=int_in(1), default=None,
                    help="voxels along the longest side, 4..512 (default 32; not with --target-tets)")
     g.add_argument("--target-tets", type=int_in(1), default=None,
-                   help="tet budget, met within +-10%% by a continuous cell size (mesh --for-sim default: 3000; generate meshes the grid as generated unless given one)")
+                   help="tet budget, met within +-10%% by a continuous cell size (mesh --for-sim default: "
+                        "3000; generate meshes the grid as generated unless given one)")
     g.add_argument(steps_flag, dest="deform_steps", type=int_in(0), default=None,
                    help="deformation steps (overrides the config)")
     g.add_argument("--no-fit", dest="fit", action="store_false", default=None,
