@@ -20,11 +20,11 @@ from .errors import CheckpointError, ConfigError
 #: The shipped default checkpoint.
 DEFAULT_WEIGHTS = Path(__file__).parent / "assets" / "diffusion_voxels32_fp16.pt"
 SAMPLERS = ("dpm", "ddim", "ddpm")
-#: Default sampler and its network calls (see ``assets/TRAINING.md``, "Samplers"). 10 since session 7: at
-#: n = 100 per class its 1-NN matched 15 steps' (chair NVMG 1-NN-CD / EMD 59.0 / 57.5 vs 61.0 / 61.5, lamp
-#: 65.0 / 60.0 vs 67.5 / 61.5; ``docs/session7_gen``) for two thirds of the network calls.
+#: Default sampler and its network calls (see ``assets/TRAINING.md``, "Samplers"). 15: at n = 100 per class
+#: 10 steps gave the same 1-NN-CD in four classes but a worse 1-NN-EMD on benches (+10.5 points) and airplanes
+#: (+7.5; CD +4) (``docs/session7_gen``), so the two thirds of the network calls are not taken by default.
 DEFAULT_SAMPLER = "dpm"
-DEFAULT_STEPS = 10
+DEFAULT_STEPS = 15
 #: Grid size returned by :func:`generate_voxels` (models trained coarser are upsampled to it).
 OUTPUT_RESOLUTION = 32
 
