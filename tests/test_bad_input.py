@@ -304,3 +304,25 @@ def test_sigterm_leaves_no_temporary_files_and_no_half_set(tmp_path):
     if p.returncode == 143:
         assert not any(n.endswith(".quality.json") for n in left) or len(left) == 7, left
         assert len(err.decode().strip().splitlines()) <= 1, err
+
+
+@pytest.mark.parametrize("fast_exit", ["1", "0"])
+def test_console_exit_keeps_stdout_and_files_whole(tmp_path, fast_exit):
+    """``console_main`` ends the process with ``os._exit`` (no interpreter teardown): the JSON summary
+    on a pipe is whole, the files are committed and the exit code is main's, as with a normal exit."""
+    import json
+    import os
+
+    out = tmp_path / "o"
+    env = dict(os.environ, NVMG_FAST_EXIT=fast_exit)
+    r = subprocess.run([sys.executable, "-m", "nvmg_warp.cli", "mesh", CUBE, "-o", str(out), "--resolution", "8",
+                        "--json"], capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    written = sorted(p.name for p in out.iterdir())
+    assert written and not any(n.startswith(".") for n in written), written  # nothing staged is left
+    (res,) = summary["results"]
+    assert json.loads((out / "cube.quality.json").read_text())["tet_count"] == res["tet_count"] > 0, summary
+    bad = subprocess.run([sys.executable, "-m", "nvmg_warp.cli", "mesh", CUBE, "-o", str(out), "--resolution",
+                          "1"], capture_output=True, text=True, timeout=300, env=env)
+    assert bad.returncode == 2 and bad.stdout == "" and "resolution" in bad.stderr, bad

@@ -1,7 +1,5 @@
 """``python -m nvmg_warp.cli``: the same as the ``nvmg-warp`` command."""
 
-import sys
+from . import console_main
 
-from . import main
-
-sys.exit(main())
+console_main()
