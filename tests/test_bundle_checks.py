@@ -10,6 +10,7 @@ import trimesh
 
 from nvmg_warp.errors import ExportError
 from nvmg_warp.export.bundle import write_sim_outputs
+from nvmg_warp.export.mujoco_check import COMPILE_CHECK_STEPS
 from nvmg_warp.pipeline import generate_sim_body
 
 
@@ -30,10 +31,10 @@ def test_both_checks_reported_and_files_whole(tmp_path, small_body):
 
 
 def test_unstable_body_raises_and_writes_nothing(tmp_path, small_body):
-    # nearly incompressible and 1e12 Pa: MuJoCo's step goes unstable within the 50 steps (real MuJoCo)
+    # nearly incompressible and 1e12 Pa: MuJoCo's first step fails (real MuJoCo), inside the default check
     bad = replace(small_body, material=small_body.material.with_(poisson=0.4999, young=1e12),
                   meta=dict(small_body.meta))
     out = tmp_path / "out"
     with pytest.raises(ExportError, match="unstable"):
-        write_sim_outputs(bad, out, "ball", compile_steps=50, preview=True)
+        write_sim_outputs(bad, out, "ball", compile_steps=COMPILE_CHECK_STEPS, preview=True)
     assert list(out.iterdir()) == []  # no file, no staging folder left

@@ -133,8 +133,13 @@ def check_in_mujoco(body, *, steps: int = 1000, xml: str | None = None, xml_path
     return out
 
 
-#: Steps of :func:`compile_check` (0.1 s at the scenes' 2 ms: the body falls, lands and must stay finite).
-COMPILE_CHECK_STEPS = 50
+#: Steps of :func:`compile_check`: 0.02 s of the 5 cm drop at the scenes' 2 ms, so the body is still in free
+#: fall (it lands after about 50 steps; ``check_steps`` / ``--check-steps N`` runs the drop through landing with
+#: the floor and inversion criteria). Measured (session 8, a 600-tet ball, 200 steps each): of seven stiff or
+#: nearly incompressible materials (E 1e8-1e12 Pa, nu up to 0.4999, no damping) the one MuJoCo could not step
+#: failed at step 1 and the other six stayed finite for all 200, so 50 steps caught nothing 10 do not, and cost
+#: 2.1 s more on a 15k-tet generated chair (42 ms a step).
+COMPILE_CHECK_STEPS = 10
 
 
 def compile_check(body, *, steps: int = COMPILE_CHECK_STEPS) -> dict:
