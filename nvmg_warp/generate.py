@@ -294,33 +294,13 @@ def prefetch_modules(modules: Sequence[str] = SIM_MODULES):
     """Import ``modules`` on a background thread (returned, started; ``join()`` it before using them).
 
     While the diffusion model samples on one core the import of the meshing and export stack (about
-    1-2 s of CPU: scipy, mujoco, meshio, matplotlib) can run on the other one: the convolutions
-    release the GIL. Nothing else runs in the thread; an import that fails there is left for the
-    caller's own import to raise. ``matplotlib`` gets the Agg backend first, as
-    :func:`nvmg_warp.export.preview.render_preview` sets it; ``warp`` is initialised as well
-    (:func:`nvmg_warp._warp.init_warp`: about 1 s of CPU, loading its native library).
+    1-2 s of CPU: scipy, mujoco, meshio, matplotlib) runs on the other one (the convolutions release the
+    GIL), and Warp is initialised there; see :func:`nvmg_warp._prefetch.prefetch_imports`, which this
+    calls. ``None`` when there is nothing to import or ``NVMG_PREFETCH=0``.
     """
-    import importlib
-    import threading
+    from ._prefetch import prefetch_imports
 
-    def work():
-        for name in modules:
-            try:
-                if name.startswith("matplotlib"):
-                    import matplotlib
-
-                    matplotlib.use("Agg", force=False)
-                importlib.import_module(name)
-                if name == "warp":
-                    from ._warp import init_warp
-
-                    init_warp()
-            except Exception:  # noqa: BLE001 - the caller's own import reports it
-                pass
-
-    thread = threading.Thread(target=work, name="nvmg-prefetch", daemon=True)
-    thread.start()
-    return thread
+    return prefetch_imports(modules, name="nvmg-prefetch")
 
 
 def render_voxels(

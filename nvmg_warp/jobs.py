@@ -9,16 +9,14 @@ options (``force`` redoes it anyway).
 from __future__ import annotations
 
 import hashlib
-import importlib
 import os
-import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__
+from ._prefetch import prefetch_imports
 from .errors import InvalidMeshError, NvmgError
 from .options import MeshOptions, options_to_toml
 
@@ -32,30 +30,6 @@ __all__ = ["list_inputs", "job_record", "is_done", "mesh_job", "run_batch", "pre
 LATE_IMPORTS = ("nvmg_warp.closest", "nvmg_warp.optim", "meshio")
 #: ... and those of a ``--for-sim`` set (the sim mesh's components, MuJoCo check, preview figure).
 LATE_IMPORTS_SIM = ("scipy.sparse.csgraph", "mujoco", "matplotlib")
-
-
-def prefetch_imports(names) -> threading.Thread | None:
-    """Import ``names`` in a daemon thread (errors ignored: the real import raises them later).
-
-    Returns the thread, or ``None`` when there is nothing to import or prefetching is off.
-    """
-    todo = [n for n in names if n not in sys.modules]
-    if not todo or os.environ.get("NVMG_PREFETCH", "1") == "0":
-        return None
-    # what the main thread imports next (voxelization) is imported here first, so the two threads
-    # never wait on each other's module locks in opposite orders
-    from .kernels import winding  # noqa: F401
-
-    def work():
-        for n in todo:
-            try:
-                importlib.import_module(n)
-            except Exception:  # noqa: BLE001, S112 - the import in the main thread reports it
-                continue
-
-    t = threading.Thread(target=work, name="nvmg-prefetch-imports", daemon=True)
-    t.start()
-    return t
 
 
 def list_inputs(path: str | os.PathLike) -> list[Path]:
@@ -115,7 +89,8 @@ def mesh_job(path: str | os.PathLike, outdir: str | os.PathLike, opts: MeshOptio
 
     path, outdir = Path(path), Path(outdir)
     t0 = time.perf_counter()
-    prefetch_imports(LATE_IMPORTS + (LATE_IMPORTS_SIM if opts.for_sim else ()))
+    prefetch_imports(LATE_IMPORTS + (LATE_IMPORTS_SIM if opts.for_sim else ()), before=("nvmg_warp.kernels.winding",),
+                     name="nvmg-prefetch-imports")
     job = job_record(path, opts)
     name = path.stem
     src = load_source(path, seed=opts.seed, device=opts.device)
