@@ -46,9 +46,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 BUDGETS = (1000, 3000, 10000, 30000)
-PEERS = ("nvmg", "nvmg_coarsen", "ftetwild", "tetgen")
+PEERS = ("nvmg", "nvmg_coarsen", "nvmg_graded", "ftetwild", "tetgen")
 #: Our rows: the budget method each runs (MeshOptions.budget_method).
-OURS = {"nvmg": "grid", "nvmg_coarsen": "coarsen"}
+OURS = {"nvmg": "grid", "nvmg_coarsen": "coarsen", "nvmg_graded": "graded", "nvmg_graded_coarsen": "graded_coarsen"}
 SIZE = 0.1  # [m] longest side of the normalised input (a body of hand size: no unit warning)
 SAMPLES = 20000
 MAX_RUNS = 5
@@ -231,7 +231,8 @@ def run_ours(v, f, target, method: str = "grid") -> dict:
     # input the Chamfer then also counts the parts it dropped
     return dict(points=p, tets=np.asarray(body.tets, np.int64), faces=np.asarray(body.surface_faces, np.int64),
                 wall_s=dt, cpu_s=cpu, dropped_tets=int(prep.get("dropped_tets", 0) or 0),
-                coarsen=body.meta.get("coarsen"), fine_tets=body.meta.get("fine_tets"))
+                coarsen=body.meta.get("coarsen"), fine_tets=body.meta.get("fine_tets"),
+                fine_resolution=body.meta.get("fine_resolution"), budget_method=body.meta.get("budget_method"))
 
 
 def run_peer(peer, mesh, target, history, args) -> dict:
@@ -484,7 +485,7 @@ def main(argv=None) -> int:
                         row["timed_out"] = out.get("timed_out", False)
                     row.update(measure(out["points"], out["tets"], v, f, out.get("faces")))
                     row["wall_s"] = out["wall_s"]
-                    for k in ("dropped_tets", "cpu_s", "coarsen", "fine_tets"):
+                    for k in ("dropped_tets", "cpu_s", "coarsen", "fine_tets", "fine_resolution", "budget_method"):
                         if out.get(k) is not None:
                             row[k] = out[k]
                     tol = 0.10 if peer in OURS else args.tolerance

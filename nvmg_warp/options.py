@@ -40,7 +40,7 @@ RESOLUTION_RANGE = (4, 512)
 TRIM_MODES = ("auto", "on", "off")
 #: How a tet budget is met (MeshOptions.budget_method): a coarser Kuhn grid, or a fine mesh coarsened by
 #: checked edge collapses (:mod:`nvmg_warp.coarsen`); "auto" picks per source (see pipeline.mesh_source).
-BUDGET_METHODS = ("grid", "coarsen", "auto")
+BUDGET_METHODS = ("grid", "coarsen", "auto", "graded", "graded_coarsen")
 #: Tet budgets accepted: fewer than 48 tets is no longer a shape; more than 5e7 does not fit a host.
 TARGET_TETS_RANGE = (48, 50_000_000)
 MAX_SEED = 2**32 - 1

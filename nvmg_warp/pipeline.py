@@ -523,6 +523,17 @@ def mesh_source(src: Source, opts: MeshOptions, *, target: int | None, deform: b
     """Mesh a read source under ``opts`` (budget search included); returns (result | None, template, info)."""
     info: dict = {}
     res = None
+    if target is not None and deform and src.kind == "surface" and opts.budget_method in ("graded", "graded_coarsen"):
+        from .graded import mesh_graded  # graded template (nvmg_warp.graded), optionally coarsened
+
+        try:
+            res, ginfo = mesh_graded(*src.surface, target, config=opts.deform, device=opts.device, seed=opts.seed,
+                                     callback=callback, quality=quality, coarsen=opts.budget_method == "graded_coarsen")
+            info.update(ginfo)
+            info["resolution"] = int(max(res.template.grid.occupancy.shape))
+            return res, res.template, info
+        except NvmgError as exc:  # missed the budget: the grid method below holds it
+            info["graded_failed"] = str(exc)[:300]
     if target is not None and deform and budget_method(src, opts) == "coarsen":
         try:
             res, cinfo = _mesh_coarsened(src, opts, target, quality=quality, callback=callback,
@@ -599,6 +610,8 @@ COARSEN_FINE_MAX = 100_000
 
 def budget_method(src: Source, opts: MeshOptions) -> str:
     """``"grid"`` or ``"coarsen"``: how :func:`mesh_source` meets a tet budget under ``opts.budget_method``."""
+    if opts.budget_method in ("graded", "graded_coarsen"):
+        return "grid"  # graded: surfaces only (mesh_source); a grid source, or a miss, meshes with the grid
     if opts.budget_method != "auto":
         return opts.budget_method
     return "coarsen" if src.kind == "surface" else "grid"
