@@ -48,7 +48,10 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 BUDGETS = (1000, 3000, 10000, 30000)
 PEERS = ("nvmg", "nvmg_coarsen", "nvmg_graded", "ftetwild", "tetgen")
 #: Our rows: the budget method each runs (MeshOptions.budget_method).
-OURS = {"nvmg": "grid", "nvmg_coarsen": "coarsen", "nvmg_graded": "graded", "nvmg_graded_coarsen": "graded_coarsen"}
+OURS = {"nvmg": "grid", "nvmg_coarsen": "coarsen", "nvmg_graded": "graded", "nvmg_graded_coarsen": "graded_coarsen",
+        "nvmg_graded_adaptive": "graded_adaptive"}
+#: ``graded_adaptive``: budget method graded with the adaptive surface of nvmg_warp.graded (flat input: coarse boundary)
+GRADED_ADAPTIVE = {"flat_tol": 0.1, "surface_levels": 2}
 SIZE = 0.1  # [m] longest side of the normalised input (a body of hand size: no unit warning)
 SAMPLES = 20000
 MAX_RUNS = 5
@@ -217,6 +220,15 @@ def run_ours(v, f, target, method: str = "grid") -> dict:
     c = time.process_time()
     if method == "grid":
         body = gen((v, f), target_tets=int(target), check=False)
+    elif method == "graded_adaptive":
+        from nvmg_warp import graded
+        from nvmg_warp.options import MeshOptions
+
+        graded.GRADED_ADAPTIVE = GRADED_ADAPTIVE
+        try:
+            body = gen((v, f), MeshOptions(target_tets=int(target), budget_method="graded"), check=False)
+        finally:
+            graded.GRADED_ADAPTIVE = None
     else:
         from nvmg_warp.options import MeshOptions
 

@@ -53,6 +53,10 @@ __all__ = ["graded_template", "graded_fit_template", "graded_fit_surface", "grad
 GRADED_MARGIN = 0.0
 #: Default most levels: coarse cubes at most ``2^GRADED_LEVELS`` fine cells wide.
 GRADED_LEVELS = 4
+#: Adaptive surface of :func:`mesh_graded` when none is passed (keyword arguments of :func:`graded_template`'s
+#: ``flat_tol`` / ``surface_levels``; ``None``: off, every boundary tet at the fine size).  Off: on the budget curve
+#: it was not closer than the fine boundary (docs/session8_graded.md).
+GRADED_ADAPTIVE: dict | None = None
 
 # local edges (i, j) of a tet, i < j, as TET_EDGES
 _EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
@@ -212,7 +216,8 @@ def boundary_voxels(occ: np.ndarray) -> np.ndarray:
 
 
 def graded_template(grid: VoxelGrid, *, levels: int | None = None, margin: float = GRADED_MARGIN,
-                    clean: bool = True, stats: dict | None = None) -> Template:
+                    clean: bool = True, stats: dict | None = None, surface=None, flat_tol: float = 0.1,
+                    surface_levels: int = 2) -> Template:
     """The graded Kuhn template of ``grid``: fine at the boundary, coarse (down to ``2^levels`` cells) inside.
 
     Args:
@@ -226,6 +231,15 @@ def graded_template(grid: VoxelGrid, *, levels: int | None = None, margin: float
         clean: Run :func:`~nvmg_warp.tetra.make_manifold` first (as ``voxels_to_tets``).
         stats: Filled with ``levels``, ``rounds``, ``closure_bisections``, ``all_tets`` (before the inside test),
             ``seconds``.
+        surface: ``(vertices [m] (n, 3), faces (m, 3))`` of the input: **adaptive surface**.  A tet at the boundary
+            then stays coarse (at most ``2^surface_levels`` fine cells) where the input inside its box (one fine
+            cell wider) is flat: the RMS distance of area-uniform samples from their least-squares plane below
+            ``flat_tol`` fine cells (from 10 integral images of the samples' moments, O(1) a tet).  The kept tets
+            are then those whose centroid's fine voxel is filled, and the boundary is made manifold by filling
+            the stars of its non-manifold edges and vertices (:func:`manifold_tets`); the surface is no longer
+            the voxel staircase, and its triangles are of several sizes.  ``None``: every boundary tet fine.
+        flat_tol: See ``surface`` [fine cells].
+        surface_levels: See ``surface``.
 
     Returns:
         A :class:`~nvmg_warp.tetra.Template`: positively oriented tets, ``cell_size`` = the fine pitch [m],
@@ -263,6 +277,10 @@ def graded_template(grid: VoxelGrid, *, levels: int | None = None, margin: float
     full[:occ.shape[0], :occ.shape[1], :occ.shape[2]] = occ
     bsum = _integral(boundary_voxels(full))
     fine_gen = 3 * levels
+    moments = None
+    if surface is not None and levels > 0:
+        moments = _sample_moments(surface, full.shape, origin, float(grid.pitch))
+    max_surface_scale = float(1 << max(int(surface_levels), 0))
 
     def need(c: np.ndarray, gen: np.ndarray) -> np.ndarray:
         out = gen < fine_gen
@@ -273,7 +291,12 @@ def graded_template(grid: VoxelGrid, *, levels: int | None = None, margin: float
         m = np.ceil(margin * scale).astype(np.int64)
         lo = c[i].min(axis=1) - m[:, None]
         hi = c[i].max(axis=1) + m[:, None]
-        out[i] = _box_sum(bsum, lo, hi) > 0
+        near = _box_sum(bsum, lo, hi) > 0
+        if moments is not None:
+            lo1, hi1 = c[i].min(axis=1) - 1, c[i].max(axis=1) + 1
+            flat = (scale <= max_surface_scale) & (_plane_rms(moments, lo1, hi1) < flat_tol)
+            near &= ~flat
+        out[i] = near
         return out
 
     st: dict = {}
@@ -281,6 +304,21 @@ def graded_template(grid: VoxelGrid, *, levels: int | None = None, margin: float
     cen = coords[tets].sum(axis=1)  # 4 x centroid [cells]
     vox = cen // 4
     keep = full[vox[:, 0], vox[:, 1], vox[:, 2]]
+    if moments is not None:
+        # a coarse tet at the boundary: kept when most of it is filled (the filled share of 11 points in it)
+        big = gen < fine_gen
+        if big.any():
+            w = np.array([[1, 1, 1, 1]] + [[5 if i == j else 1 for i in range(4)] for j in range(4)]
+                         + [[3 if i in (a, b) else 1 for i in range(4)] for a, b in _EDGES], dtype=np.float64)
+            w /= w.sum(axis=1, keepdims=True)
+            pts = np.einsum("kj,tjd->tkd", w, coords[tets[big]].astype(np.float64))
+            iv = np.clip(np.floor(pts).astype(np.int64), 0, np.array(full.shape) - 1)
+            frac = keep.astype(np.float64)
+            frac[big] = full[iv[..., 0], iv[..., 1], iv[..., 2]].mean(axis=1)
+            keep[big] = frac[big] >= 0.5
+        else:
+            frac = None
+        keep, st["manifold_added"] = manifold_tets(tets, keep, fill=frac)
     tets, gen, vox = tets[keep], gen[keep], vox[keep]
     used, inv = np.unique(tets.ravel(), return_inverse=True)
     tets = inv.reshape(-1, 4)
@@ -297,6 +335,137 @@ def graded_template(grid: VoxelGrid, *, levels: int | None = None, margin: float
     if stats is not None:
         stats.update(levels=levels, all_tets=int(len(keep)), seconds=time.process_time() - t0, **st)
     return tpl
+
+
+def _sample_moments(surface, shape, origin, pitch: float, *, per_cell: float = 6.0, max_samples: int = 400_000):
+    """Integral images (11 channels, float64) of area-uniform input samples binned into the fine voxels.
+
+    Channels: count, sum of x, y, z, and of xx, yy, zz, xy, xz, yz [fine cells, relative to the grid origin].
+    """
+    from .quality import sample_surface
+
+    v = np.asarray(surface[0], dtype=np.float64)
+    f = np.asarray(surface[1], dtype=np.int64)
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()
+    n = int(np.clip(per_cell * area / pitch**2, 2000, max_samples))
+    p = (sample_surface(v, f, n, seed=5) - origin) / pitch
+    ijk = np.floor(p).astype(np.int64)
+    ok = ((ijk >= 0) & (ijk < np.asarray(shape))).all(axis=1)
+    p, ijk = p[ok], ijk[ok]
+    cols = [np.ones(len(p)), p[:, 0], p[:, 1], p[:, 2], p[:, 0] ** 2, p[:, 1] ** 2, p[:, 2] ** 2,
+            p[:, 0] * p[:, 1], p[:, 0] * p[:, 2], p[:, 1] * p[:, 2]]
+    lin = np.ravel_multi_index(tuple(ijk.T), shape)
+    out = []
+    for c in cols:
+        a = np.bincount(lin, weights=c, minlength=int(np.prod(shape))).reshape(shape)
+        s = np.zeros(tuple(k + 1 for k in shape))
+        s[1:, 1:, 1:] = a.cumsum(0).cumsum(1).cumsum(2)
+        out.append(s)
+    return out
+
+
+def _plane_rms(moments, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """RMS distance [fine cells] of the samples in voxels ``lo <= i < hi`` from their least-squares plane (T,).
+
+    0 where fewer than 3 samples fall in the box (nothing to resolve there).
+    """
+    m = [_box_sum_f(s, lo, hi) for s in moments]
+    n = m[0]
+    ok = n >= 3
+    out = np.zeros(len(n))
+    if not ok.any():
+        return out
+    nn = n[ok]
+    mu = np.stack([m[1][ok], m[2][ok], m[3][ok]], axis=1) / nn[:, None]
+    c = np.empty((len(nn), 3, 3))
+    c[:, 0, 0], c[:, 1, 1], c[:, 2, 2] = m[4][ok] / nn, m[5][ok] / nn, m[6][ok] / nn
+    c[:, 0, 1] = c[:, 1, 0] = m[7][ok] / nn
+    c[:, 0, 2] = c[:, 2, 0] = m[8][ok] / nn
+    c[:, 1, 2] = c[:, 2, 1] = m[9][ok] / nn
+    c -= mu[:, :, None] * mu[:, None, :]
+    out[ok] = np.sqrt(np.maximum(np.linalg.eigvalsh(c)[:, 0], 0.0))
+    return out
+
+
+def _box_sum_f(s: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    n = np.array(s.shape) - 1
+    lo = np.clip(lo, 0, n)
+    hi = np.clip(hi, lo, n)
+    out = np.zeros(len(lo))
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                x = np.where(dx, hi[:, 0], lo[:, 0])
+                y = np.where(dy, hi[:, 1], lo[:, 1])
+                z = np.where(dz, hi[:, 2], lo[:, 2])
+                out += (1 if (3 - dx - dy - dz) % 2 == 0 else -1) * s[x, y, z]
+    return out
+
+
+def nonmanifold_boundary(tets: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Vertices of the kept tets' boundary at a non-manifold edge (> 2 boundary faces) or vertex (> 1 fan), int64."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    kt = np.asarray(tets, dtype=np.int64)[keep]
+    if len(kt) == 0:
+        return np.zeros(0, dtype=np.int64)
+    f = _boundary_faces(kt).astype(np.int64)
+    e = np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)  # edge k of face j at 3 j + k
+    nv = int(kt.max()) + 1
+    key = e[:, 0] * nv + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    starts = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
+    counts = np.diff(np.r_[starts, len(sk)])
+    bad = set(e[order[starts[counts > 2]]].ravel().tolist())
+    # fans: incidence (face j, corner k) nodes 3 j + k; faces across a manifold edge join both ends' incidences
+    two = starts[counts == 2]
+    fa, fb = order[two] // 3, order[two + 1] // 3
+    ea = e[order[two]]
+    rows, cols = [], []
+    for end in (0, 1):
+        vtx = ea[:, end]
+        ka = np.argmax(f[fa] == vtx[:, None], axis=1)
+        kb = np.argmax(f[fb] == vtx[:, None], axis=1)
+        rows.append(3 * fa + ka)
+        cols.append(3 * fb + kb)
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    g = coo_matrix((np.ones(len(r)), (r, c)), shape=(3 * len(f), 3 * len(f)))
+    _, lab = connected_components(g, directed=False)
+    vert = f.ravel()
+    pairs = np.unique(np.stack([vert, lab], axis=1), axis=0)
+    fans = np.bincount(pairs[:, 0], minlength=nv)
+    bad.update(np.flatnonzero(fans > 1).tolist())
+    return np.array(sorted(bad), dtype=np.int64)
+
+
+def manifold_tets(tets: np.ndarray, keep: np.ndarray, *, max_rounds: int = 32,
+                  fill: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """Grow ``keep`` ((T,) bool) until its boundary is a 2-manifold: fill the stars of non-manifold vertices.
+
+    The analogue of :func:`nvmg_warp.tetra.make_manifold` for a tet set of a conforming mesh (which only grows).
+    With ``fill`` ((T,) float, the filled share of each tet) a round first adds only the partly filled tets of
+    the stars, and the whole stars when there are none.
+
+    Returns:
+        ``(keep, added tets)``.
+    """
+    keep = np.asarray(keep, dtype=bool).copy()
+    t = np.asarray(tets, dtype=np.int64)
+    added = 0
+    for _ in range(max_rounds):
+        bad = nonmanifold_boundary(t, keep)
+        if len(bad) == 0:
+            return keep, added
+        star = np.isin(t, bad).any(axis=1) & ~keep
+        if not star.any():
+            break
+        if fill is not None and (star & (fill > 0)).any():
+            star &= fill > 0
+        keep |= star
+        added += int(star.sum())
+    raise InvalidVoxelError(f"graded template: boundary still non-manifold after {max_rounds} rounds")
 
 
 def conformity_report(tets: np.ndarray) -> dict:
@@ -333,30 +502,51 @@ def bisection_quality() -> dict:
 
 
 def graded_fit_template(grid: VoxelGrid, vertices, faces, *, levels: int | None = None, margin: float = GRADED_MARGIN,
-                        device=None, angle_deg: float = 40.0, stats: dict | None = None):
+                        device=None, angle_deg: float = 40.0, stats: dict | None = None, adaptive: dict | None = None):
     """:func:`nvmg_warp.targets.fit_template` on the graded template of ``grid``.
 
     The graded template (:func:`graded_template`), the feature-aware targets of its surface vertices
     (:class:`~nvmg_warp.targets.FeatureTargets`, cell size = the fine pitch: every surface vertex is at the fine
     size), the boundary tets whose four targets are flat peeled (:func:`~nvmg_warp.targets.flat_tets`).
 
+    With ``adaptive`` (keyword arguments of :func:`graded_template`'s adaptive surface: ``flat_tol``,
+    ``surface_levels``) the boundary stays coarse where the input is flat; a tet then counts as flat when the
+    det of its four targets is below a quarter of its own template det (not of a fine cell's).
+
     Returns:
         ``(peeled template, targets, unpeeled template)``.
     """
-    from .targets import FeatureTargets, flat_tets
+    from .targets import FeatureTargets
     from .tetra import peel_template
 
-    tpl = graded_template(grid, levels=levels, margin=margin, stats=stats)
+    extra = {} if adaptive is None else dict(adaptive, surface=(vertices, faces))
+    tpl = graded_template(grid, levels=levels, margin=margin, stats=stats, **extra)
     tg = FeatureTargets(vertices, faces, cell_size=tpl.cell_size, angle_deg=angle_deg, device=device).bind(tpl)
     xs = tpl.mesh.points[tpl.surface_vertices]
-    peeled, _ = peel_template(tpl, flat_tets(tpl, tg(xs)))
+    peeled, _ = peel_template(tpl, _flat_tets(tpl, tg(xs)))
     tg.bind(peeled)
     return peeled, tg, tpl
 
 
+def _flat_tets(template: Template, targets: np.ndarray, *, det_ratio: float = 0.25) -> np.ndarray:
+    """:func:`nvmg_warp.targets.flat_tets` against each tet's own template det (fine or coarse), (T,) bool."""
+    p0 = template.mesh.points
+    p = p0.copy()
+    p[template.surface_vertices] = targets
+    on = np.zeros(len(p), dtype=bool)
+    on[template.surface_vertices] = True
+    t = template.mesh.tets
+
+    def det(x):
+        a = x[t[:, 0]]
+        return np.einsum("ij,ij->i", x[t[:, 1]] - a, np.cross(x[t[:, 2]] - a, x[t[:, 3]] - a))
+
+    return on[t].all(axis=1) & (np.abs(det(p)) < det_ratio * np.abs(det(p0)))
+
+
 def graded_fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=None, seed: int = 0, callback=None,
                        levels: int | None = None, margin: float = GRADED_MARGIN, retries: int = 1,
-                       fallback: bool = True, stats: dict | None = None):
+                       fallback: bool = True, stats: dict | None = None, adaptive: dict | None = None):
     """The close fit of :func:`nvmg_warp.targets.fit_surface` (``trim=False``) on a graded template.
 
     The same stages in the same order: main deformation (feature targets, tangential relaxation), the QEF stage
@@ -370,6 +560,7 @@ def graded_fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=
         vertices, faces: The input surface [m], (n, 3) float / (m, 3) int.
         config: Deformation settings (default :func:`nvmg_warp.targets.fit_config`).
         levels, margin: :func:`graded_template`.
+        adaptive: :func:`graded_fit_template` (``None``: the boundary at the fine size everywhere).
 
     Returns:
         ``(template, DeformResult, self_intersecting_pairs (k, 2) int64, info)``: ``info`` has ``runs``,
@@ -383,7 +574,7 @@ def graded_fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=
 
     st: dict = {}
     template, targets, full = graded_fit_template(grid, vertices, faces, levels=levels, margin=margin, device=device,
-                                                  stats=st)
+                                                  stats=st, adaptive=adaptive)
     cfg = config if config is not None else fit_config()
     ls = dict(LS_STAGE) if LS_STAGE is not None else None
     qef_snap = bool(ls.pop("qef_snap", True)) if ls is not None else True
@@ -425,7 +616,8 @@ def graded_fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=
 
 
 def graded_budget(vertices, faces, target_tets: int, *, levels: int | None = None, margin: float = GRADED_MARGIN,
-                  tolerance: float = 0.10, device=None, max_iter: int = 14) -> dict:
+                  tolerance: float = 0.10, device=None, max_iter: int = 14, adaptive: dict | None = None,
+                  peeled: bool = True) -> dict:
     """The fine pitch whose peeled graded template (:func:`graded_fit_template`) has ``target_tets`` tets.
 
     The continuous cell-size search of :func:`nvmg_warp.pipeline.fit_tet_budget` (secant on ``log count`` vs
@@ -437,6 +629,9 @@ def graded_budget(vertices, faces, target_tets: int, *, levels: int | None = Non
         target_tets: Desired tets (> 0).
         levels, margin: :func:`graded_template`.
         tolerance: Accepted relative error.
+        adaptive: :func:`graded_fit_template`.
+        peeled: Count the peeled template (what the close fit meshes); False: the graded template itself (what
+            the plain deformation meshes).
 
     Returns:
         dict: ``pitch`` [m], ``phase``, ``tet_count``, ``tried`` (pitch -> count), ``grid`` (the fine grid found).
@@ -445,7 +640,7 @@ def graded_budget(vertices, faces, target_tets: int, *, levels: int | None = Non
         NvmgError: no pitch comes within the tolerance.
     """
     from .pipeline import PHASES, RESOLUTION_MAX, _secant_log, _voxelize
-    from .targets import FeatureTargets, flat_tets
+    from .targets import FeatureTargets
     from .tetra import peel_template
 
     v = np.asarray(vertices, dtype=np.float64)
@@ -458,10 +653,13 @@ def graded_budget(vertices, faces, target_tets: int, *, levels: int | None = Non
     def count(p: float, phase: float = 0.0) -> int:
         g = _voxelize(v, f, resolution=None, pitch=p, padding=1, device=device, phase=phase)
         grids[(p, phase)] = g
-        tpl = graded_template(g, levels=levels, margin=margin)
+        extra = {} if adaptive is None else dict(adaptive, surface=(v, f))
+        tpl = graded_template(g, levels=levels, margin=margin, **extra)
+        if not peeled:
+            return int(tpl.mesh.tet_count)
         tg.cell = float(tpl.cell_size)
         tg.bind(tpl)
-        return int(peel_template(tpl, flat_tets(tpl, tg(tpl.mesh.points[tpl.surface_vertices])))[0].mesh.tet_count)
+        return int(peel_template(tpl, _flat_tets(tpl, tg(tpl.mesh.points[tpl.surface_vertices])))[0].mesh.tet_count)
 
     tri = v[f]
     vol = abs(float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()) / 6.0)
@@ -495,7 +693,8 @@ def graded_budget(vertices, faces, target_tets: int, *, levels: int | None = Non
 
 def mesh_graded(vertices, faces, target_tets: int, *, config=None, device=None, seed: int = 0, callback=None,
                 quality: bool = True, levels: int | None = None, margin: float = GRADED_MARGIN,
-                coarsen: bool = False, coarsen_factor: float = 6.0, coarsen_max: int = 100_000):
+                coarsen: bool = False, coarsen_factor: float = 6.0, coarsen_max: int = 100_000,
+                adaptive: dict | None = None):
     """Mesh a surface to a tet budget with the graded template (``budget_method="graded"``).
 
     In a local frame centred on the surface's bounding box (as :func:`nvmg_warp.pipeline.mesh_surface`):
@@ -513,7 +712,7 @@ def mesh_graded(vertices, faces, target_tets: int, *, config=None, device=None, 
     Returns:
         ``(MeshResult, info)``: ``info`` has ``budget_method``, ``pitch``, ``fine_resolution`` (cells along the
         longest side), ``template_tets``, ``budget_tries``, ``fit_fallback`` and with ``coarsen`` ``fine_tets``,
-        ``coarsen`` (collapses, CPU s).
+        ``coarsen`` (collapses, CPU s).  ``adaptive``: :func:`graded_fit_template`.
 
     Raises:
         NvmgError: the budget is missed by more than 10 % (the pipeline then meshes with the grid method).
@@ -523,6 +722,8 @@ def mesh_graded(vertices, faces, target_tets: int, *, config=None, device=None, 
     from .surface import validate_surface
 
     t0 = time.perf_counter()
+    if adaptive is None:
+        adaptive = GRADED_ADAPTIVE
     v, f = validate_surface(vertices, faces)
     used = v[np.unique(f)]
     offset = 0.5 * (used.min(0) + used.max(0))
@@ -530,13 +731,28 @@ def mesh_graded(vertices, faces, target_tets: int, *, config=None, device=None, 
     aim = int(round(min(coarsen_factor * target_tets, max(coarsen_max, 2 * target_tets)))) if coarsen else int(target_tets)
     t = time.perf_counter()
     fit = graded_budget(v, f, aim, levels=levels, margin=margin, device=device,
-                        tolerance=0.25 if coarsen else BUDGET_TOLERANCE)
+                        tolerance=0.25 if coarsen else BUDGET_TOLERANCE, adaptive=adaptive)
     timings = {"budget": time.perf_counter() - t}
     t = time.perf_counter()
     st: dict = {}
     template, res, si, finfo = graded_fit_surface(fit["grid"], v, f, config=fit_deform_config(config), device=device,
-                                                  seed=seed, callback=callback, levels=levels, margin=margin, stats=st)
+                                                  seed=seed, callback=callback, levels=levels, margin=margin, stats=st,
+                                                  adaptive=adaptive)
     timings["template+deform"] = time.perf_counter() - t
+    if finfo["fallback"] and not coarsen and abs(template.mesh.tet_count - aim) > BUDGET_TOLERANCE * aim:
+        # the close fit folded and the plain deformation of the unpeeled template was kept: mesh plainly at the
+        # pitch whose unpeeled graded template meets the budget (as the pipeline does for the grid method)
+        from .closest import SurfaceClosestPoint
+        from .config import DeformConfig
+        from .optim import deform
+
+        fit = graded_budget(v, f, aim, levels=levels, margin=margin, device=device, adaptive=adaptive, peeled=False)
+        extra = {} if adaptive is None else dict(adaptive, surface=(v, f))
+        template = graded_template(fit["grid"], levels=levels, margin=margin, **extra)
+        res = deform(template, SurfaceClosestPoint(v, f, device=device), config=config or DeformConfig(),
+                     device=device, seed=seed, callback=callback)
+        finfo["template_tets"] = int(template.mesh.tet_count)
+        timings["plain_rerun"] = time.perf_counter() - t
     mesh = TetMesh(res.points, template.mesh.tets, template.surface_faces)
     info = {"budget_method": "graded_coarsen" if coarsen else "graded", "pitch": fit["pitch"],
             "fine_resolution": int(max(fit["grid"].occupancy.shape)), "template_tets": finfo["template_tets"],

@@ -169,3 +169,32 @@ def test_graded_option_and_pipeline():
     # the graded body spends fewer tets inside: a finer surface than the grid method at the same budget
     grid_body = generate_sim_body((v, f), MeshOptions(target_tets=2000), check=False)
     assert len(np.unique(body.surface_faces)) > len(np.unique(grid_body.surface_faces))
+
+
+def test_adaptive_surface_keeps_flat_faces_coarse_and_stays_manifold():
+    # a box surface (flat faces, sharp edges) in a 24^3 grid: the faces' boundary tets may stay coarse
+    from nvmg_warp.voxelize import voxelize_mesh
+
+    occ = np.zeros((8, 8, 8), bool)
+    occ[1:7, 1:7, 1:7] = True
+    box = voxels_to_tets(VoxelGrid(occ, np.zeros(3), 1.0))
+    v, f = box.mesh.points * 0.01 + 0.0013, box.surface_faces  # not aligned with the fine grid
+    grid = voxelize_mesh(v, f, None, pitch=0.06 / 20, padding=1)
+    plain = graded_template(grid)
+    st = {}
+    ad = graded_template(grid, surface=(v, f), flat_tol=0.1, surface_levels=2, stats=st)
+    assert ad.mesh.tet_count < plain.mesh.tet_count
+    assert len(ad.surface_vertices) < len(plain.surface_vertices)
+    p, t = ad.mesh.points, ad.mesh.tets
+    assert (signed_volumes(p, t) > 0).all()
+    _, c = _face_counts(t)
+    assert c.max() == 2 and (c == 1).sum() == len(ad.surface_faces)
+    assert q.surface_topology(ad.surface_faces)["manifold"]
+    coords = np.rint((p - ad.grid.origin) / ad.grid.pitch).astype(np.int64)
+    assert _no_hanging_vertex(coords, t)
+    # and it deforms flip-free onto the box
+    from nvmg_warp.graded import graded_fit_surface
+
+    tpl, res, si, info = graded_fit_surface(grid, v, f, adaptive={"flat_tol": 0.1, "surface_levels": 2})
+    assert (signed_volumes(res.points, tpl.mesh.tets) > 0).all()
+    assert q.chamfer_distance((res.points, tpl.surface_faces), (v, f), samples=4000) < 0.02
