@@ -670,9 +670,11 @@ def graded_budget(vertices, faces, target_tets: int, *, levels: int | None = Non
                        lo=ext / RESOLUTION_MAX, hi=ext / 2.0)
     phase = 0.0
     if abs(tried[best] - target_tets) > tolerance * target_tets:
-        near = sorted(tried, key=lambda k: abs(tried[k] - target_tets))[:2]
+        # a small or symmetric shape fills whole shells at one pitch step: shift the grid at pitches across the jump
+        near = sorted(tried, key=lambda k: abs(tried[k] - target_tets))[:3]
+        span = np.geomspace(0.85 * min(near), 1.2 * max(near), 7)
         shifted = {}
-        for p in near:
+        for p in list(near) + [float(x) for x in span]:
             for ph in PHASES:
                 shifted[(p, ph)] = count(p, ph)
                 if abs(shifted[(p, ph)] - target_tets) <= tolerance * target_tets:
