@@ -377,7 +377,7 @@ def _plane_rms(moments, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         return out
     nn = n[ok]
     mu = np.stack([m[1][ok], m[2][ok], m[3][ok]], axis=1) / nn[:, None]
-    c = np.empty((len(nn), 3, 3))
+    c = np.zeros((len(nn), 3, 3))
     c[:, 0, 0], c[:, 1, 1], c[:, 2, 2] = m[4][ok] / nn, m[5][ok] / nn, m[6][ok] / nn
     c[:, 0, 1] = c[:, 1, 0] = m[7][ok] / nn
     c[:, 0, 2] = c[:, 2, 0] = m[8][ok] / nn
@@ -557,9 +557,17 @@ def graded_fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=
 
     Args:
         grid: Fine occupancy grid of the input (``voxelize_mesh`` at the fine pitch), in the input's frame.
-        vertices, faces: The input surface [m], (n, 3) float / (m, 3) int.
+        vertices: Input surface vertices [m], (n, 3) float.
+        faces: Input triangles, (m, 3) int.
         config: Deformation settings (default :func:`nvmg_warp.targets.fit_config`).
-        levels, margin: :func:`graded_template`.
+        device: Warp device.
+        seed: Seed of the deformation's noise.
+        callback: Per-step callback of the deformation.
+        levels: Coarse levels of :func:`graded_template`.
+        margin: Band margin of :func:`graded_template`.
+        retries: Re-runs of a folded fit (:func:`nvmg_warp.targets.deform_fitted`).
+        fallback: Run the plain deformation when the fit self-intersects, keep the one with fewer pairs.
+        stats: Filled with ``info``.
         adaptive: :func:`graded_fit_template` (``None``: the boundary at the fine size everywhere).
 
     Returns:
@@ -596,7 +604,8 @@ def graded_fit_surface(grid: VoxelGrid, vertices, faces, *, config=None, device=
     template, res, si, runs = _fit_finish(main, vertices, faces, cfg=cfg, qef_snap=qef_snap, device=device, seed=seed,
                                           callback=callback, retries=retries, trimmed=False)
     if ls is not None and len(si) == 0:
-        res, si = ls_stage(template, res, vertices, faces, config=cfg, device=device, seed=seed, callback=callback, **ls)
+        res, si = ls_stage(template, res, vertices, faces, config=cfg, device=device, seed=seed, callback=callback,
+                           **ls)
         runs += 1
     info = {"runs": runs, "fallback": False, "template_tets": int(full.mesh.tet_count), "template": st}
     if len(si) and fallback:
@@ -625,10 +634,14 @@ def graded_budget(vertices, faces, target_tets: int, *, levels: int | None = Non
     counting what the close fit meshes: the graded template less its flat boundary tets.
 
     Args:
-        vertices, faces: The surface [m] in the frame it will be meshed in, (n, 3) float / (m, 3) int.
+        vertices: Surface vertices [m] in the frame it will be meshed in, (n, 3) float.
+        faces: Triangles, (m, 3) int.
         target_tets: Desired tets (> 0).
-        levels, margin: :func:`graded_template`.
+        levels: Coarse levels of :func:`graded_template`.
+        margin: Band margin of :func:`graded_template`.
         tolerance: Accepted relative error.
+        device: Warp device of the voxelization and the BVH.
+        max_iter: Most pitches of the secant search.
         adaptive: :func:`graded_fit_template`.
         peeled: Count the peeled template (what the close fit meshes); False: the graded template itself (what
             the plain deformation meshes).
@@ -689,8 +702,10 @@ def graded_budget(vertices, faces, target_tets: int, *, levels: int | None = Non
     c = tried[best]
     if abs(c - target_tets) > tolerance * target_tets:
         shown = ", ".join(f"{k:.4g}: {n}" for k, n in sorted(tried.items()))
-        raise NvmgError(f"graded: no cell size gives {target_tets} tets within {tolerance:.0%} (pitch -> tets: {shown})")
-    return {"pitch": float(best), "phase": phase, "tet_count": int(c), "tried": dict(tried), "grid": grids[(best, phase)]}
+        raise NvmgError(f"graded: no cell size gives {target_tets} tets within {tolerance:.0%} "
+                        f"(pitch -> tets: {shown})")
+    return {"pitch": float(best), "phase": phase, "tet_count": int(c), "tried": dict(tried),
+            "grid": grids[(best, phase)]}
 
 
 def mesh_graded(vertices, faces, target_tets: int, *, config=None, device=None, seed: int = 0, callback=None,
@@ -706,15 +721,25 @@ def mesh_graded(vertices, faces, target_tets: int, *, config=None, device=None, 
     :func:`nvmg_warp.coarsen.coarsen_to_budget` (``budget_method="graded_coarsen"``).
 
     Args:
-        vertices, faces: Input surface [m], (V, 3) float / (F, 3) int.
+        vertices: Input surface vertices [m], (V, 3) float.
+        faces: Input triangles, (F, 3) int.
         target_tets: The budget (> 0).
         config: Deformation settings (default: the close-fit ones, :func:`nvmg_warp.pipeline.fit_deform_config`).
+        device: Warp device.
+        seed: Seed of the deformation's noise.
+        callback: Per-step callback of the deformation.
         quality: Compute the quality report (Chamfer to the input).
+        levels: Coarse levels of :func:`graded_template`.
+        margin: Band margin of :func:`graded_template`.
+        coarsen: Make the graded fit at ``coarsen_factor x`` the budget and coarsen it to the budget.
+        coarsen_factor: See ``coarsen``.
+        coarsen_max: See ``coarsen``.
+        adaptive: Adaptive surface (:func:`graded_fit_template`); ``None``: :data:`GRADED_ADAPTIVE`.
 
     Returns:
         ``(MeshResult, info)``: ``info`` has ``budget_method``, ``pitch``, ``fine_resolution`` (cells along the
         longest side), ``template_tets``, ``budget_tries``, ``fit_fallback`` and with ``coarsen`` ``fine_tets``,
-        ``coarsen`` (collapses, CPU s).  ``adaptive``: :func:`graded_fit_template`.
+        ``coarsen`` (collapses, CPU s).
 
     Raises:
         NvmgError: the budget is missed by more than 10 % (the pipeline then meshes with the grid method).
@@ -730,7 +755,9 @@ def mesh_graded(vertices, faces, target_tets: int, *, config=None, device=None, 
     used = v[np.unique(f)]
     offset = 0.5 * (used.min(0) + used.max(0))
     v = v - offset
-    aim = int(round(min(coarsen_factor * target_tets, max(coarsen_max, 2 * target_tets)))) if coarsen else int(target_tets)
+    aim = int(target_tets)
+    if coarsen:
+        aim = int(round(min(coarsen_factor * target_tets, max(coarsen_max, 2 * target_tets))))
     t = time.perf_counter()
     fit = graded_budget(v, f, aim, levels=levels, margin=margin, device=device,
                         tolerance=0.25 if coarsen else BUDGET_TOLERANCE, adaptive=adaptive)

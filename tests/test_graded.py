@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from nvmg_warp import quality as q
-from nvmg_warp.graded import (bisection_quality, boundary_voxels, graded_template, mesh_graded, refine_kuhn)
+from nvmg_warp.graded import bisection_quality, boundary_voxels, graded_template, mesh_graded, refine_kuhn
 from nvmg_warp.mesh import TET_EDGES, TET_FACES, signed_volumes
 from nvmg_warp.options import MeshOptions
 from nvmg_warp.tetra import voxels_to_tets
@@ -89,8 +89,9 @@ def test_graded_template_is_the_voxel_solid_with_fewer_tets():
     assert (vol > 0).all()
     # the same solid: volume and boundary area of the filled voxels
     assert abs(vol.sum() - uni.mesh.volumes().sum()) < 1e-12
-    area = lambda pts, f: 0.5 * np.linalg.norm(np.cross(pts[f[:, 1]] - pts[f[:, 0]], pts[f[:, 2]] - pts[f[:, 0]]),
-                                               axis=1).sum()
+    def area(pts, f):
+        return 0.5 * np.linalg.norm(np.cross(pts[f[:, 1]] - pts[f[:, 0]], pts[f[:, 2]] - pts[f[:, 0]]), axis=1).sum()
+
     assert abs(area(p, tpl.surface_faces) - area(uni.mesh.points, uni.surface_faces)) < 1e-9
     # every interior face in exactly two tets, boundary faces once; boundary = a closed 2-manifold
     _, c = _face_counts(t)
