@@ -84,7 +84,7 @@ for mod, attr, name in [
         ("nvmg_warp.pipeline", "sim_quality", "sim_quality"),
         ("nvmg_warp.export.mujoco_check", "compile_check", "MuJoCo check"),
         ("nvmg_warp.pipeline", "generate_sim_body", "generate_sim_body (all)"),
-        ("nvmg_warp.export.preview", "render_preview", "body preview png (matplotlib)"),
+        ("nvmg_warp.export.preview", "render_preview", "body preview png"),
         ("nvmg_warp.sim", "SimBody.save", "write sim files (all)"),
 ]:
     try:

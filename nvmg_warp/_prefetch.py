@@ -1,7 +1,7 @@
 """Module imports on a background thread, while the main thread computes (one helper for every command).
 
 A Warp CPU launch and torch's convolutions release the GIL, so on two cores the import of the modules a
-command needs later (meshio, MuJoCo, matplotlib, the deformation kernels: 1-2 s of CPU) runs beside the
+command needs later (meshio, MuJoCo, the deformation kernels: 1-2 s of CPU) runs beside the
 work that comes before them. ``NVMG_PREFETCH=0`` turns it off.
 """
 

@@ -286,15 +286,15 @@ def generate_voxels(
 #: Modules the ``--for-sim`` path imports after sampling (meshing, MuJoCo check, writing, previews).
 SIM_MODULES = ("scipy.ndimage", "scipy.spatial", "nvmg_warp.pipeline", "nvmg_warp.optim", "nvmg_warp.neural_closest",
                "nvmg_warp.networks.closest_net", "nvmg_warp.sim", "nvmg_warp.export.bundle",
-               "nvmg_warp.export.mujoco_check", "mujoco", "meshio", "nvmg_warp.export.preview", "matplotlib.pyplot",
-               "mpl_toolkits.mplot3d.art3d", "warp")
+               "nvmg_warp.export.mujoco_check", "mujoco", "meshio", "nvmg_warp.export.preview",
+               "nvmg_warp.export.raster", "PIL.ImageDraw", "warp")
 
 
 def prefetch_modules(modules: Sequence[str] = SIM_MODULES):
     """Import ``modules`` on a background thread (returned, started; ``join()`` it before using them).
 
     While the diffusion model samples on one core the import of the meshing and export stack (about
-    1-2 s of CPU: scipy, mujoco, meshio, matplotlib) runs on the other one (the convolutions release the
+    1-2 s of CPU: scipy, mujoco, meshio) runs on the other one (the convolutions release the
     GIL), and Warp is initialised there; see :func:`nvmg_warp._prefetch.prefetch_imports`, which this
     calls. ``None`` when there is nothing to import or ``NVMG_PREFETCH=0``.
     """

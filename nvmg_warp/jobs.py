@@ -28,8 +28,8 @@ __all__ = ["list_inputs", "job_record", "is_done", "mesh_job", "run_batch", "pre
 #: releases the GIL), so on two cores their import time is hidden. In the order they are needed.
 #: ``NVMG_PREFETCH=0`` turns it off.
 LATE_IMPORTS = ("nvmg_warp.closest", "nvmg_warp.optim", "meshio")
-#: ... and those of a ``--for-sim`` set (the sim mesh's components, MuJoCo check, preview figure).
-LATE_IMPORTS_SIM = ("scipy.sparse.csgraph", "mujoco", "matplotlib")
+#: ... and those of a ``--for-sim`` set (the sim mesh's components, MuJoCo check, preview picture).
+LATE_IMPORTS_SIM = ("scipy.sparse.csgraph", "mujoco", "nvmg_warp.export.raster", "PIL.ImageDraw")
 
 
 def list_inputs(path: str | os.PathLike) -> list[Path]:

@@ -1,4 +1,4 @@
-"""Preview picture of a tet mesh (matplotlib, Agg backend; no display needed).
+"""Preview picture of a tet mesh (numpy rasteriser and Pillow; no display and no plotting library needed).
 
 Colouring follows the paper's figure 7: red = flipped tets (non-positive signed volume), black =
 surface triangles with aspect ratio above 2.6; other surface triangles are grey, Lambert-shaded. A
@@ -38,92 +38,121 @@ def _shade(tris: np.ndarray, light=(0.3, -0.5, 0.8)) -> np.ndarray:
     return 0.35 + 0.65 * np.clip(n @ lv, 0.0, 1.0)
 
 
-def render_preview(mesh, path: str | os.PathLike, *, title: str | None = None, dpi: int = 90,
+def _font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1: the fixed bitmap font
+        return ImageFont.load_default()
+
+
+def _histogram_panel(values: np.ndarray, width: int, height: int, caption: str) -> np.ndarray:
+    """Bars of ``values`` (40 bins) with an axis and three tick labels, (height, width, 3) uint8."""
+    from PIL import Image, ImageDraw
+
+    img = Image.new("RGB", (width, height), "white")
+    draw = ImageDraw.Draw(img)
+    font = _font(12)
+    left, right, top, bottom = 46, width - 12, 34, height - 40
+    draw.text((8, 8), caption, fill="black", font=font)
+    if values.size:
+        lo, hi = float(values.min()) - 0.05, float(values.max()) + 0.05
+        counts, edges = np.histogram(values, bins=40, range=(lo, hi))
+        peak = max(int(counts.max()), 1)
+        bw = (right - left) / len(counts)
+        for k, c in enumerate(counts):
+            if c:
+                x = left + k * bw
+                draw.rectangle([x, bottom - (bottom - top) * c / peak, x + bw - 1, bottom], fill=(68, 119, 170))
+        for frac in (0.0, 0.5, 1.0):
+            x = left + frac * (right - left)
+            draw.line([x, bottom, x, bottom + 4], fill="black")
+            draw.text((x - 12, bottom + 6), f"{lo + frac * (hi - lo):.2f}", fill="black", font=font)
+        draw.text((left - 40, top - 4), str(peak), fill="black", font=font)
+    draw.line([left, top, left, bottom, right, bottom], fill="black")
+    draw.text((left + (right - left) // 2 - 45, height - 18), "tet aspect ratio", fill="black", font=font)
+    return np.asarray(img)
+
+
+def render_preview(mesh, path: str | os.PathLike, *, title: str | None = None, size: int = 360,
                    elev: float = 22.0, azim: float = -60.0) -> Path:
     """Write a PNG preview (shaded surface + aspect-ratio cut + histogram) atomically.
+
+    Drawn by :func:`nvmg_warp.export.raster.rasterize` (numpy z-buffer) and Pillow: no plotting library.
 
     Args:
         mesh: TetMesh-like with ``points`` (V,3) [m], ``tets`` (T,4), ``surface_faces`` (F,3).
         path: Destination .png.
         title: Figure title.
-        dpi: Resolution.
-        elev, azim: View angles [deg].
+        size: Side of each of the three panels [px].
+        elev: Camera elevation [deg] (matplotlib's ``view_init`` convention, z up).
+        azim: Camera azimuth [deg].
 
     Returns:
         ``Path(path)``.
     """
-    import matplotlib
+    from PIL import Image, ImageDraw
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
-
-    from nvmg_warp._io import atomic_path
+    from nvmg_warp._io import write_atomic
     from nvmg_warp.mesh import TET_FACES, signed_volumes
     from nvmg_warp.quality import tet_aspect_ratio
 
     from .meshio_io import as_tetmesh
+    from .raster import colormap, rasterize, view_basis
 
     tm = as_tetmesh(mesh)
     p, t, f = tm.points, tm.tets, tm.surface_faces
     vol = signed_volumes(p, t)
     ar = tet_aspect_ratio(p, t)
     tri = p[f]
-    shade = _shade(tri)
-    colors = np.stack([shade * 0.75, shade * 0.78, shade * 0.85, np.ones_like(shade)], axis=1)
-    tri_ar = triangle_aspect_ratios(p, f)
-    colors[tri_ar > TRI_AR_DISTORTED] = (0.0, 0.0, 0.0, 1.0)
-    # faces owned by flipped tets -> red
+    colors = _shade(tri)[:, None] * np.array([0.75, 0.78, 0.85])
+    colors[triangle_aspect_ratios(p, f) > TRI_AR_DISTORTED] = 0.0
     flipped = np.flatnonzero(vol <= 0)
-    if flipped.size:
-        fk = {tuple(sorted(x)) for x in t[flipped][:, TET_FACES].reshape(-1, 3).tolist()}
-        red = np.array([tuple(sorted(x)) in fk for x in f.tolist()])
-        colors[red] = (0.9, 0.05, 0.05, 1.0)
-    lo, hi = p.min(0), p.max(0)
-    c, half = 0.5 * (lo + hi), 0.5 * float((hi - lo).max()) * 1.05 + 1e-12
+    if flipped.size:  # faces owned by flipped tets -> red
+        n = np.int64(len(p))
 
-    fig = plt.figure(figsize=(12, 4.2))
-    ax = fig.add_subplot(1, 3, 1, projection="3d")
-    ax.add_collection3d(Poly3DCollection(tri, facecolors=colors, edgecolors=(0, 0, 0, 0.15), linewidths=0.2))
-    ax2 = fig.add_subplot(1, 3, 2, projection="3d")
+        def key(faces):
+            s_ = np.sort(faces, axis=1).astype(np.int64)
+            return (s_[:, 0] * n + s_[:, 1]) * n + s_[:, 2]
+
+        colors[np.isin(key(f), key(t[flipped][:, TET_FACES].reshape(-1, 3)))] = (0.9, 0.05, 0.05)
+    lo, hi = p.min(0), p.max(0)
+    c = 0.5 * (lo + hi)
+    basis = view_basis(elev, azim)
+    # the projected extent of the bounding box: the whole body fits every view direction
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    half = 0.52 * float(np.abs((corners - c) @ basis[:2].T).max()) * 2.0 + 1e-12
+    panels = [rasterize(tri, colors, basis=basis, center=c, half=half, size=size)]
     cent = p[t].mean(axis=1)
     keep = cent[:, 0] <= c[0]
+    cut = np.ones((size, size, 3))
     if keep.any():
         sub = t[keep]
         faces = sub[:, TET_FACES].reshape(-1, 3)
-        key = np.sort(faces, axis=1)
-        _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        _, inv, cnt = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True, return_counts=True)
         bnd = cnt[inv.ravel()] == 1
         owner = np.repeat(np.flatnonzero(keep), 4)[bnd]
         ctri = p[faces[bnd]]
-        cmap = plt.get_cmap("viridis")
-        val = np.clip((ar[owner] - 1.0) / 2.0, 0, 1)
-        fc = cmap(val)
-        fc[:, :3] *= _shade(ctri)[:, None]
-        fc[vol[owner] <= 0] = (0.9, 0.05, 0.05, 1.0)
-        ax2.add_collection3d(Poly3DCollection(ctri, facecolors=fc, edgecolors=(0, 0, 0, 0.1), linewidths=0.2))
-        sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(1.0, 3.0))
-        fig.colorbar(sm, ax=ax2, shrink=0.6, label="tet aspect ratio")
-    for a, ttl in ((ax, "surface (black: tri AR > 2.6, red: flipped)"), (ax2, "cut x < mid: tet AR")):
-        a.set_xlim(c[0] - half, c[0] + half)
-        a.set_ylim(c[1] - half, c[1] + half)
-        a.set_zlim(c[2] - half, c[2] + half)
-        a.set_box_aspect((1, 1, 1))
-        a.view_init(elev=elev, azim=azim)
-        a.set_title(ttl, fontsize=9)
-        a.set_axis_off()
-    ax3 = fig.add_subplot(1, 3, 3)
+        fc = colormap((ar[owner] - 1.0) / 2.0) * _shade(ctri)[:, None]
+        fc[vol[owner] <= 0] = (0.9, 0.05, 0.05)
+        cut = rasterize(ctri, fc, basis=basis, center=c, half=half, size=size)
+        bar = colormap(np.linspace(1.0, 0.0, size // 2))  # colour bar: AR 3 at the top, 1 at the bottom
+        cut[size // 4: size // 4 + len(bar), size - 14: size - 6] = bar[:, None, :]
+    panels.append(cut)
     fin = ar[np.isfinite(ar)]
-    ax3.hist(fin, bins=40, range=(float(fin.min()) - 0.05, float(fin.max()) + 0.05), color="#4477aa")
-    ax3.set_xlabel("tet aspect ratio")
-    ax3.set_ylabel("count")
-    ax3.set_title(f"{len(t)} tets, {flipped.size} flipped, AR mean {fin.mean():.2f} max {fin.max():.2f}",
-                  fontsize=9)
+    caption = f"{len(t)} tets, {flipped.size} flipped, AR mean {fin.mean():.2f} max {fin.max():.2f}" \
+        if fin.size else f"{len(t)} tets"
+    hist = _histogram_panel(fin, size, size, caption)
+    band = 26 if title else 0
+    sheet = np.full((size + band + 22, 3 * size, 3), 255, np.uint8)
+    sheet[band + 22:, :2 * size] = (np.concatenate(panels, axis=1) * 255).round().astype(np.uint8)
+    sheet[band + 22:, 2 * size:] = hist
+    img = Image.fromarray(sheet)
+    draw = ImageDraw.Draw(img)
     if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format="png")
-    plt.close(fig)
-    return path
+        draw.text((8, 4), title, fill="black", font=_font(16))
+    small = _font(12)
+    draw.text((8, band + 4), "surface (black: tri AR > 2.6, red: flipped)", fill="black", font=small)
+    draw.text((size + 8, band + 4), "cut x < mid: tet AR (bar: 1 to 3)", fill="black", font=small)
+    return write_atomic(Path(path), lambda tmp: img.save(tmp, format="PNG"))
