@@ -711,7 +711,7 @@ def graded_budget(vertices, faces, target_tets: int, *, levels: int | None = Non
 def mesh_graded(vertices, faces, target_tets: int, *, config=None, device=None, seed: int = 0, callback=None,
                 quality: bool = True, levels: int | None = None, margin: float = GRADED_MARGIN,
                 coarsen: bool = False, coarsen_factor: float = 6.0, coarsen_max: int = 100_000,
-                adaptive: dict | None = None):
+                adaptive: dict | None = None, coarsen_args: dict | None = None):
     """Mesh a surface to a tet budget with the graded template (``budget_method="graded"``).
 
     In a local frame centred on the surface's bounding box (as :func:`nvmg_warp.pipeline.mesh_surface`):
@@ -734,6 +734,8 @@ def mesh_graded(vertices, faces, target_tets: int, *, config=None, device=None, 
         coarsen: Make the graded fit at ``coarsen_factor x`` the budget and coarsen it to the budget.
         coarsen_factor: See ``coarsen``.
         coarsen_max: See ``coarsen``.
+        coarsen_args: Further keyword arguments of :func:`~nvmg_warp.coarsen.coarsen_to_budget` (``max_aspect``,
+            ``min_dihedral``, ...).
         adaptive: Adaptive surface (:func:`graded_fit_template`); ``None``: :data:`GRADED_ADAPTIVE`.
 
     Returns:
@@ -792,7 +794,7 @@ def mesh_graded(vertices, faces, target_tets: int, *, config=None, device=None, 
 
         cst: dict = {}
         info["fine_tets"] = int(mesh.tet_count)
-        mesh = coarsen_to_budget(mesh, int(target_tets), reference=(v, f), stats=cst)
+        mesh = coarsen_to_budget(mesh, int(target_tets), reference=(v, f), stats=cst, **(coarsen_args or {}))
         info["coarsen"] = {k: cst[k] for k in ("collapses", "cpu_s", "reached") if k in cst}
         timings["coarsen"] = cst.get("cpu_s", 0.0)
     if abs(mesh.tet_count - target_tets) > BUDGET_TOLERANCE * target_tets:
