@@ -78,7 +78,7 @@ def main() -> int:
         np.savez_compressed(out / "sampler_grids.npz", **packed)
         (out / "sampler_gpu.json").write_text(json.dumps(info, indent=1))
     for name in [t for t in a.timed.split(",") if t]:
-        kw = TIMED[name]
+        kw = TIMED.get(name) or SETTINGS[name]
         for _ in range(2):  # the second run is kept (the first may tune kernels for the batch shape)
             sync()
             t0 = time.perf_counter()
