@@ -1,5 +1,7 @@
 """``nvmg-warp generate`` with the shipped default weights (fresh install, no training), few steps."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -76,10 +78,10 @@ def test_for_sim_neural_closest_points_follow_the_z_up_rotation(tmp_path, monkey
 
     from nvmg_warp import pipeline
     from nvmg_warp.cli import generate as cli_generate
-    from nvmg_warp.options import MeshOptions
     from nvmg_warp.data.procedural import generate_shape
     from nvmg_warp.data.voxels import parity_voxelize
     from nvmg_warp.mesh import boundary_faces
+    from nvmg_warp.options import MeshOptions
     from nvmg_warp.quality import chamfer_distance
     from nvmg_warp.voxelize import normalize_unit_cube
 
@@ -101,3 +103,56 @@ def test_for_sim_neural_closest_points_follow_the_z_up_rotation(tmp_path, monkey
         assert info["tet_count"] == len(tets)
         fits[name] = chamfer_distance((unit(m.points), boundary_faces(tets)), (unit(true), np.asarray(s.faces)))
     assert fits["right"] < 0.85 * fits["identity"], fits
+
+
+_SIM_ARGV = ["generate", "--category", "chair", "-n", "3", "--steps", "3", "--seed", "2", "--quiet", "--no-redraw",
+             "--for-sim", "--target-tets", "800", "--deform-steps", "8", "--size", "0.1"]
+
+
+def test_for_sim_writer_threads_write_what_the_main_thread_writes(tmp_path, monkeypatch):
+    """``generate -n 3 --for-sim`` with 2 writer threads (meshing shape i+1 while shape i is written and
+    compile-checked) gives byte-identical meshes and scenes to writing on the main thread."""
+    for writers in ("0", "2"):
+        monkeypatch.setenv("NVMG_WRITERS", writers)
+        assert main([*_SIM_ARGV, "-o", str(tmp_path / writers)]) == 0
+    for i in range(3):
+        for suffix in (".msh", ".xml", ".body.xml", ".vtu"):
+            seq = (tmp_path / "0" / f"chair_{i}{suffix}").read_bytes()
+            assert seq == (tmp_path / "2" / f"chair_{i}{suffix}").read_bytes(), (i, suffix)
+        q = json.loads((tmp_path / "2" / f"chair_{i}.quality.json").read_text())
+        assert q["sim"]["meta"]["compile_check"]["finite"]  # the check ran on the worker thread
+    assert not list((tmp_path / "2").glob(".*"))  # no staging folders left
+
+
+def test_for_sim_writer_failure_is_raised_and_leaves_no_part_of_that_body(tmp_path, monkeypatch, capsys):
+    from nvmg_warp.errors import ExportError
+    from nvmg_warp.sim import SimBody
+
+    real_save = SimBody.save
+
+    def failing_save(self, outdir, name, **kw):
+        if name == "chair_1":
+            raise ExportError("chair_1.xml fails the MuJoCo check: injected")
+        return real_save(self, outdir, name, **kw)
+
+    monkeypatch.setattr(SimBody, "save", failing_save)
+    monkeypatch.setenv("NVMG_WRITERS", "2")
+    rc = main([*_SIM_ARGV, "-o", str(tmp_path)])
+    assert rc != 0
+    assert "chair_1.xml fails the MuJoCo check" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.glob("chair_1*")) == ["chair_1.npy"]  # the grid, no sim file
+    assert (tmp_path / "chair_0.quality.json").is_file()  # the body before it is whole
+
+
+def test_writers_env_is_validated(monkeypatch):
+    from nvmg_warp.cli.generate import default_writers
+    from nvmg_warp.errors import ConfigError
+
+    monkeypatch.setenv("NVMG_WRITERS", "three")
+    with pytest.raises(ConfigError, match="NVMG_WRITERS"):
+        default_writers()
+    monkeypatch.setenv("NVMG_WRITERS", "-1")
+    with pytest.raises(ConfigError, match=">= 0"):
+        default_writers()
+    monkeypatch.delenv("NVMG_WRITERS")
+    assert 1 <= default_writers() <= 8

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -89,7 +90,8 @@ def _options(args) -> MeshOptions:
     return opts
 
 
-def _for_sim(grid: np.ndarray, name: str, outdir: Path, opts: MeshOptions) -> dict:
+def _sim_body(grid: np.ndarray, name: str, opts: MeshOptions):
+    """The :class:`~nvmg_warp.sim.SimBody` of one generated grid (not written, not checked)."""
     from nvmg_warp.pipeline import Z_UP_TO_Y_UP, Source, generate_sim_body, y_up_to_z_up
     from nvmg_warp.voxelize import VoxelGrid
 
@@ -98,10 +100,18 @@ def _for_sim(grid: np.ndarray, name: str, outdir: Path, opts: MeshOptions) -> di
     if opts.resolution is not None and opts.resolution != int(max(grid.shape)):
         raise ConfigError(f"--resolution {opts.resolution}: generated grids are {int(max(grid.shape))}^3; "
                           "use --target-tets to resample them")
+    # the compile check runs beside the file writing (write_sim_outputs), not before it
+    return generate_sim_body(src, opts, name=name, check=False)
+
+
+def _save_body(body, name: str, outdir: Path, opts: MeshOptions) -> dict:
+    """Write ``body``'s simulation set (compile check included); the entry of the JSON summary.
+
+    Touches no Warp or torch state (MuJoCo, numpy, Pillow, file I/O): safe on a worker thread while the
+    main thread meshes the next shape.
+    """
     from nvmg_warp.export.mujoco_check import COMPILE_CHECK_STEPS
 
-    # the compile check runs beside the file writing (write_sim_outputs), not before it
-    body = generate_sim_body(src, opts, name=name, check=False)
     files = body.save(outdir, name, formats=opts.formats, check_steps=opts.check_steps,
                       job={"generated": name, "seed": opts.seed}, compile_steps=COMPILE_CHECK_STEPS)
     prep = body.quality.get("preparation") or {}
@@ -111,6 +121,69 @@ def _for_sim(grid: np.ndarray, name: str, outdir: Path, opts: MeshOptions) -> di
         print(dropped_parts_warning(name, prep), file=sys.stderr)
     return {"tet_count": int(body.tet_count), "files": {k: str(v) for k, v in files.items()},
             "dropped_tets": int(prep.get("dropped_tets", 0))}
+
+
+def _for_sim(grid: np.ndarray, name: str, outdir: Path, opts: MeshOptions) -> dict:
+    """Mesh one grid into a sim body and write its set; the entry of the JSON summary."""
+    return _save_body(_sim_body(grid, name, opts), name, outdir, opts)
+
+
+def default_writers() -> int:
+    """Worker threads writing sim bodies beside the meshing: ``$NVMG_WRITERS`` or cores - 1 (1..8)."""
+    env = os.environ.get("NVMG_WRITERS")
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise ConfigError(f"NVMG_WRITERS={env!r} is not an integer") from None
+        if n < 0:
+            raise ConfigError(f"NVMG_WRITERS={env!r} must be >= 0 (0: write on the main thread)")
+        return n
+    return max(1, min(8, (os.cpu_count() or 2) - 1))
+
+
+def _mesh_grids(grids, cat: str, outdir: Path, opts: MeshOptions | None, writers: int) -> list[dict]:
+    """Write each grid's ``.npy`` and, with ``opts``, mesh it and write its sim set; entries in grid order.
+
+    The meshing (Warp, torch) stays on this thread, one shape after the other; each body's writing and
+    MuJoCo compile check go to one of ``writers`` threads (``mj_step`` and the file I/O release the GIL),
+    so shape i+1 is meshed while shape i is written. At most ``writers + 1`` bodies are held at once.
+    The first failure (in grid order) is raised once every started write has ended; nothing of a failed
+    body is committed (``write_sim_outputs`` stages its files).
+    """
+    from nvmg_warp._io import write_atomic
+
+    entries: list[dict] = []
+    pending: list[tuple[dict, object]] = []
+    pool = None
+    if opts is not None and writers > 0 and len(grids) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(max_workers=writers, thread_name_prefix="nvmg-write")
+    try:
+        for i, g in enumerate(grids):
+            path = write_atomic(outdir / f"{cat}_{i}.npy", lambda p, g=g: np.save(p, g))
+            entry = {"npy": str(path), "filled_voxels": int(g.sum())}
+            entries.append(entry)
+            if g.sum() == 0:
+                print(f"warning: {path.name} is empty", file=sys.stderr)
+                continue
+            if opts is None:
+                continue
+            if pool is None:
+                entry.update(_for_sim(g, f"{cat}_{i}", outdir, opts))
+                continue
+            while len(pending) > writers:  # bound the bodies held in memory
+                done_entry, fut = pending.pop(0)
+                done_entry.update(fut.result())
+            body = _sim_body(g, f"{cat}_{i}", opts)
+            pending.append((entry, pool.submit(_save_body, body, f"{cat}_{i}", outdir, opts)))
+        for done_entry, fut in pending:
+            done_entry.update(fut.result())
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+    return entries
 
 
 def _run_image(args, opts: MeshOptions | None, seed: int, device: str) -> int:
@@ -139,7 +212,6 @@ def _run_image(args, opts: MeshOptions | None, seed: int, device: str) -> int:
 
 def run(args: argparse.Namespace) -> int:
     """Generate, save, preview (and optionally mesh) the shapes; returns the exit code."""
-    from nvmg_warp._io import write_atomic
     from nvmg_warp.export.bundle import prepare_output_dir
     from nvmg_warp.generate import available_categories, generate_voxels, prefetch_modules, save_preview
 
@@ -201,15 +273,7 @@ def run(args: argparse.Namespace) -> int:
         seconds = time.perf_counter() - t0
         if prefetch is not None:
             prefetch.join()
-        entries = []
-        for i, g in enumerate(grids):
-            path = write_atomic(outdir / f"{cat}_{i}.npy", lambda p, g=g: np.save(p, g))
-            entry = {"npy": str(path), "filled_voxels": int(g.sum())}
-            if g.sum() == 0:
-                print(f"warning: {path.name} is empty", file=sys.stderr)
-            elif opts is not None:
-                entry.update(_for_sim(g, f"{cat}_{i}", outdir, opts))
-            entries.append(entry)
+        entries = _mesh_grids(grids, cat, outdir, opts, default_writers())
         preview = save_preview(grids, outdir / f"{cat}_preview.png")
         summary["categories"][cat] = {"shapes": entries, "preview": str(preview),
                                       "sampling_s_per_shape": seconds / args.n}
