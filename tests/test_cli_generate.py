@@ -110,18 +110,22 @@ _SIM_ARGV = ["generate", "--category", "chair", "-n", "3", "--steps", "3", "--se
 
 
 def test_for_sim_writer_threads_write_what_the_main_thread_writes(tmp_path, monkeypatch):
-    """``generate -n 3 --for-sim`` with 2 writer threads (meshing shape i+1 while shape i is written and
-    compile-checked) gives byte-identical meshes and scenes to writing on the main thread."""
-    for writers in ("0", "2"):
+    """``generate -n 3 --for-sim`` with 2 writer threads or 2 spawned writer processes (meshing shape i+1
+    while shape i is written and compile-checked) gives byte-identical meshes and scenes to writing on the
+    main thread."""
+    for writers, pool in (("0", "thread"), ("2", "thread"), ("2", "process")):
         monkeypatch.setenv("NVMG_WRITERS", writers)
-        assert main([*_SIM_ARGV, "-o", str(tmp_path / writers)]) == 0
-    for i in range(3):
-        for suffix in (".msh", ".xml", ".body.xml", ".vtu"):
-            seq = (tmp_path / "0" / f"chair_{i}{suffix}").read_bytes()
-            assert seq == (tmp_path / "2" / f"chair_{i}{suffix}").read_bytes(), (i, suffix)
-        q = json.loads((tmp_path / "2" / f"chair_{i}.quality.json").read_text())
-        assert q["sim"]["meta"]["compile_check"]["finite"]  # the check ran on the worker thread
-    assert not list((tmp_path / "2").glob(".*"))  # no staging folders left
+        monkeypatch.setenv("NVMG_WRITER_POOL", pool)
+        assert main([*_SIM_ARGV, "-o", str(tmp_path / f"{writers}{pool}")]) == 0
+    for pooled in ("2thread", "2process"):
+        for i in range(3):
+            for suffix in (".msh", ".xml", ".body.xml", ".vtu"):
+                seq = (tmp_path / "0thread" / f"chair_{i}{suffix}").read_bytes()
+                assert seq == (tmp_path / pooled / f"chair_{i}{suffix}").read_bytes(), (pooled, i, suffix)
+            q = json.loads((tmp_path / pooled / f"chair_{i}.quality.json").read_text())
+            assert q["sim"]["meta"]["compile_check"]["finite"]  # the check ran in the writer
+        assert not list((tmp_path / pooled).glob(".*"))  # no staging folders left
+        assert (tmp_path / pooled / "chair_preview.png").stat().st_size > 500
 
 
 def test_for_sim_writer_failure_is_raised_and_leaves_no_part_of_that_body(tmp_path, monkeypatch, capsys):
@@ -156,3 +160,8 @@ def test_writers_env_is_validated(monkeypatch):
         default_writers()
     monkeypatch.delenv("NVMG_WRITERS")
     assert 1 <= default_writers() <= 8
+    from nvmg_warp.cli.generate import writer_pool_kind
+
+    monkeypatch.setenv("NVMG_WRITER_POOL", "fork")
+    with pytest.raises(ConfigError, match="NVMG_WRITER_POOL"):
+        writer_pool_kind()

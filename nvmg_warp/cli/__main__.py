@@ -2,4 +2,5 @@
 
 from . import console_main
 
-console_main()
+if __name__ == "__main__":  # not again in a spawned worker (generate's writer processes)
+    console_main()

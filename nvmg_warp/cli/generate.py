@@ -129,7 +129,7 @@ def _for_sim(grid: np.ndarray, name: str, outdir: Path, opts: MeshOptions) -> di
 
 
 def default_writers() -> int:
-    """Worker threads writing sim bodies beside the meshing: ``$NVMG_WRITERS`` or cores - 1 (1..8)."""
+    """Writers of sim bodies beside the meshing: ``$NVMG_WRITERS`` or cores - 1 (1..8); 0 writes inline."""
     env = os.environ.get("NVMG_WRITERS")
     if env:
         try:
@@ -142,47 +142,80 @@ def default_writers() -> int:
     return max(1, min(8, (os.cpu_count() or 2) - 1))
 
 
-def _mesh_grids(grids, cat: str, outdir: Path, opts: MeshOptions | None, writers: int) -> list[dict]:
+WRITER_POOLS = ("thread", "process")
+
+
+def writer_pool_kind() -> str:
+    """``$NVMG_WRITER_POOL``: ``thread`` (default) or ``process`` (spawned workers, no shared GIL)."""
+    kind = os.environ.get("NVMG_WRITER_POOL", "thread")
+    if kind not in WRITER_POOLS:
+        raise ConfigError(f"NVMG_WRITER_POOL={kind!r}: choose one of {', '.join(WRITER_POOLS)}")
+    return kind
+
+
+def _writer_init() -> None:
+    """A writer process: host work only (no GPU context), the export modules imported before the first body."""
+    os.environ["CUDA_VISIBLE_DEVICES"] = ""
+    import mujoco  # noqa: F401
+    from PIL import ImageDraw  # noqa: F401
+
+    from nvmg_warp.export import bundle, preview  # noqa: F401
+
+
+def _writer_pool(writers: int, kind: str):
+    """The executor of :func:`_mesh_grids` (started before the sampling, so processes spawn meanwhile)."""
+    if kind == "process":
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(max_workers=writers, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_writer_init)
+        for _ in range(writers):  # start the workers now: they import while the model samples
+            pool.submit(int)
+        return pool
+    from concurrent.futures import ThreadPoolExecutor
+
+    return ThreadPoolExecutor(max_workers=writers, thread_name_prefix="nvmg-write")
+
+
+def _mesh_grids(grids, cat: str, outdir: Path, opts: MeshOptions | None, writers: int, pool=None,
+                before_wait=None) -> list[dict]:
     """Write each grid's ``.npy`` and, with ``opts``, mesh it and write its sim set; entries in grid order.
 
     The meshing (Warp, torch) stays on this thread, one shape after the other; each body's writing and
-    MuJoCo compile check go to one of ``writers`` threads (``mj_step`` and the file I/O release the GIL),
-    so shape i+1 is meshed while shape i is written. At most ``writers + 1`` bodies are held at once.
-    The first failure (in grid order) is raised once every started write has ended; nothing of a failed
-    body is committed (``write_sim_outputs`` stages its files).
+    MuJoCo compile check go to ``pool`` (``writers`` threads or processes; ``mj_step`` and the file I/O
+    release the GIL), so shape i+1 is meshed while shape i is written. At most ``writers + 1`` bodies are
+    held at once. The first failure (in grid order) is raised once every started write has ended; nothing
+    of a failed body is committed (``write_sim_outputs`` stages its files). Without a pool (or with one
+    grid) everything runs on this thread. ``before_wait()`` runs on this thread after the last body is
+    meshed, before the writes still running are waited for (the grids' preview: it overlaps them).
     """
     from nvmg_warp._io import write_atomic
 
     entries: list[dict] = []
     pending: list[tuple[dict, object]] = []
-    pool = None
-    if opts is not None and writers > 0 and len(grids) > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        pool = ThreadPoolExecutor(max_workers=writers, thread_name_prefix="nvmg-write")
-    try:
-        for i, g in enumerate(grids):
-            path = write_atomic(outdir / f"{cat}_{i}.npy", lambda p, g=g: np.save(p, g))
-            entry = {"npy": str(path), "filled_voxels": int(g.sum())}
-            entries.append(entry)
-            if g.sum() == 0:
-                print(f"warning: {path.name} is empty", file=sys.stderr)
-                continue
-            if opts is None:
-                continue
-            if pool is None:
-                entry.update(_for_sim(g, f"{cat}_{i}", outdir, opts))
-                continue
-            while len(pending) > writers:  # bound the bodies held in memory
-                done_entry, fut = pending.pop(0)
-                done_entry.update(fut.result())
-            body = _sim_body(g, f"{cat}_{i}", opts)
-            pending.append((entry, pool.submit(_save_body, body, f"{cat}_{i}", outdir, opts)))
-        for done_entry, fut in pending:
+    threaded = opts is not None and pool is not None and writers > 0 and len(grids) > 1
+    for i, g in enumerate(grids):
+        path = write_atomic(outdir / f"{cat}_{i}.npy", lambda p, g=g: np.save(p, g))
+        entry = {"npy": str(path), "filled_voxels": int(g.sum())}
+        entries.append(entry)
+        if g.sum() == 0:
+            print(f"warning: {path.name} is empty", file=sys.stderr)
+            continue
+        if opts is None:
+            continue
+        if not threaded:
+            entry.update(_for_sim(g, f"{cat}_{i}", outdir, opts))
+            continue
+        while len(pending) > writers:  # bound the bodies held in memory
+            done_entry, fut = pending.pop(0)
             done_entry.update(fut.result())
-    finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
+        body = _sim_body(g, f"{cat}_{i}", opts)
+        pending.append((entry, pool.submit(_save_body, body, f"{cat}_{i}", outdir, opts)))
+    if before_wait is not None:
+        before_wait()
+    for done_entry, fut in pending:
+        done_entry.update(fut.result())
     return entries
 
 
@@ -213,7 +246,7 @@ def _run_image(args, opts: MeshOptions | None, seed: int, device: str) -> int:
 def run(args: argparse.Namespace) -> int:
     """Generate, save, preview (and optionally mesh) the shapes; returns the exit code."""
     from nvmg_warp.export.bundle import prepare_output_dir
-    from nvmg_warp.generate import available_categories, generate_voxels, prefetch_modules, save_preview
+    from nvmg_warp.generate import available_categories, prefetch_modules
 
     opts = _options(args) if args.for_sim else None
     if not args.for_sim:
@@ -245,12 +278,25 @@ def run(args: argparse.Namespace) -> int:
         if c not in known:
             raise NvmgError(f"unknown category {c!r}; the model knows {', '.join(known)}")
     outdir = prepare_output_dir(args.output)
-    show = not args.quiet and sys.stderr.isatty()
     steps = args.steps if args.sampler != "ddpm" else 1000
     summary = {"categories": {}, "sampler": args.sampler, "steps": steps,
                "seed": seed, "device": device}
     # the meshing/export modules import on the other core while the model samples
     prefetch = prefetch_modules() if opts is not None else None
+    writers = default_writers() if opts is not None and args.n > 1 else 0
+    pool = _writer_pool(writers, writer_pool_kind()) if writers else None
+    try:
+        return _generate_categories(args, cats, outdir, opts, seed, device, summary, prefetch, writers, pool)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _generate_categories(args, cats, outdir, opts, seed, device, summary, prefetch, writers, pool) -> int:
+    """The per-category loop of :func:`run`: sample, write the grids (and sim bodies), the previews."""
+    from nvmg_warp.generate import generate_voxels, save_preview
+
+    show = not args.quiet and sys.stderr.isatty()
     for cat in cats:
         t0 = time.perf_counter()
         bar = None
@@ -273,8 +319,13 @@ def run(args: argparse.Namespace) -> int:
         seconds = time.perf_counter() - t0
         if prefetch is not None:
             prefetch.join()
-        entries = _mesh_grids(grids, cat, outdir, opts, default_writers())
-        preview = save_preview(grids, outdir / f"{cat}_preview.png")
+        previews = []
+
+        def grid_preview(grids=grids, cat=cat, previews=previews):
+            previews.append(save_preview(grids, outdir / f"{cat}_preview.png"))
+
+        entries = _mesh_grids(grids, cat, outdir, opts, writers, pool, before_wait=grid_preview)
+        preview = previews[0]
         summary["categories"][cat] = {"shapes": entries, "preview": str(preview),
                                       "sampling_s_per_shape": seconds / args.n}
         if not args.quiet and not args.json:
