@@ -170,8 +170,19 @@ def _writer_pool(writers: int, kind: str):
 
         pool = ProcessPoolExecutor(max_workers=writers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_writer_init)
-        for _ in range(writers):  # start the workers now: they import while the model samples
-            pool.submit(int)
+        # one BLAS/OpenMP thread per writer: the environment is read when a child starts (inside submit)
+        limits = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+        saved = {k: os.environ.get(k) for k in limits}
+        os.environ.update(limits)
+        try:
+            for _ in range(writers):  # start the workers now: they import while the model samples
+                pool.submit(int)
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
         return pool
     from concurrent.futures import ThreadPoolExecutor
 
@@ -179,7 +190,7 @@ def _writer_pool(writers: int, kind: str):
 
 
 def _mesh_grids(grids, cat: str, outdir: Path, opts: MeshOptions | None, writers: int, pool=None,
-                before_wait=None) -> list[dict]:
+                side_job=None) -> tuple[list[dict], object]:
     """Write each grid's ``.npy`` and, with ``opts``, mesh it and write its sim set; entries in grid order.
 
     The meshing (Warp, torch) stays on this thread, one shape after the other; each body's writing and
@@ -187,14 +198,16 @@ def _mesh_grids(grids, cat: str, outdir: Path, opts: MeshOptions | None, writers
     release the GIL), so shape i+1 is meshed while shape i is written. At most ``writers + 1`` bodies are
     held at once. The first failure (in grid order) is raised once every started write has ended; nothing
     of a failed body is committed (``write_sim_outputs`` stages its files). Without a pool (or with one
-    grid) everything runs on this thread. ``before_wait()`` runs on this thread after the last body is
-    meshed, before the writes still running are waited for (the grids' preview: it overlaps them).
+    grid) everything runs on this thread. ``side_job = (fn, *args)`` (the grids' preview) goes to the pool
+    before the first body (it overlaps the meshing), else runs here after the last; returns
+    ``(entries, fn(*args))``.
     """
     from nvmg_warp._io import write_atomic
 
     entries: list[dict] = []
     pending: list[tuple[dict, object]] = []
     threaded = opts is not None and pool is not None and writers > 0 and len(grids) > 1
+    side = pool.submit(*side_job) if threaded and side_job is not None else None
     for i, g in enumerate(grids):
         path = write_atomic(outdir / f"{cat}_{i}.npy", lambda p, g=g: np.save(p, g))
         entry = {"npy": str(path), "filled_voxels": int(g.sum())}
@@ -212,11 +225,12 @@ def _mesh_grids(grids, cat: str, outdir: Path, opts: MeshOptions | None, writers
             done_entry.update(fut.result())
         body = _sim_body(g, f"{cat}_{i}", opts)
         pending.append((entry, pool.submit(_save_body, body, f"{cat}_{i}", outdir, opts)))
-    if before_wait is not None:
-        before_wait()
+    side_result = None
+    if side_job is not None:
+        side_result = side.result() if side is not None else side_job[0](*side_job[1:])
     for done_entry, fut in pending:
         done_entry.update(fut.result())
-    return entries
+    return entries, side_result
 
 
 def _run_image(args, opts: MeshOptions | None, seed: int, device: str) -> int:
@@ -319,13 +333,8 @@ def _generate_categories(args, cats, outdir, opts, seed, device, summary, prefet
         seconds = time.perf_counter() - t0
         if prefetch is not None:
             prefetch.join()
-        previews = []
-
-        def grid_preview(grids=grids, cat=cat, previews=previews):
-            previews.append(save_preview(grids, outdir / f"{cat}_preview.png"))
-
-        entries = _mesh_grids(grids, cat, outdir, opts, writers, pool, before_wait=grid_preview)
-        preview = previews[0]
+        entries, preview = _mesh_grids(grids, cat, outdir, opts, writers, pool,
+                                       side_job=(save_preview, grids, outdir / f"{cat}_preview.png"))
         summary["categories"][cat] = {"shapes": entries, "preview": str(preview),
                                       "sampling_s_per_shape": seconds / args.n}
         if not args.quiet and not args.json:
