@@ -146,8 +146,13 @@ WRITER_POOLS = ("thread", "process")
 
 
 def writer_pool_kind() -> str:
-    """``$NVMG_WRITER_POOL``: ``thread`` (default) or ``process`` (spawned workers, no shared GIL)."""
-    kind = os.environ.get("NVMG_WRITER_POOL", "thread")
+    """``$NVMG_WRITER_POOL``: ``thread`` or ``process`` (spawned workers, no shared GIL).
+
+    Default: ``process`` on 8 or more cores, else ``thread``. Measured (docs/session9_gpu, 16 chair bodies on
+    an H100 host of 16 cores, two hosts): processes 9.8 / 18.6 s, threads 10.7 / 19.8 s, inline 15.6 / 33.4 s;
+    on 2 cores the spawned workers' start-up (~1 s of imports each) competes with the sampling instead.
+    """
+    kind = os.environ.get("NVMG_WRITER_POOL") or ("process" if (os.cpu_count() or 1) >= 8 else "thread")
     if kind not in WRITER_POOLS:
         raise ConfigError(f"NVMG_WRITER_POOL={kind!r}: choose one of {', '.join(WRITER_POOLS)}")
     return kind
