@@ -21,9 +21,9 @@ import numpy as np
 def mc_sdf_surface(v, f, resolution):
     """Marching cubes at 0 of the exact signed distance sampled at the voxel centres."""
     import warp as wp
+    from nvmg_warp.kernels.winding import launch_point_occupancy
     from skimage.measure import marching_cubes
 
-    from nvmg_warp.kernels.winding import launch_point_occupancy
     from nvmg_warp.surface import orient_consistently
     from nvmg_warp.voxelize import VoxelGrid, grid_placement
 

@@ -27,7 +27,7 @@ def _face_n(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d):
 
 @wp.func
 def _face_normals(p0: wp.vec3d, p1: wp.vec3d, p2: wp.vec3d, p3: wp.vec3d):
-    """A tet's four outward area normals (float64), faces as ``TET_FACES``: (1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1)."""
+    """A tet's four outward area normals (float64), faces as ``TET_FACES``: (1,2,3), (0,3,2), (0,1,3), (0,2,1)."""
     return _face_n(p1, p2, p3), _face_n(p0, p3, p2), _face_n(p0, p1, p3), _face_n(p0, p2, p1)
 
 

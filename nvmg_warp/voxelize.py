@@ -401,6 +401,7 @@ def _write_binvox(grid: VoxelGrid) -> bytes:
             n -= k
     body = np.stack([np.array(vals, np.uint8), np.array(cnts, np.uint8)], axis=1).ravel().tobytes()
     t = grid.origin
-    header = (f"#binvox 1\ndim {dims[0]} {dims[1]} {dims[2]}\ntranslate {float(t[0])!r} {float(t[1])!r} {float(t[2])!r}\n"
+    header = (f"#binvox 1\ndim {dims[0]} {dims[1]} {dims[2]}\n"
+              f"translate {float(t[0])!r} {float(t[1])!r} {float(t[2])!r}\n"
               f"scale {float(grid.pitch * max(dims))!r}\ndata\n").encode("ascii")
     return header + body

@@ -212,8 +212,8 @@ def test_target_tets_without_for_sim_is_honoured(tmp_path, capsys):
 def test_format_with_for_sim_adds_the_file(tmp_path, capsys):
     import meshio
 
-    res = _mesh(["mesh", CUBE, "-o", str(tmp_path), "--for-sim", "--scale", "0.1", "--target-tets", "400", "--steps", "3",
-                 "--format", "gmsh22", "--format", "abaqus"], capsys)
+    res = _mesh(["mesh", CUBE, "-o", str(tmp_path), "--for-sim", "--scale", "0.1", "--target-tets", "400",
+                 "--steps", "3", "--format", "gmsh22", "--format", "abaqus"], capsys)
     files = res[0]["files"]
     for key, suffix in (("gmsh22", ".v22.msh"), ("abaqus", ".inp"), ("msh", ".msh")):
         assert files[key].endswith("cube" + suffix)
