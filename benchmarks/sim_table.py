@@ -16,6 +16,10 @@ as ours), with the two drops timed alternately in one process.
 ``--material-model svk,snh`` (session 6): the same body (meshed once) dropped and pressed with each
 material model in turn (Saint Venant-Kirchhoff, MJCF's own; Stable Neo-Hookean, carried out by
 ``load_model``); the rows are named ``MESH`` for the first model and ``MESH@snh`` for the others.
+``--poisson 0.3,0.45`` (session 8): the same body with each Poisson ratio in turn (rows ``MESH`` for the
+first, ``MESH@nu0.45`` for the others; with ``--material-model`` every model x ratio pair, ``MESH@snh@nu0.45``),
+alternated in one process so that the machine's load hits them alike. ``--steps 0`` skips the drop,
+``--press 0`` the press.
 ``--bodies DIR`` keeps the meshed bodies (``MESH.npz``: points, tets) and reuses them on the next run.
 
 Run:
@@ -88,30 +92,82 @@ def time_drop(points, tets, material, steps: int) -> dict:
 def render(rows: list[dict], note: str) -> str:
     """Markdown table of the rows (ms/step: CPU time of the drop, wall in brackets when both are known)."""
     hdr = ("| mesh | tets / target | drop stable (inverted) | press passes | squeeze | press min tet vol | "
-           "dt ms | CPU ms/step (wall) | fTetWild tets | fTetWild CPU ms/step (wall) |")
+           "dt ms | CPU ms/step (wall) | press CPU ms/step | fTetWild tets | fTetWild CPU ms/step (wall) |")
     lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
 
     def ms(cpu, wall):
         return f"{cpu:.1f} ({wall:.0f})" if cpu == cpu and cpu is not None else f"- ({wall:.0f})"
 
     for r in rows:
-        if "drop_ok" not in r:
-            lines.append(f"| {r['mesh']} | {r.get('tets', '-')} | no: {r.get('error', '')[:50]} | | | | | | | |")
+        if "error" in r or "tets" not in r:
+            lines.append(f"| {r['mesh']} | {r.get('tets', '-')} | no: {r.get('error', '')[:50]} | | | | | | | | |")
             continue
         press = (f"{'yes' if r['press_ok'] else 'no'} | {r['squeeze']:.3f} | {r['press_min_vr']:.2f}"
                  if "press_ok" in r else "- | - | -")
         peer = (f"{r['peer_tets']} | {ms(r.get('peer_cpu_ms', float('nan')), r['peer_ms'])}"
                 f"{'' if r['peer_drop_ok'] else ' (unstable)'}" if "peer_ms" in r else "- | -")
+        drop = f"{'yes' if r['drop_ok'] else 'no'} ({r['drop_inverted']})" if "drop_ok" in r else "-"
+        dms = ms(r.get('cpu_ms', float('nan')), r['ms']) if 'ms' in r else '-'
+        pms = f"{r['press_cpu_ms']:.1f}" if "press_cpu_ms" in r else "-"
         lines.append(f"| {r['mesh']} | {r['tets']} / {r['target']} ({r['tets_err']:+.0%}) | "
-                     f"{'yes' if r['drop_ok'] else 'no'} ({r['drop_inverted']}) | {press} | "
-                     f"{r['dt_ms'] if r['dt_ms'] is not None else '-'} | "
-                     f"{ms(r.get('cpu_ms', float('nan')), r['ms'])} | {peer} |")
+                     f"{drop} | {press} | "
+                     f"{r['dt_ms'] if r.get('dt_ms') is not None else '-'} | {dms} | {pms} | {peer} |")
     ok_drop = sum(bool(r.get("drop_ok")) for r in rows)
     ok_press = sum(bool(r.get("press_ok")) for r in rows)
     inv = sum(r.get("drop_inverted", 0) > 0 or r.get("press_min_vr", 1.0) <= 0 for r in rows)
     within = sum(abs(r.get("tets_err", 9)) <= 0.1 for r in rows)
     lines.append(f"\n{len(rows)} meshes: tets within 10 % {within}, drop stable {ok_drop}, press passes {ok_press}, "
                  f"a tet inverted (drop or press) {inv}; {note}.")
+    return "\n".join(lines)
+
+
+def render_pair(paths: list[str], pair: str) -> str:
+    """Side-by-side table of the rows of two Poisson ratios (``--pair 0.3,0.45``) from logs / ``--json`` files.
+
+    A row's variant is its ``poisson`` field (rows of ``--poisson 0.45`` alone carry no ``@nu`` suffix), its
+    mesh the label up to ``@``; later files win. Per variant: drop (inverted tets, min tet volume ratio),
+    press passes (inverted tets, min tet volume ratio, highest vertex under the plate above its face /
+    height), squeeze, press CPU ms per step.
+    """
+    nu_a, nu_b = (float(x) for x in pair.split(","))
+    by: dict[tuple[str, float], dict] = {}
+    for p in paths:
+        text = Path(p).read_text()
+        try:
+            found = json.loads(text)
+        except json.JSONDecodeError:
+            found = [json.loads(line) for line in text.splitlines() if line.startswith("{")]
+        for r in found if isinstance(found, list) else [found]:
+            key = (r["mesh"].split("@")[0], float(r.get("poisson", 0.3)))
+            by.setdefault(key, {}).update(r)  # a drop-only and a press-only row of one mesh merge
+    names = sorted({k[0] for k in by if (k[0], nu_a) in by and (k[0], nu_b) in by})
+
+    def drop(r):
+        return f"{'yes' if r['drop_ok'] else 'no'} ({r['drop_inverted']}, {r['drop_min_vr']:.2f})" if "drop_ok" in r \
+            else "-"
+
+    def press(r):
+        if "press_ok" not in r:
+            return "- | - | -"
+        return (f"{'yes' if r['press_ok'] else 'no'} ({r['press_inverted']}, {r['press_min_vr']:.2f}, "
+                f"{r['above']:+.3f}) | {r['squeeze']:.3f} | {r['press_cpu_ms']:.0f}")
+
+    hdr = (f"| mesh | tets | ν {nu_a:g}: drop (inv., min vol) | press passes (inv., min vol, above) | squeeze | "
+           f"press CPU ms | ν {nu_b:g}: drop | press passes | squeeze | press CPU ms |")
+    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
+    for k in names:
+        a, b = by[(k, nu_a)], by[(k, nu_b)]
+        lines.append(f"| {k} | {a.get('tets', '-')} | {drop(a)} | {press(a)} | {drop(b)} | {press(b)} |")
+
+    def summary(nu):
+        rs = [by[(k, nu)] for k in names]
+        d = [r for r in rs if "drop_ok" in r]
+        q = [r for r in rs if "press_ok" in r]
+        inv = sum(r.get("drop_inverted", 0) > 0 or r.get("press_inverted", 0) > 0 for r in rs)
+        return (f"ν {nu:g}: drop stable {sum(r['drop_ok'] for r in d)}/{len(d)}, press passes "
+                f"{sum(r['press_ok'] for r in q)}/{len(q)}, a tet inverted (drop or press) {inv}")
+
+    lines.append(f"\n{len(names)} meshes. {summary(nu_a)}. {summary(nu_b)}.")
     return "\n".join(lines)
 
 
@@ -144,12 +200,19 @@ def main() -> int:
     ap.add_argument("--material-model", default=None,
                     help="comma-separated svk, snh: each on the same body (default: FlexMaterial's)")
     ap.add_argument("--young", type=float, default=None, help="Young's modulus [Pa] (default FlexMaterial's)")
+    ap.add_argument("--poisson", default=None,
+                    help="comma-separated Poisson ratios: each on the same body (default: FlexMaterial's)")
     ap.add_argument("--bodies", default=None, help="folder caching the meshed bodies (MESH.npz)")
     ap.add_argument("--only", default=None, help="comma-separated corpus names")
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--json", default=None)
     ap.add_argument("--render", nargs="+", default=None, help="only print the table of these --json files / logs")
+    ap.add_argument("--pair", default=None,
+                    help="--render: two Poisson ratios side by side, e.g. 0.3,0.45 (rows by their poisson field)")
     args = ap.parse_args()
+    if args.render and args.pair:
+        print(render_pair(args.render, args.pair))
+        return 0
     if args.render:
         print(render(read_rows(args.render), f"size {args.size} m, {args.steps} drop steps, dof {args.dof}"))
         return 0
@@ -167,15 +230,21 @@ def main() -> int:
     base = FlexMaterial(dof=args.dof).with_(young=args.young)
     models = {"svk": 0, "snh": 1}
     chosen = args.material_model.split(",") if args.material_model else [None]
+    nus = [float(x) for x in args.poisson.split(",")] if args.poisson else [None]
+    variants = [(m, nu) for m in chosen for nu in nus]
     items = load_corpus(include_dev=args.dev)
     if args.only:
         items = [it for it in items if it[0] in args.only.split(",")]
     items = items[args.start: args.limit]
     rows = []
-    for i, ((name, path), model) in enumerate((it, m) for it in items for m in chosen):
+    for i, ((name, path), (model, nu)) in enumerate((it, v) for it in items for v in variants):
         mat = base if model is None else base.with_(elastic3d=models[model])
-        label = name if model in (None, chosen[0]) else f"{name}@{model}"
-        row = {"mesh": label, "target": args.target_tets, "elastic3d": mat.material_model, "young": mat.young}
+        mat = mat.with_(poisson=nu)
+        label = (name + ("" if model in (None, chosen[0]) else f"@{model}")
+                 + ("" if nu in (None, nus[0]) else f"@nu{nu:g}"))
+        first = (model, nu) == variants[0]
+        row = {"mesh": label, "target": args.target_tets, "elastic3d": mat.material_model, "young": mat.young,
+               "poisson": mat.poisson}
         try:
             t0 = time.perf_counter()
             cache = Path(args.bodies) / f"{name}.npz" if args.bodies else None
@@ -192,19 +261,20 @@ def main() -> int:
             row["tets"] = body.tet_count
             row["tets_err"] = (body.tet_count - args.target_tets) / args.target_tets
             peer = None
-            if i < args.peer * len(chosen) and model in (None, chosen[0]):
+            if i < args.peer * len(variants) and first:
                 try:
                     pp, pt = ftetwild_tets(path, args.size, args.target_tets)
                     peer = (pp, pt)
                     row["peer_tets"] = int(len(pt))
                 except Exception as exc:  # noqa: BLE001 - the peer may fail on a mesh
                     row["peer_error"] = f"{type(exc).__name__}: {exc}"[:120]
-            drop = check_in_mujoco(body, steps=args.steps)
-            row.update(drop_ok=bool(drop["ok"]), drop_inverted=int(drop["inverted_tets_max"]),
-                       drop_min_vr=float(drop["min_volume_ratio"]), ms=float(drop["time_per_step_ms"]),
-                       cpu_ms=float(drop.get("cpu_per_step_ms", float("nan"))),
-                       dt_ms=None, warnings={k: v for k, v in drop["warnings"].items() if v})
-            if peer is not None:
+            drop = check_in_mujoco(body, steps=args.steps) if args.steps > 0 else None
+            if drop is not None:
+                row.update(drop_ok=bool(drop["ok"]), drop_inverted=int(drop["inverted_tets_max"]),
+                           drop_min_vr=float(drop["min_volume_ratio"]), ms=float(drop["time_per_step_ms"]),
+                           cpu_ms=float(drop.get("cpu_per_step_ms", float("nan"))),
+                           dt_ms=None, warnings={k: v for k, v in drop["warnings"].items() if v})
+            if peer is not None and drop is not None:
                 pd = time_drop(peer[0], peer[1], mat, args.steps)
                 row.update(peer_ms=float(pd["time_per_step_ms"]), peer_cpu_ms=float(pd.get("cpu_per_step_ms", 0.0)),
                            peer_drop_ok=bool(pd["ok"]), peer_drop_inverted=int(pd["inverted_tets_max"]))

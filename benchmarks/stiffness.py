@@ -8,7 +8,8 @@
    through the section (linear tets lock in bending: coarse sections are stiffer than stated).
 
 Run:
-    python benchmarks/stiffness.py [--young 1e6] [--cells 2,3,4,5,6] [--markdown stiffness.md]
+    python benchmarks/stiffness.py [--young 1e6] [--cells 2,3,4,5,6] [--cantilever-poisson 0.3,0.45]
+        [--markdown stiffness.md]
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ def main() -> int:
     ap.add_argument("--poisson", default="0.0,0.3,0.45")
     ap.add_argument("--cells", default="2,3,4,5,6", help="cantilever: cells through the section")
     ap.add_argument("--aspect", type=int, default=5, help="cantilever length / width")
+    ap.add_argument("--cantilever-poisson", default="0.3", help="cantilever: comma-separated Poisson ratios")
     ap.add_argument("--markdown", default=None)
     args = ap.parse_args()
 
@@ -45,15 +47,17 @@ def main() -> int:
                          f"{lat:.3f} | {time.perf_counter() - t0:.1f} |")
             print(lines[-1], flush=True)
     lines += ["", f"Cantilever (square section 0.02 m, length {args.aspect} x width, own weight, "
-              f"E = {args.young:g} Pa, nu 0.3):", "",
-              "| cells through section | tets | tip deflection mm | Timoshenko mm | Euler-Bernoulli mm | "
-              "measured / analytic | wall s |", "|---|---|---|---|---|---|---|"]
+              f"E = {args.young:g} Pa):", "",
+              "| cells through section | tets | poisson | tip deflection mm | Timoshenko mm | Euler-Bernoulli mm | "
+              "measured / analytic | wall s |", "|---|---|---|---|---|---|---|---|"]
     for n in (int(c) for c in args.cells.split(",")):
-        t0 = time.perf_counter()
-        r = run_cantilever(cells=n, aspect=args.aspect, young=args.young)
-        lines.append(f"| {n} | {r['tets']} | {1e3 * r['tip_deflection_m']:.3f} | {1e3 * r['analytic_m']:.3f} | "
-                     f"{1e3 * r['euler_bernoulli_m']:.3f} | {r['ratio']:.3f} | {time.perf_counter() - t0:.1f} |")
-        print(lines[-1], flush=True)
+        for nu in (float(x) for x in args.cantilever_poisson.split(",")):
+            t0 = time.perf_counter()
+            r = run_cantilever(cells=n, aspect=args.aspect, young=args.young, poisson=nu)
+            lines.append(f"| {n} | {r['tets']} | {nu:g} | {1e3 * r['tip_deflection_m']:.3f} | "
+                         f"{1e3 * r['analytic_m']:.3f} | {1e3 * r['euler_bernoulli_m']:.3f} | {r['ratio']:.3f} | "
+                         f"{time.perf_counter() - t0:.1f} |")
+            print(lines[-1], flush=True)
     table = "\n".join(lines)
     print(table)
     if args.markdown:

@@ -141,6 +141,19 @@ def test_cantilever_within_20_percent():
     assert coarse["ratio"] < fine["ratio"] < 1.05
 
 
+def test_near_incompressible_tets_lock_in_bending():
+    """Why FlexMaterial keeps poisson 0.3 (docs/session9_sim.md): ν = 0.45 stops the thin-part press
+    inversions, but linear tets lock volumetrically: at 5 cells through the section the cantilever bends only
+    ~0.68x of Timoshenko (0.85x at ν 0.3), outside the 20 % of the stiffness check, while the uniaxial
+    compression at ν 0.45 still matches (0.99x)."""
+    beam = run_cantilever(cells=5, aspect=5, poisson=0.45)
+    assert beam["finite"]
+    assert beam["ratio"] < 0.8, beam
+    cube = run_compression(cells=4, strain=0.01, poisson=0.45)
+    assert 0.8 < cube["axial_ratio"] < 1.2, cube
+    assert abs(cube["lateral_strain"] / cube["lateral_analytic"] - 1) < 0.2, cube
+
+
 def _user_model(tmp_path, body_xml: str, user_option: str = "") -> object:
     (tmp_path / "b.body.xml").write_text(body_xml)
     user = tmp_path / "user.xml"

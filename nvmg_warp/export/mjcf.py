@@ -69,7 +69,13 @@ class FlexMaterial:
             discrete integrator needs a smaller timestep. Lower (< 2e4 Pa for 0.1 m bodies):
             visible sag and, with sharp features, inverted tets on impact.
         poisson: Poisson ratio [-], in [0, 0.5). Near 0.5 (incompressible) stiffens the volumetric
-            response and needs a smaller timestep; 0.3 is rubber-like-but-compressible.
+            response; 0.3 is rubber-like-but-compressible. Measured (docs/session9_sim.md, SNH, 1 MPa, 56 corpus
+            bodies at 3000 tets): 0.45 stops the thin-part press failures (56/56 pass the 5 N press against 54/56
+            at 0.3: the thin rod's inverted tets and the dog skin) at about the same CPU per step, but linear tets
+            lock volumetrically in bending: a cantilever with 5 cells through its section deflects 0.68x of beam
+            theory at 0.45 (0.78x at 0.4, 0.82x at 0.35) against 0.85x at 0.3, so bodies bend 1.5-3x stiffer than
+            stated at 2-3 cells (0.32-0.47x). Uniaxial compression stays 0.99x at 0.45. So 0.3 stays the
+            default; ``poisson=0.45`` is the lever for thin parts held under a load.
         damping: Rayleigh damping coefficient of the elasticity [s]. Kills elastic ringing after
             impact; must be > 0 (0 makes MuJoCo warn). Too high (> ~0.01) makes the body sluggish.
         density: Density [kg/m^3]; ``mass = density * volume`` unless ``mass`` is given.
