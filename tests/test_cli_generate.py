@@ -165,3 +165,13 @@ def test_writers_env_is_validated(monkeypatch):
     monkeypatch.setenv("NVMG_WRITER_POOL", "fork")
     with pytest.raises(ConfigError, match="NVMG_WRITER_POOL"):
         writer_pool_kind()
+    # processes by default only for the command on a many-core host (a user's script may not guard its entry)
+    import nvmg_warp.cli as cli
+
+    monkeypatch.delenv("NVMG_WRITER_POOL")
+    monkeypatch.setattr("os.cpu_count", lambda: 16)
+    assert writer_pool_kind() == "thread"
+    monkeypatch.setattr(cli, "RUNNING_AS_COMMAND", True)
+    assert writer_pool_kind() == "process"
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    assert writer_pool_kind() == "thread"

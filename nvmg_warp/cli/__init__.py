@@ -137,6 +137,11 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+# True once console_main runs: the process is the ``nvmg-warp`` command, whose entry module is safe to
+# re-import in spawned workers (generate's writer processes); a user's script calling main() may not be.
+RUNNING_AS_COMMAND = False
+
+
 def console_main() -> None:
     """The ``nvmg-warp`` executable: :func:`main`, then a process exit that skips the interpreter's teardown.
 
@@ -145,6 +150,8 @@ def console_main() -> None:
     ``import torch`` alone and about 0.9 s after a ``generate --for-sim`` run (2 cores), against 0.05 s
     here. ``NVMG_FAST_EXIT=0`` keeps the normal exit (atexit hooks, module teardown).
     """
+    global RUNNING_AS_COMMAND
+    RUNNING_AS_COMMAND = True
     rc = main()
     if os.environ.get("NVMG_FAST_EXIT", "1") == "0":
         sys.exit(rc)

@@ -148,11 +148,16 @@ WRITER_POOLS = ("thread", "process")
 def writer_pool_kind() -> str:
     """``$NVMG_WRITER_POOL``: ``thread`` or ``process`` (spawned workers, no shared GIL).
 
-    Default: ``process`` on 8 or more cores, else ``thread``. Measured (docs/session9_gpu, 16 chair bodies on
-    an H100 host of 16 cores, two hosts): processes 9.8 / 18.6 s, threads 10.7 / 19.8 s, inline 15.6 / 33.4 s;
-    on 2 cores the spawned workers' start-up (~1 s of imports each) competes with the sampling instead.
+    Default: ``process`` on 8 or more cores when this is the ``nvmg-warp`` command, else ``thread``. Measured
+    (docs/session9_gpu.md, 16 chair bodies, two H100 hosts of 16 cores): processes 9.8 / 18.6 s, threads
+    10.7 / 19.8 s, inline 15.6 / 33.4 s; on 2 cores the spawned workers' start-up (~1 s of imports each)
+    competes with the sampling instead. A script calling :func:`nvmg_warp.cli.main` gets threads unless it
+    asks for processes (and then guards its own entry point, as spawned workers re-import it).
     """
-    kind = os.environ.get("NVMG_WRITER_POOL") or ("process" if (os.cpu_count() or 1) >= 8 else "thread")
+    from . import RUNNING_AS_COMMAND
+
+    many = (os.cpu_count() or 1) >= 8 and RUNNING_AS_COMMAND
+    kind = os.environ.get("NVMG_WRITER_POOL") or ("process" if many else "thread")
     if kind not in WRITER_POOLS:
         raise ConfigError(f"NVMG_WRITER_POOL={kind!r}: choose one of {', '.join(WRITER_POOLS)}")
     return kind
