@@ -652,7 +652,7 @@ def graded_budget(vertices, faces, target_tets: int, *, levels: int | None = Non
     Raises:
         NvmgError: no pitch comes within the tolerance.
     """
-    from .pipeline import PHASES, RESOLUTION_MAX, _secant_log, _voxelize
+    from .pipeline import RESOLUTION_MAX, _secant_log, _voxelize, shift_scan
     from .targets import FeatureTargets
     from .tetra import peel_template
 
@@ -681,24 +681,7 @@ def graded_budget(vertices, faces, target_tets: int, *, levels: int | None = Non
     tried: dict[float, int] = {}
     best = _secant_log(tried, target_tets, x0, count, tolerance=tolerance, max_iter=max_iter, exponent=2.5,
                        lo=ext / RESOLUTION_MAX, hi=ext / 2.0)
-    phase = 0.0
-    if abs(tried[best] - target_tets) > tolerance * target_tets:
-        # a small or symmetric shape fills whole shells at one pitch step: shift the grid at pitches across the jump
-        near = sorted(tried, key=lambda k: abs(tried[k] - target_tets))[:3]
-        span = np.geomspace(0.85 * min(near), 1.2 * max(near), 7)
-        shifted = {}
-        for p in list(near) + [float(x) for x in span]:
-            for ph in PHASES:
-                shifted[(p, ph)] = count(p, ph)
-                if abs(shifted[(p, ph)] - target_tets) <= tolerance * target_tets:
-                    break
-            else:
-                continue
-            break
-        p, ph = min(shifted, key=lambda k: abs(shifted[k] - target_tets))
-        if abs(shifted[(p, ph)] - target_tets) < abs(tried[best] - target_tets):
-            best, phase = p, ph
-            tried[best] = shifted[(p, ph)]
+    best, phase = shift_scan(tried, best, target_tets, count, tolerance)
     c = tried[best]
     if abs(c - target_tets) > tolerance * target_tets:
         shown = ", ".join(f"{k:.4g}: {n}" for k, n in sorted(tried.items()))

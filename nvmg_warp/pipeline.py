@@ -412,6 +412,34 @@ def _secant_log(tried: dict[float, int], target: int, x0: float, count, *, toler
     return min(tried, key=lambda k: abs(tried[k] - target))
 
 
+def shift_scan(tried: dict, best: float, target_tets: int, count, tolerance: float) -> tuple[float, float]:
+    """Grid shifts across a pitch jump when the cell-size search missed the budget; ``(pitch, phase)``.
+
+    A small or symmetric shape fills whole shells of voxels at one pitch step: shift the grid against the
+    shape (:data:`PHASES` of a cell) at the pitches nearest the target and across the jump near them, until a
+    count lands within ``tolerance``. ``count(pitch, phase)`` -> tets; ``tried`` (pitch -> tets at phase 0)
+    gets the winner's count if it is closer than ``tried[best]``. Returns ``(best, 0.0)`` when no shift helps.
+    """
+    if abs(tried[best] - target_tets) <= tolerance * target_tets:
+        return best, 0.0
+    shifted: dict[tuple[float, float], int] = {}
+    near = sorted(tried, key=lambda k: abs(tried[k] - target_tets))[:3]
+    span = np.geomspace(0.85 * min(near), 1.2 * max(near), 7)
+    for p in list(near) + [float(x) for x in span]:
+        for ph in PHASES:
+            shifted[(p, ph)] = count(p, ph)
+            if abs(shifted[(p, ph)] - target_tets) <= tolerance * target_tets:
+                break
+        else:
+            continue
+        break
+    p, ph = min(shifted, key=lambda k: abs(shifted[k] - target_tets))
+    if abs(shifted[(p, ph)] - target_tets) < abs(tried[best] - target_tets):
+        tried[p] = shifted[(p, ph)]
+        return p, ph
+    return best, 0.0
+
+
 def fit_tet_budget(source: Source, target_tets: int, *, tolerance: float = BUDGET_TOLERANCE,
                    device: str | None = None, max_iter: int = 14, peeled: bool = False) -> dict:
     """The template cell size whose Kuhn split gives ``target_tets`` tets within ``tolerance``.
@@ -470,26 +498,7 @@ def fit_tet_budget(source: Source, target_tets: int, *, tolerance: float = BUDGE
     x0 = (6.0 * vol / target_tets) ** (1.0 / 3.0)
     best = _secant_log(tried, target_tets, x0, count, tolerance=tolerance, max_iter=max_iter, exponent=3.0,
                        lo=ext / RESOLUTION_MAX, hi=ext / 2.0)
-    phase = 0.0
-    if abs(tried[best] - target_tets) > tolerance * target_tets:
-        # a small or symmetric shape fills whole shells of voxels at one pitch step: shift the grid
-        # against the shape at the pitches nearest the target until a count lands
-        shifted: dict[tuple[float, float], int] = {}
-        near = sorted(tried, key=lambda k: abs(tried[k] - target_tets))[:3]
-        # the jump may sit at any pitch near the nearest ones: scan across it, each pitch with each shift
-        span = np.geomspace(0.85 * min(near), 1.2 * max(near), 7)
-        for p in list(near) + [float(x) for x in span]:
-            for ph in PHASES:
-                shifted[(p, ph)] = count(p, ph)
-                if abs(shifted[(p, ph)] - target_tets) <= tolerance * target_tets:
-                    break
-            else:
-                continue
-            break
-        p, ph = min(shifted, key=lambda k: abs(shifted[k] - target_tets))
-        if abs(shifted[(p, ph)] - target_tets) < abs(tried[best] - target_tets):
-            best, phase = p, ph
-            tried[best] = shifted[(p, ph)]
+    best, phase = shift_scan(tried, best, target_tets, count, tolerance)
     c = tried[best]
     if abs(c - target_tets) > tolerance * target_tets:
         shown = ", ".join(f"{k:.4g}: {v}" for k, v in sorted(tried.items()))
