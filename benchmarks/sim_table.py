@@ -131,15 +131,9 @@ def render_pair(paths: list[str], pair: str) -> str:
     """
     nu_a, nu_b = (float(x) for x in pair.split(","))
     by: dict[tuple[str, float], dict] = {}
-    for p in paths:
-        text = Path(p).read_text()
-        try:
-            found = json.loads(text)
-        except json.JSONDecodeError:
-            found = [json.loads(line) for line in text.splitlines() if line.startswith("{")]
-        for r in found if isinstance(found, list) else [found]:
-            key = (r["mesh"].split("@")[0], float(r.get("poisson", 0.3)))
-            by.setdefault(key, {}).update(r)  # a drop-only and a press-only row of one mesh merge
+    for r in _file_rows(paths):
+        key = (r["mesh"].split("@")[0], float(r.get("poisson", 0.3)))
+        by.setdefault(key, {}).update(r)  # a drop-only and a press-only row of one mesh merge
     names = sorted({k[0] for k in by if (k[0], nu_a) in by and (k[0], nu_b) in by})
 
     def drop(r):
@@ -173,17 +167,21 @@ def render_pair(paths: list[str], pair: str) -> str:
 
 def read_rows(paths: list[str]) -> list[dict]:
     """Rows from ``--json`` files or from the logs (one JSON row per line), later duplicates win."""
-    rows: dict[str, dict] = {}
+    rows = {r["mesh"]: r for r in _file_rows(paths)}
+    return [rows[k] for k in sorted(rows)]
+
+
+def _file_rows(paths: list[str]) -> list[dict]:
+    """Every row of ``--json`` files (a list or one row) or logs (one JSON row per line), in file order."""
+    out: list[dict] = []
     for p in paths:
         text = Path(p).read_text()
         try:
             found = json.loads(text)
         except json.JSONDecodeError:
             found = [json.loads(line) for line in text.splitlines() if line.startswith("{")]
-        if isinstance(found, dict):
-            found = [found]
-        rows.update({r["mesh"]: r for r in found})
-    return [rows[k] for k in sorted(rows)]
+        out.extend(found if isinstance(found, list) else [found])
+    return out
 
 
 def main() -> int:
