@@ -28,6 +28,9 @@ import warp as wp
 from ._warp import init_warp
 from .features import ReleasableRows
 
+# no adjoint code: nothing here is differentiated by Warp (as every module under kernels/); less to compile
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.kernel
 def _closest_face_kernel(mesh: wp.uint64, q: wp.array(dtype=wp.vec3), max_dist: float,
