@@ -165,7 +165,7 @@ def writer_pool_kind() -> str:
 
 def _writer_init() -> None:
     """A writer process: host work only (no GPU context), the export modules imported before the first body."""
-    os.environ["CUDA_VISIBLE_DEVICES"] = ""
+    os.environ["CUDA_VISIBLE_DEVICES"] = ""  # before anything in this process could initialise CUDA
     import mujoco  # noqa: F401
     from PIL import ImageDraw  # noqa: F401
 
@@ -180,10 +180,11 @@ def _writer_pool(writers: int, kind: str):
 
         pool = ProcessPoolExecutor(max_workers=writers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_writer_init)
-        # one BLAS/OpenMP thread per writer: the environment is read when a child starts (inside submit)
-        limits = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
-        saved = {k: os.environ.get(k) for k in limits}
-        os.environ.update(limits)
+        # one BLAS/OpenMP thread per writer: a child reads the environment when it starts (inside submit);
+        # called before any other thread of this process starts (nothing else reads the environment meanwhile)
+        child_env = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+        saved = {k: os.environ.get(k) for k in child_env}
+        os.environ.update(child_env)
         try:
             for _ in range(writers):  # start the workers now: they import while the model samples
                 pool.submit(int)
@@ -305,10 +306,10 @@ def run(args: argparse.Namespace) -> int:
     steps = args.steps if args.sampler != "ddpm" else 1000
     summary = {"categories": {}, "sampler": args.sampler, "steps": steps,
                "seed": seed, "device": device}
+    writers = default_writers() if opts is not None and args.n > 1 else 0
+    pool = _writer_pool(writers, writer_pool_kind()) if writers else None  # before the prefetch thread starts
     # the meshing/export modules import on the other core while the model samples
     prefetch = prefetch_modules() if opts is not None else None
-    writers = default_writers() if opts is not None and args.n > 1 else 0
-    pool = _writer_pool(writers, writer_pool_kind()) if writers else None
     try:
         return _generate_categories(args, cats, outdir, opts, seed, device, summary, prefetch, writers, pool)
     finally:
