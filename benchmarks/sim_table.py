@@ -10,8 +10,9 @@ height, < 2 % into the floor, no tet inverted). ms/step is the drop's wall time 
 what to compare on a shared machine).
 
 ``--peer N``: for the first N meshes, also fTetWild's tets (benchmarks/peers.py, ideal edge length
-searched for the same tet budget) through the same scene (same material, contact rule and time step
-as ours), with the two drops timed alternately in one process.
+searched until its prepared tet count is within 5 % of our body's, at most 8 runs) through the same
+scene (same material, contact rule and time step as ours), with the two drops timed alternately in one
+process.
 
 ``--material-model svk,snh`` (session 6): the same body (meshed once) dropped and pressed with each
 material model in turn (Saint Venant-Kirchhoff, MJCF's own; Stable Neo-Hookean, carried out by
@@ -41,8 +42,12 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 
-def ftetwild_tets(path: str, size: float, target: int, tries: int = 4):
+def ftetwild_tets(path: str, size: float, target: int, tries: int = 4, tolerance: float = 0.1):
     """fTetWild tets of the surface at ``path`` scaled to longest side ``size`` [m], near ``target`` tets.
+
+    The ideal edge length is searched (``tries`` runs at most) until the tets left after the sim preparation
+    (what the scene gets) are within ``tolerance`` of ``target``; the closest run is kept. fTetWild's count is
+    not monotonic in the edge length (its optimisation coarsens), so a step that undershoots is damped.
 
     Returns:
         ``(points (V,3) float64 [m], tets (T,4) int)`` after the same sim preparation as ours.
@@ -50,6 +55,7 @@ def ftetwild_tets(path: str, size: float, target: int, tries: int = 4):
     import numpy as np
     from peers import run_ftetwild
 
+    from nvmg_warp.mesh import signed_volumes
     from nvmg_warp.surface import load_surface
     from nvmg_warp.topology import prepare_sim_mesh
 
@@ -64,19 +70,21 @@ def ftetwild_tets(path: str, size: float, target: int, tries: int = 4):
     best = None
     for _ in range(tries):
         out = run_ftetwild(v, f, frac, _A())
-        n = len(out["tets"])
-        if best is None or abs(n - target) < abs(len(best["tets"]) - target):
-            best = out
-        if abs(n - target) <= 0.1 * target or n == 0:
+        pts, tets = np.asarray(out["points"], dtype=np.float64), np.asarray(out["tets"], dtype=np.int64)
+        if len(tets) == 0:
             break
-        frac *= (n / target) ** (1.0 / 3.0)
-    from nvmg_warp.mesh import signed_volumes
-
-    pts, tets = np.asarray(best["points"], dtype=np.float64), np.asarray(best["tets"], dtype=np.int64)
-    if signed_volumes(pts, tets).sum() < 0:  # fTetWild orients its tets the other way
-        tets = tets[:, [1, 0, 2, 3]]
-    mesh, _ = prepare_sim_mesh(pts, tets)
-    return mesh.points, mesh.tets
+        if signed_volumes(pts, tets).sum() < 0:  # fTetWild orients its tets the other way
+            tets = tets[:, [1, 0, 2, 3]]
+        mesh, _ = prepare_sim_mesh(pts, tets)
+        n = len(mesh.tets)
+        if best is None or abs(n - target) < abs(len(best.tets) - target):
+            best = mesh
+        if abs(n - target) <= tolerance * target:
+            break
+        frac *= (n / target) ** (1.0 / 3.0) * (0.97 if n < target else 1.0)
+    if best is None:
+        raise RuntimeError(f"fTetWild gave no tets for {path}")
+    return best.points, best.tets
 
 
 def time_drop(points, tets, material, steps: int) -> dict:
@@ -261,7 +269,8 @@ def main() -> int:
             peer = None
             if i < args.peer * len(variants) and first:
                 try:
-                    pp, pt = ftetwild_tets(path, args.size, args.target_tets)
+                    # at our body's tet count (time per step is linear in it), within 5 %
+                    pp, pt = ftetwild_tets(path, args.size, body.tet_count, tries=8, tolerance=0.05)
                     peer = (pp, pt)
                     row["peer_tets"] = int(len(pt))
                 except Exception as exc:  # noqa: BLE001 - the peer may fail on a mesh

@@ -30,10 +30,15 @@ Where the time goes inside MuJoCo (not timed here): ``perf record -F 1999 python
 On a quiet machine without this package (e.g. the device machine, mujoco wheels only): write the
 scenes here with ``--write-xml DIR --label NAME`` (any number of bodies into one folder), then time
 them there with ``--xml-dir DIR`` (needs only mujoco and numpy; every file of the folder, alternated).
+``--peer`` (with ``--write-xml``) also writes fTetWild's tets of the same mesh at our tet count (within 3 %),
+so that ``--xml-dir`` times ours and the peer's alike; ``--xml-dir`` with another MuJoCo install compares
+MuJoCo versions on the very same files (session 10: 4.1.0 against 4.2.0, docs/session10_sim.md).
 
 Run:
     python benchmarks/step_time.py --mesh cad_cube --corpus ~/.cache/nvmg_warp/corpus --steps 1000 \
         --variants base,tol5,newton,passive,nocontact
+    python benchmarks/step_time.py --mesh cad_cube --variants base --peer --write-xml XML   # then:
+    OMP_NUM_THREADS=1 python benchmarks/step_time.py --xml-dir XML --steps 1000 --repeat 2
 """
 
 from __future__ import annotations
@@ -161,17 +166,23 @@ def run(xml: str, steps: int, *, timers: bool = False) -> dict:
     return out
 
 
+def mesh_path(args) -> str:
+    """``--mesh`` as a file: a corpus stem resolved in ``--corpus``, or the path itself."""
+    src = args.mesh
+    if args.corpus and not os.path.exists(src):
+        cand = [p for p in Path(args.corpus).glob(f"{src}.*")]
+        if cand:
+            src = str(cand[0])
+    return src
+
+
 def load_body(args):
     if args.npz:
         z = np.load(args.npz)
         return np.asarray(z["points"], dtype=np.float64), np.asarray(z["tets"])
     from nvmg_warp.pipeline import generate_sim_body
 
-    src = args.mesh
-    if args.corpus and not os.path.exists(src):
-        cand = [p for p in Path(args.corpus).glob(f"{src}.*")]
-        if cand:
-            src = str(cand[0])
+    src = mesh_path(args)
     if src == "cube":
         import trimesh
 
@@ -194,6 +205,9 @@ def main() -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--write-xml", default=None, help="write the variants' scenes into this folder and stop")
     ap.add_argument("--label", default=None, help="file name prefix for --write-xml (default: the mesh)")
+    ap.add_argument("--peer", action="store_true",
+                    help="with --write-xml: also fTetWild's tets of --mesh at our tet count (within 3 %%), as "
+                         "LABEL-ftetwild__VARIANT.xml")
     ap.add_argument("--xml-dir", default=None, help="time every LABEL__VARIANT.xml of this folder")
     args = ap.parse_args()
 
@@ -207,11 +221,22 @@ def main() -> int:
     if bad:
         raise SystemExit(f"unknown variants {bad}; choose from {VARIANTS}")
     xmls = {v: scene_xml(points, tets, v, dof=args.dof) for v in variants}
+    if args.peer and not args.write_xml:
+        raise SystemExit("--peer writes scenes: give --write-xml DIR, then time them with --xml-dir DIR")
     if args.write_xml:
         out = Path(args.write_xml)
         out.mkdir(parents=True, exist_ok=True)
-        for v, x in xmls.items():
-            (out / f"{args.label or Path(args.mesh).stem}__{v}.xml").write_text(x)
+        label = args.label or Path(args.mesh).stem
+        scenes = {label: xmls}
+        if args.peer:  # the same shape, scale and scene through fTetWild (benchmarks/peers.py)
+            from sim_table import ftetwild_tets
+
+            pp, pt = ftetwild_tets(mesh_path(args), args.size, len(tets), tries=10, tolerance=0.03)
+            print(f"fTetWild: {len(pt)} tets (ours {len(tets)})")
+            scenes[f"{label}-ftetwild"] = {v: scene_xml(pp, pt, v, dof=args.dof) for v in variants}
+        for name, per_variant in scenes.items():
+            for v, x in per_variant.items():
+                (out / f"{name}__{v}.xml").write_text(x)
         return 0
     res: dict[str, list[dict]] = {v: [] for v in variants}
     timers = run(xmls[variants[0]], args.steps, timers=True)
