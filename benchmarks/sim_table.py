@@ -87,6 +87,28 @@ def ftetwild_tets(path: str, size: float, target: int, tries: int = 4, tolerance
     return best.points, best.tets
 
 
+def peer_tets(path: str, size: float, target: int, timeout: float = 0.0):
+    """:func:`ftetwild_tets` at ``target`` (8 runs, 5 %), in a spawned process given up after ``timeout`` s (0: none).
+
+    fTetWild takes minutes on some meshes (session 3: two over 500 s); the row then records the timeout.
+    """
+    if timeout <= 0:
+        return ftetwild_tets(path, size, target, tries=8, tolerance=0.05)
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import TimeoutError as FutureTimeout
+
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        return pool.submit(ftetwild_tets, path, size, target, 8, 0.05).result(timeout=timeout)
+    except FutureTimeout:
+        raise TimeoutError(f"fTetWild over {timeout:g} s") from None
+    finally:
+        for proc in list(getattr(pool, "_processes", {}).values()):  # a timed-out run is killed, not awaited
+            proc.kill()
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
 def time_drop(points, tets, material, steps: int) -> dict:
     """Drop scene of the given tets (our scene builder), ``steps`` steps: ms/step, stability."""
     from nvmg_warp.export.mujoco_check import check_in_mujoco
@@ -202,6 +224,8 @@ def main() -> int:
     ap.add_argument("--start", type=int, default=0)
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--peer", type=int, default=0, help="fTetWild beside ours for the first N meshes")
+    ap.add_argument("--peer-timeout", type=float, default=0.0,
+                    help="give fTetWild's tet-count search up after this many seconds a mesh (0: never)")
     ap.add_argument("--dev", action="store_true", help="also the 15 pybullet dev meshes")
     ap.add_argument("--material-model", default=None,
                     help="comma-separated svk, snh: each on the same body (default: FlexMaterial's)")
@@ -270,7 +294,7 @@ def main() -> int:
             if i < args.peer * len(variants) and first:
                 try:
                     # at our body's tet count (time per step is linear in it), within 5 %
-                    pp, pt = ftetwild_tets(path, args.size, body.tet_count, tries=8, tolerance=0.05)
+                    pp, pt = peer_tets(path, args.size, body.tet_count, args.peer_timeout)
                     peer = (pp, pt)
                     row["peer_tets"] = int(len(pt))
                 except Exception as exc:  # noqa: BLE001 - the peer may fail on a mesh

@@ -510,7 +510,7 @@ class _FixedTargets:
 def ls_stage(template: Template, result, vertices, faces, *, config, device=None, seed: int = 0, callback=None,
              rounds: int = 2, steps: int = 0, release: int = 1, prefilter: bool = False,
              tri_ar_rise: float | None = 0.03, tri_ar_limit: float = 1.5, snap_max_aspect: float | None = None,
-             snap_min_dihedral: float | None = None, **ls_args):
+             snap_min_dihedral: float | None = None, clamp_box: bool | None = None, **ls_args):
     """Move the surface vertices to their least-squares places against the input (:mod:`nvmg_warp.lsfit`).
 
     Each of ``rounds`` rounds solves :meth:`nvmg_warp.lsfit.LSFit.solve` at the current surface and runs
@@ -522,7 +522,10 @@ def ls_stage(template: Template, result, vertices, faces, *, config, device=None
     ``release`` times), then without its steps; a round that still does is dropped (the stage stops), and
     so is one that leaves the mean aspect ratio of the surface triangles above both ``tri_ar_limit`` and
     ``1 + tri_ar_rise`` times its value before the stage (None: no limit); ``prefilter`` holds the
-    vertices of triangles that would cross at the targets before the snap.
+    vertices of triangles that would cross at the targets before the snap.  ``clamp_box`` (None:
+    :data:`LS_CLAMP_BOX`) keeps the targets inside the input's axis-aligned bounding box: the least-squares
+    place of a vertex next to a rounded corner overshoots past the input's extreme planes, which leaves a
+    flat base resting on a few poking vertices instead of its whole face (session 10, docs/session10_sim.md).
 
     Returns:
         ``(DeformResult, self_intersecting_pairs (k, 2) int64)``: ``result`` with the new points (its history
@@ -551,8 +554,11 @@ def ls_stage(template: Template, result, vertices, faces, *, config, device=None
     tri0 = tri_aspect_ratio(pts, template.surface_faces).mean() if tri_ar_rise is not None else 0.0
     si = kept = None
     seconds = snap_seconds = 0.0
+    box = (np.min(vertices, axis=0), np.max(vertices, axis=0))
     for _ in range(int(rounds)):
         tg = _FixedTargets(ls.solve(pts[sv], fr))
+        if LS_CLAMP_BOX if clamp_box is None else clamp_box:
+            np.clip(tg.targets, box[0], box[1], out=tg.targets)
         if prefilter:
             # triangles that would cross at the targets: their vertices (and ring) stay (the snap would find
             # them after moving, and move again without them: one self-intersection test instead of two)
@@ -598,6 +604,8 @@ def ls_stage(template: Template, result, vertices, faces, *, config, device=None
 #: Least-squares stage of :func:`fit_surface` after the QEF stage (``None``: off); keyword arguments of
 #: :func:`ls_stage`.
 LS_STAGE: dict | None = {"rounds": 2, "iterations": 1}
+#: Default of :func:`ls_stage`'s ``clamp_box``.
+LS_CLAMP_BOX: bool = True
 
 
 #: QEF stage of :func:`fit_surface` (``None``: off); keyword arguments of :func:`qef_stage`.

@@ -114,3 +114,27 @@ def test_auto_trim_only_where_the_fit_bridges_a_groove(sphere_fits):
     assert cp < 0.3 * cu, (cu, cp)  # the slot is cut, not bridged
     with pytest.raises(ValueError):
         fit_surface(grid, bv, bf, config=fit_config(), device="cpu", trim="sometimes")
+
+
+def test_ls_targets_stay_in_the_input_box_so_a_flat_base_stays_flat():
+    """The least-squares place of a vertex next to a rounded rim overshoots past the input's extreme planes;
+    the stage clamps its targets to the input's bounding box (targets.LS_CLAMP_BOX), so a cylinder's base
+    comes out flat (no vertex below it: a body resting on its base touches the floor at the whole face).
+    Without the clamp the same fit pokes vertices out of the box."""
+    import trimesh
+
+    from nvmg_warp.targets import LS_STAGE, fit_config, fit_surface
+    from nvmg_warp.voxelize import voxelize_mesh
+
+    m = trimesh.creation.cylinder(radius=0.5, height=1.2, sections=48)
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    grid = voxelize_mesh(v, f, 12, device="cpu")
+    lo, hi = v.min(0), v.max(0)
+    out = {}
+    for clamp in (True, False):
+        t, r, si, _ = fit_surface(grid, v, f, config=fit_config(), device="cpu", trim=False,
+                                  ls={**LS_STAGE, "clamp_box": clamp})
+        assert r.min_det_ratio > 0 and len(si) == 0
+        out[clamp] = float(np.maximum(lo - r.points, r.points - hi).max())
+    assert out[True] <= 1e-6 * np.ptp(v, axis=0).max(), out
+    assert out[False] > 1e-4 * np.ptp(v, axis=0).max(), out
