@@ -185,11 +185,15 @@ def _integral(a: np.ndarray) -> np.ndarray:
 
 
 def _box_sum(s: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Sum over voxels ``lo <= i < hi`` (per row, (T, 3) int64, clipped) from the integral image ``s``."""
+    """Sum over voxels ``lo <= i < hi`` (per row, (T, 3) int64, clipped) from the integral image ``s``.
+
+    Returns:
+        (T,) of ``s``'s dtype (int64 counts or float64 moments).
+    """
     n = np.array(s.shape) - 1
     lo = np.clip(lo, 0, n)
     hi = np.clip(hi, lo, n)
-    out = np.zeros(len(lo), dtype=np.int64)
+    out = np.zeros(len(lo), dtype=s.dtype)
     for dx in (0, 1):
         for dy in (0, 1):
             for dz in (0, 1):
@@ -369,7 +373,7 @@ def _plane_rms(moments, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
     0 where fewer than 3 samples fall in the box (nothing to resolve there).
     """
-    m = [_box_sum_f(s, lo, hi) for s in moments]
+    m = [_box_sum(s, lo, hi) for s in moments]
     n = m[0]
     ok = n >= 3
     out = np.zeros(len(n))
@@ -384,21 +388,6 @@ def _plane_rms(moments, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     c[:, 1, 2] = c[:, 2, 1] = m[9][ok] / nn
     c -= mu[:, :, None] * mu[:, None, :]
     out[ok] = np.sqrt(np.maximum(np.linalg.eigvalsh(c)[:, 0], 0.0))
-    return out
-
-
-def _box_sum_f(s: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    n = np.array(s.shape) - 1
-    lo = np.clip(lo, 0, n)
-    hi = np.clip(hi, lo, n)
-    out = np.zeros(len(lo))
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                x = np.where(dx, hi[:, 0], lo[:, 0])
-                y = np.where(dy, hi[:, 1], lo[:, 1])
-                z = np.where(dz, hi[:, 2], lo[:, 2])
-                out += (1 if (3 - dx - dy - dz) % 2 == 0 else -1) * s[x, y, z]
     return out
 
 
