@@ -48,3 +48,11 @@ def test_bad_input_raises_nvmg_error():
         generate_shape("chair", -1)
     assert resolve_categories("all") == list(CATEGORIES)
     assert resolve_categories("lamp, chair,lamp") == ["lamp", "chair"]
+
+
+@pytest.mark.parametrize("seed", [1268, 2227])
+def test_a_lamp_shade_thinner_than_its_wall_is_a_solid_cap(seed):
+    """These lamp seeds draw an arm dome shade whose radius is under its wall thickness; Manifold refused the
+    hollowing sphere of radius <= 0 and the whole dataset build stopped. They now give one closed solid."""
+    mesh = generate_shape("lamp", seed)
+    assert mesh.is_watertight and mesh.body_count == 1 and mesh.volume > 0

@@ -589,9 +589,13 @@ def _shade(c: _Ctx, apex: np.ndarray, axis: np.ndarray, radius: float, length: f
     if kind == "dome":
         center = apex + radius * axis
         cut = cylinder(center, center + 3 * radius * axis, 3 * radius)
-        shell = subtract(
-            sphere(center, radius, segments=28), [sphere(center, radius - wall, segments=28), cut]
-        )
+        holes = [cut]
+        # a small arm shade can be thinner than its wall (lamp seeds 1268, 2227): it stays a solid cap
+        # rather than asking Manifold for a sphere of radius <= 0; no draw of c here, so other seeds keep
+        # their shapes
+        if radius - wall > 0.25 * radius:
+            holes.insert(0, sphere(center, radius - wall, segments=28))
+        shell = subtract(sphere(center, radius, segments=28), holes)
         return [shell, joint]
     end = apex + length * axis
     r_top = radius * (c.u(0.3, 0.8) if kind in ("cone", "bell") else 1.0)
