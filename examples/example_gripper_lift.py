@@ -64,7 +64,8 @@ class Example:
         self.height = float(ext[2])
         weight = self.body.mass * 9.81
         # Newton, not CG: the grasp's ~80 hard contacts (solimp 0.9999) take CG 200-1800 iterations a
-        # step and Newton 4, for half the time per step (measured at 1600 tets, 23 vs 12 ms CPU)
+        # step and Newton 4 (MuJoCo 4.1.0, 1600 tets: 23 vs 12 ms CPU a step). On 4.2.0 the gap is small:
+        # 1522 tets, the whole 2 s hold, one core: Newton 4.97 ms, CG 5.10 ms, both pass test_final
         scene = Scene("gripper_lift", options=SceneOptions(solver="Newton"))
         self.soft = scene.add_soft(self.body, name="bunny", pos=(0.0, 0.0, 0.0))
         # fingers close along x (the bunny's narrow side), 1 cm clear of it on each side when open;
