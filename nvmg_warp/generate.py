@@ -172,6 +172,7 @@ def generate_voxels(
     device: str = "cpu",
     weights: str | os.PathLike | None = None,
     guidance: float = 1.0,
+    guidance_calls: int | None = None,
     batch_size: int = 16,
     clean: bool = True,
     eta: float = 1.0,
@@ -194,6 +195,8 @@ def generate_voxels(
         device: Torch device ("cpu", "cuda", "cuda:0").
         weights: Checkpoint path; default the shipped weights.
         guidance: Classifier-free guidance scale (1 = plain class-conditional).
+        guidance_calls: "dpm" only: guidance on the first this many of the ``steps`` calls (the noisiest),
+            none after; None: on all. Costs ``steps + guidance_calls`` network calls instead of ``2 * steps``.
         batch_size: Grids denoised together.
         clean: Keep only the largest 26-connected component of each grid (sim meshes need one body).
         eta: DDIM stochasticity: 1 (default) re-injects noise like DDPM, 0 is deterministic DDIM.
@@ -229,6 +232,9 @@ def generate_voxels(
         raise ConfigError(f"unknown category {category!r}; this model knows {', '.join(classes)}")
     if sampler != "ddpm" and not 1 <= steps <= diffusion.timesteps:
         raise ConfigError(f"steps must be in [1, {diffusion.timesteps}], got {steps}")
+    if guidance_calls is not None and (sampler != "dpm" or not 0 <= int(guidance_calls) <= steps):
+        raise ConfigError(f"guidance_calls needs sampler 'dpm' and 0..steps ({steps}), got {guidance_calls!r} "
+                          f"with {sampler!r}")
     r = int(config["resolution"])
     label = classes.index(category)
     class_count = int(config["model"].get("class_count", 0))
@@ -248,7 +254,7 @@ def generate_voxels(
         kw = {"y": y, "generator": gens, "device": device, "guidance": guidance, "class_count": class_count,
               "prior_mean": mean}
         if sampler == "dpm":
-            x = diffusion.dpm_sample(net, shape, steps=steps, **kw)
+            x = diffusion.dpm_sample(net, shape, steps=steps, guidance_calls=guidance_calls, **kw)
         elif sampler == "ddim":
             x = diffusion.ddim_sample(net, shape, steps=steps, eta=eta, **kw)
         else:

@@ -30,6 +30,8 @@ SETTINGS = {
     "dpm15_g1.5": {"sampler": "dpm", "steps": 15, "guidance": 1.5},
     "dpm15_g2": {"sampler": "dpm", "steps": 15, "guidance": 2.0},
     "dpm15_g3": {"sampler": "dpm", "steps": 15, "guidance": 3.0},
+    "dpm15_g2_k5": {"sampler": "dpm", "steps": 15, "guidance": 2.0, "guidance_calls": 5},  # the first 5 calls only
+    "dpm15_g3_k5": {"sampler": "dpm", "steps": 15, "guidance": 3.0, "guidance_calls": 5},
     "dpm25_g2": {"sampler": "dpm", "steps": 25, "guidance": 2.0},
     "dpm10": {"sampler": "dpm", "steps": 10},
     "dpm10_g2": {"sampler": "dpm", "steps": 10, "guidance": 2.0},

@@ -259,6 +259,9 @@ STUDY = {
     "dpm15_prior": {"sampler": "dpm", "steps": 15, "prior": True},
     "dpm20_prior": {"sampler": "dpm", "steps": 20, "prior": True},
     "dpm15_prior_g2": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 2.0},
+    # guidance on the noisiest calls only (the layout of the shape), 20 network calls instead of 30
+    "dpm15_prior_g2_k5": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 2.0, "guidance_calls": 5},
+    "dpm15_prior_g3_k5": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 3.0, "guidance_calls": 5},
 }
 DDPM_STUDY = {"ddpm1000": {"sampler": "ddpm", "prior": False}, "ddpm1000_prior": {"sampler": "ddpm", "prior": True}}
 

@@ -267,3 +267,31 @@ def test_redraws_get_new_noise():
     old = torch.Generator().manual_seed(3 * 1_000_003 + 7)
     assert torch.equal(first[0], torch.randn(8, generator=old))
     assert not torch.equal(torch.randn(8, generator=sample_generator(3, 8, 1)), first[1])
+
+
+def test_dpm_guidance_interval_guides_only_the_first_calls():
+    """guidance_calls=k: the first k calls are guided (2 model calls each), the rest plain; k = steps is full
+    guidance, k = 0 none, and a k out of range is refused."""
+    d = GaussianDiffusion()
+    m = _tiny()
+    calls = []
+
+    def net(x, t, y):  # a denoiser whose answer depends on the label (a fresh tiny UNet's barely does)
+        calls.append(int(y[0]))
+        return m(x, t, y) + 0.1 * y.float().view(-1, 1, 1, 1, 1)
+
+    g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    kw = {"y": torch.tensor([1]), "class_count": 2, "guidance": 3.0, "clip": False}
+
+    def run(k=None, **extra):
+        return d.dpm_sample(net, (1, 1, 8, 8, 8), steps=4, generator=g(), **dict(kw, **extra), guidance_calls=k)
+
+    full, none = run(), run(guidance=1.0)
+    torch.testing.assert_close(run(4), full)
+    torch.testing.assert_close(run(0), none)
+    calls.clear()
+    part = run(2)
+    assert calls == [1, 2, 1, 2, 1, 1]  # conditional + "no class" on the first two calls only
+    assert not torch.allclose(part, full) and not torch.allclose(part, none)
+    with pytest.raises(ValueError, match="guidance_calls"):
+        run(5)

@@ -179,3 +179,9 @@ def test_generate_voxels_shapes_and_seed(ckpt):
         generate_voxels("spaceship", 1, weights=ckpt)
     with pytest.raises(ConfigError, match="sampler"):
         generate_voxels("box", 1, sampler="euler", weights=ckpt)
+    with pytest.raises(ConfigError, match="guidance_calls"):
+        generate_voxels("box", 1, sampler="ddim", guidance=2.0, guidance_calls=2, weights=ckpt)
+    with pytest.raises(ConfigError, match="guidance_calls"):
+        generate_voxels("box", 1, steps=3, guidance=2.0, guidance_calls=4, weights=ckpt)
+    g = generate_voxels("box", 1, steps=3, seed=4, guidance=2.0, guidance_calls=1, weights=ckpt, redraw=False)
+    assert g.shape == (1, 32, 32, 32)

@@ -328,6 +328,7 @@ class GaussianDiffusion:
         class_count: int = 0,
         callback: Callable[[int, int], None] | None = None,
         prior_mean: torch.Tensor | None = None,
+        guidance_calls: int | None = None,
     ) -> torch.Tensor:
         """DPM-Solver++(2M): ``steps`` network calls from ``t = T-1`` to the clean data, deterministic.
 
@@ -350,12 +351,17 @@ class GaussianDiffusion:
             class_count: Number of classes, for guidance.
             callback: Called as ``callback(step_done, step_total)``.
             prior_mean: Data mean for the start noise (see :meth:`start_noise`), or None.
+            guidance_calls: Apply ``guidance`` on the first this many calls only (the noisiest steps, where
+                the layout of the shape is decided), plain conditional after: ``steps + guidance_calls``
+                network calls instead of ``2 * steps``. None: on every call.
 
         Returns:
             Samples, shape ``shape``, float32 on ``device``, in [-1, 1] when ``clip``.
         """
         if not 1 <= steps <= self.timesteps:
             raise ValueError(f"steps must be in [1, {self.timesteps}], got {steps}")
+        if guidance_calls is not None and not 0 <= int(guidance_calls) <= steps:
+            raise ValueError(f"guidance_calls must be in [0, steps={steps}], got {guidance_calls}")
         if y is not None:
             y = y.to(device)
         ts = self.dpm_timesteps(steps)  # T-1 ... 0, the last call at t = 0
@@ -366,7 +372,8 @@ class GaussianDiffusion:
         x = self.start_noise(shape, generator, device, prior_mean)
         prev = None
         for i in range(len(ts)):
-            eps = self._eps(model, x, ts[i], y, guidance, class_count)
+            g = guidance if guidance_calls is None or i < int(guidance_calls) else 1.0
+            eps = self._eps(model, x, ts[i], y, g, class_count)
             d = (x - sigma[i] * eps) / alpha[i]
             if clip:
                 d = d.clamp(-1.0, 1.0)
