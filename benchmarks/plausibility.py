@@ -104,15 +104,23 @@ def check_grid_file(path) -> int:
     """Plausibility of grids made elsewhere: one row per setting, the plausible count per class."""
     from nvmg_warp.generate import is_plausible
 
+    def count(packed):
+        grids = np.unpackbits(packed, axis=1)[:, :32 ** 3].reshape(-1, 32, 32, 32).astype(bool)
+        return sum(bool(is_plausible(g)) for g in grids), len(grids)
+
     with np.load(path) as z:
         keys = sorted(z.files)
         rows: dict = {}
+        # scripts/train_diffusion_device.py's study_grids.npz: one array per setting, the classes in the
+        # order of its "classes" array, the same count each
+        classes = [str(c) for c in z["classes"]] if "classes" in z.files else None
         for k in keys:
-            setting, cat = k.split("/")
-            packed = z[k]
-            grids = np.unpackbits(packed, axis=1)[:, :32 ** 3].reshape(-1, 32, 32, 32).astype(bool)
-            ok = sum(bool(is_plausible(g)) for g in grids)
-            rows.setdefault(setting, {})[cat] = (ok, len(grids))
+            if "/" in k:
+                setting, cat = k.split("/")
+                rows.setdefault(setting, {})[cat] = count(z[k])
+            elif classes is not None and k not in ("classes", "resolution"):
+                parts = np.split(z[k], len(classes))
+                rows[k] = {c: count(part) for c, part in zip(classes, parts)}
     cats = list(next(iter(rows.values())))
     print("| setting | " + " | ".join(cats) + " | all |")
     print("|---|" + "---|" * (len(cats) + 1))
