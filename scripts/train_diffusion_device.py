@@ -262,6 +262,8 @@ STUDY = {
     # guidance on the noisiest calls only (the layout of the shape), 20 network calls instead of 30
     "dpm15_prior_g2_k5": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 2.0, "guidance_calls": 5},
     "dpm15_prior_g3_k5": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 3.0, "guidance_calls": 5},
+    "dpm15_prior_g4_k5": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 4.0, "guidance_calls": 5},
+    "dpm15_prior_g3_k8": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 3.0, "guidance_calls": 8},
 }
 DDPM_STUDY = {"ddpm1000": {"sampler": "ddpm", "prior": False}, "ddpm1000_prior": {"sampler": "ddpm", "prior": True}}
 
