@@ -62,6 +62,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                              "avoids solid blocks and noise cubes)")
     parser.add_argument("--guidance", type=float, default=1.0,
                         help="classifier-free guidance scale (default 1 = plain class-conditional)")
+    parser.add_argument("--guidance-calls", type=int_in(0, 1000), default=None,
+                        help="dpm only: apply --guidance on the first K network calls only (the noisiest; "
+                             "K + steps calls instead of 2 x steps); default: on every call")
     parser.add_argument("--eta", type=float, default=1.0,
                         help="ddim only: noise re-injection, 1 (default) or 0 (deterministic DDIM)")
     parser.add_argument("--no-redraw", action="store_true",
@@ -336,7 +339,8 @@ def _generate_categories(args, cats, outdir, opts, seed, device, summary, prefet
                 bar.refresh()
 
         grids = generate_voxels(cat, args.n, steps=args.steps, sampler=args.sampler, seed=seed,
-                                device=device, weights=args.weights, guidance=args.guidance, eta=args.eta,
+                                device=device, weights=args.weights, guidance=args.guidance,
+                                guidance_calls=args.guidance_calls, eta=args.eta,
                                 redraw=not args.no_redraw, prior=not args.no_prior,
                                 batch_size=args.batch_size, clean=not args.no_clean, callback=progress)
         if bar is not None:
