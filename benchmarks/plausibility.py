@@ -42,8 +42,11 @@ def main(argv=None) -> int:
     ap.add_argument("--sampler", default=DEFAULT_SAMPLER)
     ap.add_argument("--steps", type=int, default=DEFAULT_STEPS)
     ap.add_argument("--no-prior", action="store_true", help="start from plain noise (for comparison)")
-    ap.add_argument("--guidance", type=float, default=1.0,
-                    help="classifier-free guidance scale (1: plain class-conditional, generate's default)")
+    ap.add_argument("--guidance", type=float, default=None,
+                    help="classifier-free guidance scale (1: plain class-conditional; default: generate's, "
+                         "3 on the first 5 dpm calls)")
+    ap.add_argument("--guidance-calls", type=int, default=None,
+                    help="dpm: guidance on the first K calls only (default: generate's)")
     ap.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
     ap.add_argument("--grids", default=None,
                     help="check grids sampled elsewhere instead of sampling: an .npz of packed grids named "
@@ -67,7 +70,8 @@ def main(argv=None) -> int:
         c0, w0 = time.process_time(), time.perf_counter()
         grids = generate_voxels(cat, a.n, sampler=a.sampler, steps=a.steps, seed=a.seed, device=a.device,
                                 weights=a.weights, redraw=False, clean=False, prior=not a.no_prior,
-                                batch_size=a.batch_size, guidance=a.guidance)
+                                batch_size=a.batch_size, guidance=a.guidance,
+                                guidance_calls=a.guidance_calls)
         cpu, wall = time.process_time() - c0, time.perf_counter() - w0
         measures = [grid_plausibility(g) for g in grids]
         ok = [bool(is_plausible(g)) for g in grids]
@@ -90,7 +94,7 @@ def main(argv=None) -> int:
         out = Path(a.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         settings = {"sampler": a.sampler, "steps": a.steps, "prior": not a.no_prior, "seed": a.seed,
-                    "guidance": a.guidance,
+                    "guidance": a.guidance, "guidance_calls": a.guidance_calls,
                     "device": a.device, "weights": a.weights or "shipped", "threads": torch.get_num_threads(),
                     "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
                     "load_average": os.getloadavg()}

@@ -25,6 +25,12 @@ SAMPLERS = ("dpm", "ddim", "ddpm")
 #: (+7.5; CD +4) (``docs/session7_gen``), so the two thirds of the network calls are not taken by default.
 DEFAULT_SAMPLER = "dpm"
 DEFAULT_STEPS = 15
+#: Default classifier-free guidance of the "dpm" sampler, applied on its first DEFAULT_GUIDANCE_CALLS calls only
+#: (the noisiest, where a shape's layout is decided): 20 network calls instead of 15. Session 11, n = 500 per
+#: class on an H200, no redraws: 95.3 % of the grids plausible unguided, 98.2 % so (full guidance 2 on all 15
+#: calls: 97.7 %); ``docs/session11_gen.md``. Other samplers default to no guidance.
+DEFAULT_GUIDANCE = 3.0
+DEFAULT_GUIDANCE_CALLS = 5
 #: Grid size returned by :func:`generate_voxels` (models trained coarser are upsampled to it).
 OUTPUT_RESOLUTION = 32
 
@@ -171,7 +177,7 @@ def generate_voxels(
     seed: int = 0,
     device: str = "cpu",
     weights: str | os.PathLike | None = None,
-    guidance: float = 1.0,
+    guidance: float | None = None,
     guidance_calls: int | None = None,
     batch_size: int = 16,
     clean: bool = True,
@@ -194,9 +200,12 @@ def generate_voxels(
         seed: Random seed.
         device: Torch device ("cpu", "cuda", "cuda:0").
         weights: Checkpoint path; default the shipped weights.
-        guidance: Classifier-free guidance scale (1 = plain class-conditional).
+        guidance: Classifier-free guidance scale (1 = plain class-conditional). None: for "dpm"
+            :data:`DEFAULT_GUIDANCE` on the first ``min(DEFAULT_GUIDANCE_CALLS, steps)`` calls (unless
+            ``guidance_calls`` says otherwise), for the other samplers 1.
         guidance_calls: "dpm" only: guidance on the first this many of the ``steps`` calls (the noisiest),
-            none after; None: on all. Costs ``steps + guidance_calls`` network calls instead of ``2 * steps``.
+            none after; None: on all (or the default's, with ``guidance=None``). Costs ``steps +
+            guidance_calls`` network calls instead of ``2 * steps``.
         batch_size: Grids denoised together.
         clean: Keep only the largest 26-connected component of each grid (sim meshes need one body).
         eta: DDIM stochasticity: 1 (default) re-injects noise like DDPM, 0 is deterministic DDIM.
@@ -232,6 +241,13 @@ def generate_voxels(
         raise ConfigError(f"unknown category {category!r}; this model knows {', '.join(classes)}")
     if sampler != "ddpm" and not 1 <= steps <= diffusion.timesteps:
         raise ConfigError(f"steps must be in [1, {diffusion.timesteps}], got {steps}")
+    if guidance is None:
+        if sampler == "dpm":
+            guidance = DEFAULT_GUIDANCE
+            if guidance_calls is None:
+                guidance_calls = min(DEFAULT_GUIDANCE_CALLS, steps)
+        else:
+            guidance = 1.0
     if guidance_calls is not None and (sampler != "dpm" or not 0 <= int(guidance_calls) <= steps):
         raise ConfigError(f"guidance_calls needs sampler 'dpm' and 0..steps ({steps}), got {guidance_calls!r} "
                           f"with {sampler!r}")

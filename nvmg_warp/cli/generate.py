@@ -60,11 +60,14 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-prior", action="store_true",
                         help="start from pure noise instead of the class's data marginal at t=T (the prior start "
                              "avoids solid blocks and noise cubes)")
-    parser.add_argument("--guidance", type=float, default=1.0,
-                        help="classifier-free guidance scale (default 1 = plain class-conditional)")
+    parser.add_argument("--guidance", type=float, default=None,
+                        help="classifier-free guidance scale (1 = plain class-conditional); default: 3 on the "
+                             "first 5 calls of dpm (98.2 %% of grids plausible without redraws against 95.3 %% "
+                             "unguided, n = 500 a class), 1 for ddim/ddpm")
     parser.add_argument("--guidance-calls", type=int_in(0, 1000), default=None,
                         help="dpm only: apply --guidance on the first K network calls only (the noisiest; "
-                             "K + steps calls instead of 2 x steps); default: on every call")
+                             "K + steps calls instead of 2 x steps); default: on every call for a given "
+                             "--guidance, 5 for the default")
     parser.add_argument("--eta", type=float, default=1.0,
                         help="ddim only: noise re-injection, 1 (default) or 0 (deterministic DDIM)")
     parser.add_argument("--no-redraw", action="store_true",
