@@ -189,7 +189,10 @@ def generate_voxels(
 ) -> np.ndarray:
     """Sample occupancy grids of one category from the diffusion model.
 
-    Sample ``i`` depends only on ``(seed, i)`` and the settings, not on ``n`` or ``batch_size``.
+    Sample ``i`` depends only on ``(seed, i)`` and the settings, not on ``n`` or ``batch_size`` -- up to the
+    float rounding of a batched convolution: at very few steps with guidance that can move a few voxels
+    (3 steps: 27 of 3,640 between a batch of 2 and of 1); at the default 15 steps the grids checked were
+    identical.
 
     Args:
         category: A class of the model (see :func:`available_categories`).
