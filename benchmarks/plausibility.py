@@ -43,8 +43,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=DEFAULT_STEPS)
     ap.add_argument("--no-prior", action="store_true", help="start from plain noise (for comparison)")
     ap.add_argument("--guidance", type=float, default=None,
-                    help="classifier-free guidance scale (1: plain class-conditional; default: generate's, "
-                         "3 on the first 5 dpm calls)")
+                    help="classifier-free guidance scale (1: plain class-conditional; default: generate's)")
     ap.add_argument("--guidance-calls", type=int, default=None,
                     help="dpm: guidance on the first K calls only (default: generate's)")
     ap.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")

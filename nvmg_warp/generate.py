@@ -25,12 +25,15 @@ SAMPLERS = ("dpm", "ddim", "ddpm")
 #: (+7.5; CD +4) (``docs/session7_gen``), so the two thirds of the network calls are not taken by default.
 DEFAULT_SAMPLER = "dpm"
 DEFAULT_STEPS = 15
-#: Default classifier-free guidance of the "dpm" sampler, applied on its first DEFAULT_GUIDANCE_CALLS calls only
-#: (the noisiest, where a shape's layout is decided): 20 network calls instead of 15. Session 11, n = 500 per
-#: class on an H200, no redraws: 95.3 % of the grids plausible unguided, 98.2 % so (full guidance 2 on all 15
-#: calls: 97.7 %); ``docs/session11_gen.md``. Other samplers default to no guidance.
-DEFAULT_GUIDANCE = 3.0
-DEFAULT_GUIDANCE_CALLS = 5
+#: Default classifier-free guidance of the "dpm" sampler, and the calls it is applied on (None: all). Session 11
+#: measured the trade (shipped weights, n = 500 a class on an H200, no redraws; 1-NN-CD at n = 100, neural
+#: closest points; ``docs/session11_gen.md``): guidance 3 on the first 5 of 15 calls makes 98.4 % of the grids
+#: plausible against 96.0 % unguided, and brings chairs and tables nearer the data (1-NN-CD 61.5 -> 57, 67.5 ->
+#: 62.5), but it narrows lamps, benches and airplanes (65 -> 75, 59.5 -> 73, 62.5 -> 73; COV 50-57 -> 41-52).
+#: Unguided stays the default (the redraws catch the 4 % of grids in several parts); ``--guidance 3
+#: --guidance-calls 5`` buys the plausibility at that price.
+DEFAULT_GUIDANCE = 1.0
+DEFAULT_GUIDANCE_CALLS: int | None = None
 #: Grid size returned by :func:`generate_voxels` (models trained coarser are upsampled to it).
 OUTPUT_RESOLUTION = 32
 
@@ -204,8 +207,8 @@ def generate_voxels(
         device: Torch device ("cpu", "cuda", "cuda:0").
         weights: Checkpoint path; default the shipped weights.
         guidance: Classifier-free guidance scale (1 = plain class-conditional). None: for "dpm"
-            :data:`DEFAULT_GUIDANCE` on the first ``min(DEFAULT_GUIDANCE_CALLS, steps)`` calls (unless
-            ``guidance_calls`` says otherwise), for the other samplers 1.
+            :data:`DEFAULT_GUIDANCE` (1: unguided; see there for what guidance 3 on 5 calls gives and costs) on
+            :data:`DEFAULT_GUIDANCE_CALLS` calls (unless ``guidance_calls`` says otherwise), for the others 1.
         guidance_calls: "dpm" only: guidance on the first this many of the ``steps`` calls (the noisiest),
             none after; None: on all (or the default's, with ``guidance=None``). Costs ``steps +
             guidance_calls`` network calls instead of ``2 * steps``.
@@ -247,7 +250,7 @@ def generate_voxels(
     if guidance is None:
         if sampler == "dpm":
             guidance = DEFAULT_GUIDANCE
-            if guidance_calls is None:
+            if guidance_calls is None and DEFAULT_GUIDANCE_CALLS is not None and guidance != 1.0:
                 guidance_calls = min(DEFAULT_GUIDANCE_CALLS, steps)
         else:
             guidance = 1.0

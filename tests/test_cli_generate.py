@@ -24,14 +24,12 @@ def test_generate_cli_writes_npy_and_preview(tmp_path):
         assert g.shape == (32, 32, 32) and g.dtype == bool
     assert (tmp_path / "chair_preview.png").stat().st_size > 500
     assert not list(tmp_path.glob(".*tmp*"))  # atomic writes leave no temporaries
-    # same seed -> same grids (the same -n: at 3 steps the default guidance magnifies the last-bit differences
-    # between a batch of 2 and of 1 into a few voxels; at the default 15 steps they were identical)
-    rc = main(["generate", "--category", "chair", "-n", "2", "-o", str(tmp_path / "again"), "--steps", "3",
+    # same seed -> same grids
+    rc = main(["generate", "--category", "chair", "-n", "1", "-o", str(tmp_path / "again"), "--steps", "3",
                "--seed", "1", "--quiet", "--no-redraw"])
     assert rc == 0
-    for i in range(2):
-        again = np.load(tmp_path / "again" / f"chair_{i}.npy")
-        np.testing.assert_array_equal(again, np.load(tmp_path / f"chair_{i}.npy"))
+    again = np.load(tmp_path / "again" / "chair_0.npy")
+    np.testing.assert_array_equal(again, np.load(tmp_path / "chair_0.npy"))
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -61,13 +61,13 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="start from pure noise instead of the class's data marginal at t=T (the prior start "
                              "avoids solid blocks and noise cubes)")
     parser.add_argument("--guidance", type=float, default=None,
-                        help="classifier-free guidance scale (1 = plain class-conditional); default: 3 on the "
-                             "first 5 calls of dpm (98.2 %% of grids plausible without redraws against 95.3 %% "
-                             "unguided, n = 500 a class), 1 for ddim/ddpm")
+                        help="classifier-free guidance scale (default 1 = plain class-conditional). With "
+                             "--guidance 3 --guidance-calls 5, 98.4 %% of grids are plausible without redraws "
+                             "against 96.0 %% (n = 500 a class), but lamps, benches and airplanes get less "
+                             "varied (docs/session11_gen.md)")
     parser.add_argument("--guidance-calls", type=int_in(0, 1000), default=None,
                         help="dpm only: apply --guidance on the first K network calls only (the noisiest; "
-                             "K + steps calls instead of 2 x steps); default: on every call for a given "
-                             "--guidance, 5 for the default")
+                             "K + steps calls instead of 2 x steps); default: on every call")
     parser.add_argument("--eta", type=float, default=1.0,
                         help="ddim only: noise re-injection, 1 (default) or 0 (deterministic DDIM)")
     parser.add_argument("--no-redraw", action="store_true",
