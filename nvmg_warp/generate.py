@@ -254,6 +254,9 @@ def generate_voxels(
                 guidance_calls = min(DEFAULT_GUIDANCE_CALLS, steps)
         else:
             guidance = 1.0
+    if guidance_calls is not None and guidance == 1.0:
+        raise ConfigError(f"guidance_calls={guidance_calls} does nothing without a guidance other than 1 "
+                          f"(e.g. guidance=3, --guidance 3)")
     if guidance_calls is not None and (sampler != "dpm" or not 0 <= int(guidance_calls) <= steps):
         raise ConfigError(f"guidance_calls needs sampler 'dpm' and 0..steps ({steps}), got {guidance_calls!r} "
                           f"with {sampler!r}")

@@ -37,7 +37,8 @@ def test_generate_cli_writes_npy_and_preview(tmp_path):
     (["--category", "chair", "-n", "0"], "argument -n: must be in"),
     (["--category", "chair", "--weights", "/nonexistent.pt"], "not found"),
     (["--category", "chair", "--guidance", "2", "--guidance-calls", "3"], "guidance_calls"),  # > --steps 2
-    (["--category", "chair", "--sampler", "ddim", "--guidance-calls", "1"], "guidance_calls"),
+    (["--category", "chair", "--sampler", "ddim", "--guidance", "2", "--guidance-calls", "1"], "guidance_calls"),
+    (["--category", "chair", "--guidance-calls", "1"], "without a guidance"),
 ])
 def test_generate_cli_bad_input_exits_2(tmp_path, capsys, argv, message):
     rc = main(["generate", "-o", str(tmp_path), "--steps", "2", *argv])
