@@ -271,6 +271,7 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
 
     t0 = time.perf_counter()
     c0 = time.process_time()  # CPU time: the code is single-threaded, so this is the quiet-machine wall time
+    fit_info = {}
     v, f = validate_surface(v, f)
     grid = voxelize_mesh(v, f, resolution, device=device)
     if thin:
@@ -283,6 +284,7 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
 
         tpl, res, _, info = fit_surface(grid, v, f, config=config, device=device, seed=seed, **FIT_ARGS)
         runs = info["runs"] + 100 * info["fallback"]
+        fit_info = {k: info[k] for k in ("bridged", "trimmed") if k in info}  # --trim auto: its gate and choice
     elif targets in ("feature", "flat"):  # the levers of nvmg_warp.targets (peel by flat targets, features)
         from nvmg_warp.targets import deform_fitted, fit_template
 
@@ -312,6 +314,7 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
                hausdorff=hausdorff((p, sf), (v, f)) / extent,
                cell=cell, deform_s=t2 - t1, mesh_s=t2 - t0, mesh_cpu_s=c2 - c0, runs=runs)
     row["hausdorff_cells"] = row["hausdorff"] / cell
+    row.update(fit_info)
     return row, (p, tets, sf, tpl)
 
 
