@@ -608,8 +608,12 @@ LS_STAGE: dict | None = {"rounds": 2, "iterations": 1}
 LS_CLAMP_BOX: bool = True
 
 
-#: QEF stage of :func:`fit_surface` (``None``: off); keyword arguments of :func:`qef_stage`.
-QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 12}
+#: QEF stage of :func:`fit_surface` (``None``: off); keyword arguments of :func:`qef_stage`. ``radius`` and
+#: ``max_move`` 1.5 cells (QEFTargets' own defaults are 1.0 and 0.75) since session 11: the farthest input points
+#: lie on concave sharp edges 1.0-1.2 cells inside the output, out of reach of a 0.75-cell move; on the 77
+#: fidelity meshes at 32³ the Hausdorff median went 0.66 -> 0.62 cells (41 better, 27 worse), Chamfer median,
+#: tet quality and self-intersections unchanged (``docs/session11_fit/``).
+QEF_STAGE: dict | None = {"steps": 10, "samples_per_vertex": 12, "max_move": 1.5, "radius": 1.5}
 
 
 def bridged_share(points, surface_faces, vertices, faces, cell_size: float, *, samples: int = 4000,
