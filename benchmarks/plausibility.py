@@ -42,10 +42,10 @@ def main(argv=None) -> int:
     ap.add_argument("--sampler", default=DEFAULT_SAMPLER)
     ap.add_argument("--steps", type=int, default=DEFAULT_STEPS)
     ap.add_argument("--no-prior", action="store_true", help="start from plain noise (for comparison)")
-    ap.add_argument("--guidance", type=float, default=None,
-                    help="classifier-free guidance scale (1: plain class-conditional; default: generate's)")
+    ap.add_argument("--guidance", type=float, default=1.0,
+                    help="classifier-free guidance scale (1: plain class-conditional, generate's default)")
     ap.add_argument("--guidance-calls", type=int, default=None,
-                    help="dpm: guidance on the first K calls only (default: generate's)")
+                    help="dpm: guidance on the first K calls only (default: all)")
     ap.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
     ap.add_argument("--grids", default=None,
                     help="check grids sampled elsewhere instead of sampling: an .npz of packed grids named "

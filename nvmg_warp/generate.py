@@ -25,15 +25,12 @@ SAMPLERS = ("dpm", "ddim", "ddpm")
 #: (+7.5; CD +4) (``docs/session7_gen``), so the two thirds of the network calls are not taken by default.
 DEFAULT_SAMPLER = "dpm"
 DEFAULT_STEPS = 15
-#: Default classifier-free guidance of the "dpm" sampler, and the calls it is applied on (None: all). Session 11
-#: measured the trade (shipped weights, n = 500 a class on an H200, no redraws; 1-NN-CD at n = 100, neural
-#: closest points; ``docs/session11_gen.md``): guidance 3 on the first 5 of 15 calls makes 98.4 % of the grids
-#: plausible against 96.0 % unguided, and brings chairs and tables nearer the data (1-NN-CD 61.5 -> 57, 67.5 ->
-#: 62.5), but it narrows lamps, benches and airplanes (65 -> 75, 59.5 -> 73, 62.5 -> 73; COV 50-57 -> 41-52).
-#: Unguided stays the default (the redraws catch the 4 % of grids in several parts); ``--guidance 3
-#: --guidance-calls 5`` buys the plausibility at that price.
-DEFAULT_GUIDANCE = 1.0
-DEFAULT_GUIDANCE_CALLS: int | None = None
+# No guidance by default (``generate_voxels(guidance=1)``). Session 11 measured the trade (shipped weights,
+# n = 500 a class on an H200, no redraws; 1-NN-CD at n = 100, neural closest points; docs/session11_gen.md):
+# guidance 3 on the first 5 of 15 calls makes 98.4 % of the grids plausible against 96.0 % unguided and brings
+# chairs and tables nearer the data (1-NN-CD 61.5 -> 57, 67.5 -> 62.5), but narrows lamps, benches and
+# airplanes (65 -> 75, 59.5 -> 73, 62.5 -> 73; COV 50-57 -> 41-52). The redraws catch the 4 % of grids in
+# several parts; ``--guidance 3 --guidance-calls 5`` buys the plausibility at that price.
 #: Grid size returned by :func:`generate_voxels` (models trained coarser are upsampled to it).
 OUTPUT_RESOLUTION = 32
 
@@ -180,7 +177,7 @@ def generate_voxels(
     seed: int = 0,
     device: str = "cpu",
     weights: str | os.PathLike | None = None,
-    guidance: float | None = None,
+    guidance: float = 1.0,
     guidance_calls: int | None = None,
     batch_size: int = 16,
     clean: bool = True,
@@ -206,12 +203,10 @@ def generate_voxels(
         seed: Random seed.
         device: Torch device ("cpu", "cuda", "cuda:0").
         weights: Checkpoint path; default the shipped weights.
-        guidance: Classifier-free guidance scale (1 = plain class-conditional). None: for "dpm"
-            :data:`DEFAULT_GUIDANCE` (1: unguided; see there for what guidance 3 on 5 calls gives and costs) on
-            :data:`DEFAULT_GUIDANCE_CALLS` calls (unless ``guidance_calls`` says otherwise), for the others 1.
+        guidance: Classifier-free guidance scale (1 = plain class-conditional; the comment at
+            :data:`DEFAULT_STEPS` gives what guidance 3 on 5 calls gains and costs).
         guidance_calls: "dpm" only: guidance on the first this many of the ``steps`` calls (the noisiest),
-            none after; None: on all (or the default's, with ``guidance=None``). Costs ``steps +
-            guidance_calls`` network calls instead of ``2 * steps``.
+            none after; None: on all. Costs ``steps + guidance_calls`` network calls instead of ``2 * steps``.
         batch_size: Grids denoised together.
         clean: Keep only the largest 26-connected component of each grid (sim meshes need one body).
         eta: DDIM stochasticity: 1 (default) re-injects noise like DDPM, 0 is deterministic DDIM.
@@ -247,13 +242,6 @@ def generate_voxels(
         raise ConfigError(f"unknown category {category!r}; this model knows {', '.join(classes)}")
     if sampler != "ddpm" and not 1 <= steps <= diffusion.timesteps:
         raise ConfigError(f"steps must be in [1, {diffusion.timesteps}], got {steps}")
-    if guidance is None:
-        if sampler == "dpm":
-            guidance = DEFAULT_GUIDANCE
-            if guidance_calls is None and DEFAULT_GUIDANCE_CALLS is not None and guidance != 1.0:
-                guidance_calls = min(DEFAULT_GUIDANCE_CALLS, steps)
-        else:
-            guidance = 1.0
     if guidance_calls is not None and guidance == 1.0:
         raise ConfigError(f"guidance_calls={guidance_calls} does nothing without a guidance other than 1 "
                           f"(e.g. guidance=3, --guidance 3)")

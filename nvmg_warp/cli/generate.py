@@ -60,7 +60,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-prior", action="store_true",
                         help="start from pure noise instead of the class's data marginal at t=T (the prior start "
                              "avoids solid blocks and noise cubes)")
-    parser.add_argument("--guidance", type=float, default=None,
+    parser.add_argument("--guidance", type=float, default=1.0,
                         help="classifier-free guidance scale (default 1 = plain class-conditional). With "
                              "--guidance 3 --guidance-calls 5, 98.4 %% of grids are plausible without redraws "
                              "against 96.0 %% (n = 500 a class), but lamps, benches and airplanes get less "
