@@ -26,24 +26,24 @@ from nvmg_warp.generate import available_categories, generate_voxels
 
 #: setting -> generate_voxels keywords (no redraw, no clean-up: what the model gives)
 SETTINGS = {
-    "dpm15": {"sampler": "dpm", "steps": 15, "guidance": 1.0},
+    "dpm15": {"sampler": "dpm", "steps": 15},
     "dpm15_g1.5": {"sampler": "dpm", "steps": 15, "guidance": 1.5},
     "dpm15_g2": {"sampler": "dpm", "steps": 15, "guidance": 2.0},
     "dpm15_g3": {"sampler": "dpm", "steps": 15, "guidance": 3.0},
     "dpm15_g2_k5": {"sampler": "dpm", "steps": 15, "guidance": 2.0, "guidance_calls": 5},  # the first 5 calls only
     "dpm15_g3_k5": {"sampler": "dpm", "steps": 15, "guidance": 3.0, "guidance_calls": 5},
     "dpm25_g2": {"sampler": "dpm", "steps": 25, "guidance": 2.0},
-    "dpm10": {"sampler": "dpm", "steps": 10, "guidance": 1.0},
+    "dpm10": {"sampler": "dpm", "steps": 10},
     "dpm10_g2": {"sampler": "dpm", "steps": 10, "guidance": 2.0},
-    "ddim50": {"sampler": "ddim", "steps": 50, "eta": 1.0, "guidance": 1.0},
-    "ddpm1000": {"sampler": "ddpm", "guidance": 1.0},
+    "ddim50": {"sampler": "ddim", "steps": 50, "eta": 1.0},
+    "ddpm1000": {"sampler": "ddpm"},
 }
 #: the 16-shape timing rows
 TIMED = {
-    "dpm15": {"sampler": "dpm", "steps": 15, "guidance": 1.0},
+    "dpm15": {"sampler": "dpm", "steps": 15},
     "dpm15_g2": {"sampler": "dpm", "steps": 15, "guidance": 2.0},
-    "ddim50": {"sampler": "ddim", "steps": 50, "eta": 1.0, "guidance": 1.0},
-    "ddpm1000": {"sampler": "ddpm", "guidance": 1.0},
+    "ddim50": {"sampler": "ddim", "steps": 50, "eta": 1.0},
+    "ddpm1000": {"sampler": "ddpm"},
 }
 
 

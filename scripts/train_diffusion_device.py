@@ -249,16 +249,15 @@ def val_loss(work, val, summary):
     log("val", summary["val_loss_ema_full_val"])
 
 
-#: The sampler study: name -> generate_voxels keywords (every one without redraws, without the clean-up;
-#: guidance always given, since generate_voxels' default guides the dpm sampler since session 11).
+#: The sampler study: name -> generate_voxels keywords (every one without redraws, without the clean-up).
 STUDY = {
-    "ddim50_eta1": {"sampler": "ddim", "steps": 50, "eta": 1.0, "prior": False, "guidance": 1.0},  # the old default
-    "ddim50_eta1_prior": {"sampler": "ddim", "steps": 50, "eta": 1.0, "prior": True, "guidance": 1.0},
-    "ddim50_eta0_prior": {"sampler": "ddim", "steps": 50, "eta": 0.0, "prior": True, "guidance": 1.0},
-    "dpm10": {"sampler": "dpm", "steps": 10, "prior": False, "guidance": 1.0},
-    "dpm10_prior": {"sampler": "dpm", "steps": 10, "prior": True, "guidance": 1.0},
-    "dpm15_prior": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 1.0},
-    "dpm20_prior": {"sampler": "dpm", "steps": 20, "prior": True, "guidance": 1.0},
+    "ddim50_eta1": {"sampler": "ddim", "steps": 50, "eta": 1.0, "prior": False},  # the old default
+    "ddim50_eta1_prior": {"sampler": "ddim", "steps": 50, "eta": 1.0, "prior": True},
+    "ddim50_eta0_prior": {"sampler": "ddim", "steps": 50, "eta": 0.0, "prior": True},
+    "dpm10": {"sampler": "dpm", "steps": 10, "prior": False},
+    "dpm10_prior": {"sampler": "dpm", "steps": 10, "prior": True},
+    "dpm15_prior": {"sampler": "dpm", "steps": 15, "prior": True},
+    "dpm20_prior": {"sampler": "dpm", "steps": 20, "prior": True},
     "dpm15_prior_g2": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 2.0},
     # guidance on the noisiest calls only (the layout of the shape), 20 network calls instead of 30
     "dpm15_prior_g2_k5": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 2.0, "guidance_calls": 5},
@@ -266,8 +265,7 @@ STUDY = {
     "dpm15_prior_g4_k5": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 4.0, "guidance_calls": 5},
     "dpm15_prior_g3_k8": {"sampler": "dpm", "steps": 15, "prior": True, "guidance": 3.0, "guidance_calls": 8},
 }
-DDPM_STUDY = {"ddpm1000": {"sampler": "ddpm", "prior": False, "guidance": 1.0},
-              "ddpm1000_prior": {"sampler": "ddpm", "prior": True, "guidance": 1.0}}
+DDPM_STUDY = {"ddpm1000": {"sampler": "ddpm", "prior": False}, "ddpm1000_prior": {"sampler": "ddpm", "prior": True}}
 
 
 def _plausible_many(grids):
