@@ -88,6 +88,9 @@ def main():
                          "DDPM, with and without the prior start) on this many grids per class -> study.json, "
                          "study_grids.npz")
     ap.add_argument("--ddpm-per-class", type=int, default=10, help="--study-per-class: grids per class for DDPM-1000")
+    ap.add_argument("--class-repeat", default=None,
+                    help="--continue-from: oversample classes, e.g. 'lamp:2,table:1.5' repeats every lamp grid twice "
+                         "and half the tables once more in each epoch (the prior mean stays the data's own)")
     ap.add_argument("--study-names", default=None,
                     help="--study-per-class: comma list of STUDY / DDPM_STUDY names to run (default: all)")
     a = ap.parse_args()
@@ -197,6 +200,27 @@ def fp16_exporter(ckpt: Path, dst: Path, log_cb):
     return cb
 
 
+def oversample_index(labels, classes, spec):
+    """Indices into the training set with the classes of ``spec`` ('name:factor,...') repeated: factor 2 takes
+    every grid of the class twice, 1.5 every grid once and a fixed half of them again (seed 0)."""
+    rng = np.random.default_rng(0)
+    factors = {}
+    for item in spec.split(","):
+        name, _, f = item.partition(":")
+        if name not in classes:
+            raise SystemExit(f"--class-repeat: unknown class {name!r} (classes: {', '.join(classes)})")
+        factors[classes.index(name)] = float(f)
+    parts = []
+    for k in range(len(classes)):
+        own = np.flatnonzero(labels == k)
+        f = factors.get(k, 1.0)
+        if f < 1.0:
+            raise SystemExit(f"--class-repeat: factor {f} below 1 for {classes[k]}")
+        whole, frac = int(f), f - int(f)
+        parts += [own] * whole + [rng.permutation(own)[: int(round(frac * len(own)))]]
+    return np.concatenate(parts)
+
+
 def continue_main(a, cfg, tp, channels_last, train, val, vsub, classes, work, out, summary, n_ddim, n_ddpm):
     """Longer main run from an earlier export (the comparison phases were run once already)."""
     from nvmg_warp.generate import class_prior_mean
@@ -204,13 +228,20 @@ def continue_main(a, cfg, tp, channels_last, train, val, vsub, classes, work, ou
     # the class means of the data go into the checkpoint: generate_voxels starts sampling from them
     prior = torch.from_numpy(class_prior_mean(train.occupancy, train.labels, len(classes))).half()
     budget = a.deadline - (time.perf_counter() - T0) - a.sample_reserve_s
+    occ, lab = train.occupancy, train.labels
+    if a.class_repeat:
+        idx = oversample_index(lab, classes, a.class_repeat)
+        occ, lab = occ[idx], lab[idx]
+        summary["class_repeat"] = {"spec": a.class_repeat,
+                                   "counts": {c: int((lab == k).sum()) for k, c in enumerate(classes)}}
+        log("class repeat", summary["class_repeat"])
     c = cfg(budget)
     c.ckpt_every = max(200, int(tp[channels_last] * 60 / a.batch))
     c.warmup_steps = 100
     c.min_lr_ratio = 0.05
     cb = fp16_exporter(work / "main" / "last.pt", out / "diffusion_fp16.pt", lambda rec: log("main", rec))
 
-    r = train_diffusion(train.occupancy, train.labels, classes, model_config=UNET, train_config=c,
+    r = train_diffusion(occ, lab, classes, model_config=UNET, train_config=c,
                         out_dir=work / "main", val_occupancy=val.occupancy[vsub], val_labels=val.labels[vsub],
                         init_weights=a.continue_from, callback=cb,
                         extra={"command": "scripts/train_diffusion_device.py " + json.dumps(vars(a)),
