@@ -285,6 +285,11 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
         tpl, res, _, info = fit_surface(grid, v, f, config=config, device=device, seed=seed, **FIT_ARGS)
         runs = info["runs"] + 100 * info["fallback"]
         fit_info = {k: info[k] for k in ("bridged", "trimmed") if k in info}  # --trim auto: its gate and choice
+        from nvmg_warp import creases
+
+        if creases.ENABLED and not info["fallback"]:  # as pipeline.mesh_surface does
+            tpl, res, flips = creases.flip_template(tpl, res, v, f, device=device)
+            fit_info.update(flips_added=flips.added, flips_removed=flips.removed)
     elif targets in ("feature", "flat"):  # the levers of nvmg_warp.targets (peel by flat targets, features)
         from nvmg_warp.targets import deform_fitted, fit_template
 
@@ -358,6 +363,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ls", nargs="*", default=None,
                     help="with --targets fit: least-squares stage arguments key=value (targets.ls_stage)")
     ap.add_argument("--no-ls", action="store_true", help="with --targets fit: no least-squares stage")
+    ap.add_argument("--no-flips", action="store_true",
+                    help="with --targets fit: no crease flips after the fit (nvmg_warp.creases.ENABLED)")
     ap.add_argument("--trim", default=None, help="with --targets fit: fit_surface(trim=...) (0/1/auto)")
     ap.add_argument("--trim-select", choices=("main", "final"), default=None,
                     help="with --trim auto: choose after the main deformations (default) or after the whole fits "
@@ -391,6 +398,10 @@ def main(argv=None) -> int:
             k, _, val = it.partition("=")
             q[k] = _value(k, val)
         FIT_ARGS["qef"] = q
+    if args.no_flips:
+        import nvmg_warp.creases as creases_mod
+
+        creases_mod.ENABLED = False
     if args.no_ls:
         FIT_ARGS["ls"] = None
     elif args.ls is not None:

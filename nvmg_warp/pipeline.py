@@ -155,6 +155,13 @@ def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float |
         template, res, _, info = fit_surface(grid, v, f, config=fit_deform_config(config), device=device, seed=seed,
                                              callback=callback, trim=trim)
         timings["template+deform"] = time.perf_counter() - t
+        from . import creases
+
+        if creases.ENABLED and not info["fallback"]:  # surface edges across input creases: one tet each
+            t = time.perf_counter()
+            template, res, flips = creases.flip_template(template, res, v, f, device=device)
+            timings["crease_flips"] = time.perf_counter() - t
+            timings["crease_tets_added"], timings["crease_tets_removed"] = flips.added, flips.removed
         timings["fit_trimmed"] = bool(info.get("trimmed", trim is True and not info.get("untrimmed", False)))
         timings["deform_runs"] = info["runs"]
         timings["fit_fallback"] = bool(info["fallback"])
