@@ -95,8 +95,11 @@ def _opposite(faces, fi, a, b):
 
 
 def _apply(p, faces, take, fl):
-    """The surface and tet changes of the flips ``take`` (indices into the candidate arrays ``fl``):
-    ``(faces, removed tet ids, added tets (k, 4) positively oriented)``; new faces come last, two a flip."""
+    """The surface and tet changes of the flips ``take`` (indices into the candidate arrays ``fl``).
+
+    Returns ``(faces, removed tet ids, added tets (k, 4) positively oriented)``; new faces come last, two a
+    flip.
+    """
     keep = np.ones(len(faces), dtype=bool)
     keep[fl["f1"][take]] = False
     keep[fl["f2"][take]] = False
@@ -143,7 +146,9 @@ def flip_creases(points, tets, surface_faces, closest_point, cell_size: float, *
             times the old one's.
         min_error: Only edges whose old triangles are farther than this many cells (largest sample) are
             tried.
-        tet_ar_max, dihedral_min_deg, volume_min: Bounds an added tet must meet (volume in cell^3).
+        tet_ar_max: An added tet's largest aspect ratio.
+        dihedral_min_deg: An added tet's smallest dihedral angle [deg].
+        volume_min: An added tet's smallest volume [cell^3].
         tri_ar_max: A new triangle's aspect-ratio bound (or no worse than the worse old one).
 
     Returns:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_fidelity import _edge_error, box
 
 from nvmg_warp import creases
 from nvmg_warp.closest import SurfaceClosestPoint
@@ -13,8 +14,6 @@ from nvmg_warp.mesh import TetMesh
 from nvmg_warp.quality import self_intersections, surface_topology
 from nvmg_warp.targets import fit_surface
 from nvmg_warp.voxelize import voxelize_mesh
-
-from test_fidelity import _edge_error, box
 
 
 def _det(p, t):
