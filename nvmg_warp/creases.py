@@ -11,7 +11,8 @@ surface flip of ``ab`` to ``cd`` is one tet:
   makes the same two new faces the boundary.
 
 No vertex moves and no existing tet changes, so the mesh stays flip-free exactly; an added tet is checked
-in float64 against the quality bounds (aspect ratio, dihedral angle, volume), the new triangles against the
+in float64 against the mesh's own worst tet (aspect ratio and dihedral angle no worse than the worst already
+there, and within AR 5 / 10 deg) and a volume floor, the new triangles against the
 triangle aspect bound and the template normals, the surface against new self-intersections, and the
 surface stays a 2-manifold (``cd`` may not already be an edge; every vertex keeps at least three surface
 triangles).  A flip is taken only where the new triangles lie clearly closer to the input (closest points
@@ -129,8 +130,8 @@ def _face_owner(tets, tris):
 
 
 def flip_creases(points, tets, surface_faces, closest_point, cell_size: float, *, template_points=None,
-                 rounds: int = 3, gain: float = 0.5, min_error: float = 0.05, tet_ar_max: float = TET_AR_MAX,
-                 dihedral_min_deg: float = DIHEDRAL_MIN_DEG, volume_min: float = VOLUME_MIN,
+                 rounds: int = 3, gain: float = 0.5, min_error: float = 0.05, tet_ar_max: float | None = None,
+                 dihedral_min_deg: float | None = None, volume_min: float = VOLUME_MIN,
                  tri_ar_max: float = TRI_AR_MAX):
     """Flip surface edges that cross an input crease, by adding or removing one tet each.
 
@@ -146,8 +147,10 @@ def flip_creases(points, tets, surface_faces, closest_point, cell_size: float, *
             times the old one's.
         min_error: Only edges whose old triangles are farther than this many cells (largest sample) are
             tried.
-        tet_ar_max: An added tet's largest aspect ratio.
-        dihedral_min_deg: An added tet's smallest dihedral angle [deg].
+        tet_ar_max: An added tet's largest aspect ratio (``None``: the mesh's own worst, at most
+            :data:`TET_AR_MAX`, so the flips never make the worst tet worse).
+        dihedral_min_deg: An added tet's smallest dihedral angle [deg] (``None``: the mesh's own smallest, at
+            least :data:`DIHEDRAL_MIN_DEG`).
         volume_min: An added tet's smallest volume [cell^3].
         tri_ar_max: A new triangle's aspect-ratio bound (or no worse than the worse old one).
 
@@ -164,6 +167,12 @@ def flip_creases(points, tets, surface_faces, closest_point, cell_size: float, *
     report = FlipReport()
     h = float(cell_size)
     si_before = len(self_intersections(p, faces))
+    if tet_ar_max is None or dihedral_min_deg is None:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            if tet_ar_max is None:
+                tet_ar_max = min(TET_AR_MAX, float(tet_aspect_ratio(p, tets).max()))
+            if dihedral_min_deg is None:
+                dihedral_min_deg = max(DIHEDRAL_MIN_DEG, float(dihedral_angles(p, tets).min()))
     for r in range(rounds):
         a, b, f1, f2 = _surface_edges(faces)
         c = _opposite(faces, f1, a, b)
