@@ -55,6 +55,11 @@ def test_flips_keep_the_mesh_valid_and_follow_the_edges(fitted):
     topo = surface_topology(faces, len(p))
     assert topo["manifold"] and topo["watertight"] and topo["consistently_oriented"]
     assert len(self_intersections(p, faces)) == 0
+    # the worst tet is no worse than before (an added tet meets the mesh's own worst AR and dihedral)
+    from nvmg_warp.quality import dihedral_angles, tet_aspect_ratio
+
+    assert tet_aspect_ratio(p, tets).max() <= tet_aspect_ratio(p, tpl.mesh.tets).max() + 1e-12
+    assert dihedral_angles(p, tets).min() >= dihedral_angles(p, tpl.mesh.tets).min() - 1e-12
     # an added tet's source is a tet it shares a face with
     assert source.min() >= 0 and source.max() < len(tpl.mesh.tets)
     # nearer the box's edges: the largest edge-point distance does not grow, and the surface gets closer
