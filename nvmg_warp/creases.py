@@ -118,6 +118,8 @@ def _face_owner(tets, tris):
     if len(tris) == 0:
         return np.zeros(0, dtype=np.int64)
     kv = int(max(tets.max(), tris.max())) + 1
+    if kv ** 3 >= 2 ** 63:  # the int64 face codes below would overflow
+        raise ValueError(f"flip_creases: {kv} vertices is more than the face codes hold")
     faces4 = np.sort(tets[:, [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]], axis=2).reshape(-1, 3)
     code = (faces4[:, 0] * kv + faces4[:, 1]) * kv + faces4[:, 2]
     order = np.argsort(code)
@@ -207,16 +209,14 @@ def flip_creases(points, tets, surface_faces, closest_point, cell_size: float, *
         e_new = d2n.mean(1)
         # clearly closer on average, and no sample of the new pair farther than the old pair's farthest
         good = (e_new < gain * e_old) & (d2n.max(1) <= err_old_max[cand] ** 2)
-        # topology: is (a, b, c, d) a tet of the mesh (concave: remove) or not (convex: add)?
-        key = np.sort(tets, axis=1)
+        # topology: is (a, b, c, d) a tet of the mesh (concave: remove) or not (convex: add)? It is exactly
+        # when the one tet under the boundary face (a, b, c) has d as its fourth vertex
+        owner = _face_owner(tets, np.stack([a, b, c], 1))
+        ot = tets[owner]
+        fourth = ot[np.arange(len(a)), np.argmax((ot != a[:, None]) & (ot != b[:, None]) & (ot != c[:, None]), 1)]
+        is_tet = fourth == d
+        tet_id = np.where(is_tet, owner, -1)
         kv = int(len(p))
-        code = ((key[:, 0] * kv + key[:, 1]) * kv + key[:, 2]) * kv + key[:, 3]
-        order = np.argsort(code)
-        qk = np.sort(np.stack([a, b, c, d], 1), axis=1)
-        qcode = ((qk[:, 0] * kv + qk[:, 1]) * kv + qk[:, 2]) * kv + qk[:, 3]
-        pos = np.minimum(np.searchsorted(code[order], qcode), len(code) - 1)
-        is_tet = code[order][pos] == qcode
-        tet_id = np.where(is_tet, order[pos], -1)
         # cd must not be a surface edge (remove) / any mesh edge (add)
         se = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
         scode = np.unique(se[:, 0] * kv + se[:, 1])
