@@ -161,3 +161,15 @@ def test_switch_off(monkeypatch):
     n = on.timings["crease_tets_added"] - on.timings["crease_tets_removed"]
     assert on.mesh.tet_count == off.mesh.tet_count + n
     assert (_det(on.mesh.points, on.mesh.tets) > 0).all()
+
+
+def test_face_owner_with_large_vertex_ids():
+    """Face lookups stay exact with vertex ids near a million (4-vertex int64 codes would overflow there)."""
+    from nvmg_warp.creases import _face_owner
+
+    base = 999_000
+    tets = base + np.array([[0, 1, 2, 3], [1, 2, 3, 4], [2, 3, 4, 5]])
+    tris = base + np.array([[4, 2, 1], [0, 2, 1], [5, 4, 3], [1, 3, 0]])  # each a face of one tet only
+    assert _face_owner(tets, tris).tolist() == [1, 0, 2, 0]
+    with pytest.raises(ValueError, match="face codes"):
+        _face_owner(np.array([[0, 1, 2, 3_000_000]]), np.array([[0, 1, 2]]))
