@@ -134,7 +134,7 @@ def _face_owner(tets, tris):
 def flip_creases(points, tets, surface_faces, closest_point, cell_size: float, *, template_points=None,
                  rounds: int = 3, gain: float = 0.5, min_error: float = 0.05, tet_ar_max: float | None = None,
                  dihedral_min_deg: float | None = None, volume_min: float = VOLUME_MIN,
-                 tri_ar_max: float = TRI_AR_MAX):
+                 tri_ar_max: float = TRI_AR_MAX, tet_range: tuple[int, int] | None = None):
     """Flip surface edges that cross an input crease, by adding or removing one tet each.
 
     Args:
@@ -155,6 +155,7 @@ def flip_creases(points, tets, surface_faces, closest_point, cell_size: float, *
             least :data:`DIHEDRAL_MIN_DEG`).
         volume_min: An added tet's smallest volume [cell^3].
         tri_ar_max: A new triangle's aspect-ratio bound (or no worse than the worse old one).
+        tet_range: ``(lo, hi)``: the tet count stays within it (a tet budget's tolerance); ``None``: free.
 
     Returns:
         ``(tets, surface_faces, source_tet, report)``: the new tets (T', 4) int32, boundary (F', 3) int32,
@@ -260,12 +261,15 @@ def flip_creases(points, tets, surface_faces, closest_point, cell_size: float, *
         idx = idx[np.argsort(e_new[idx] / np.maximum(e_old[idx], 1e-300))]
         used = np.zeros(len(p), dtype=bool)
         take = []
+        count = len(tets)
         for i in idx:
             vs = (a[i], b[i], c[i], d[i])
-            if used[list(vs)].any():
+            step = -1 if is_tet[i] else 1
+            if used[list(vs)].any() or (tet_range is not None and not tet_range[0] <= count + step <= tet_range[1]):
                 continue
             used[list(vs)] = True
             take.append(i)
+            count += step
         if not take:
             break
         take = np.asarray(take)
@@ -281,7 +285,9 @@ def flip_creases(points, tets, surface_faces, closest_point, cell_size: float, *
             if len(take) == 0:
                 break
             cand_faces, drop_tets, new_tets = _apply(p, faces, take, flips)
-            if len(self_intersections(p, cand_faces)) > si_before:
+            count = len(tets) + len(new_tets) - len(drop_tets)
+            if len(self_intersections(p, cand_faces)) > si_before or (
+                    tet_range is not None and not tet_range[0] <= count <= tet_range[1]):
                 report.reverted += len(take)
                 break
         faces_old, faces = faces, cand_faces

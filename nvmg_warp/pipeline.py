@@ -100,10 +100,16 @@ def _deform_template(template: Template, closest_point, target, *, config, devic
     return MeshResult(mesh=mesh, template=template, report=report, timings=timings, target=target)
 
 
+def _budget_range(target: int) -> tuple[int, int]:
+    """The tet counts within :data:`BUDGET_TOLERANCE` of ``target``."""
+    return int(np.ceil((1 - BUDGET_TOLERANCE) * target)), int(np.floor((1 + BUDGET_TOLERANCE) * target))
+
+
 def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float | None = None,
                  phase: float = 0.0, config: DeformConfig | None = None, device: str | None = None,
                  seed: int = 0, padding: int = 1, callback: Callable | None = None, quality: bool = True,
-                 fit: bool = True, thin_parts: bool = False, trim: bool | str = False) -> MeshResult:
+                 fit: bool = True, thin_parts: bool = False, trim: bool | str = False,
+                 tet_range: tuple[int, int] | None = None) -> MeshResult:
     """Mesh a given triangle surface into a flip-free tet mesh (no network involved).
 
     Voxelize (generalized winding number), split into Kuhn tets, deform with exact closest points
@@ -129,6 +135,8 @@ def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float |
         quality: Compute the quality report (with Chamfer distance to the input).
         fit: Run the close-fit stage (``False``: the plain deformation of the paper, as before issue 13).
         thin_parts: Make one-voxel-thin parts two voxels thick first (:func:`nvmg_warp.thin.thicken_thin_parts`).
+        tet_range: With ``fit``: ``(lo, hi)`` tets the crease flips (:mod:`nvmg_warp.creases`) keep the count
+            within (a tet budget's tolerance); ``None``: no limit.
         trim: With ``fit``: ``"auto"``, ``True`` or ``False`` (:func:`nvmg_warp.targets.fit_surface`): keep
             grooves and gaps narrower than a cell open.
     """
@@ -159,7 +167,7 @@ def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float |
 
         if creases.ENABLED and not info["fallback"]:  # surface edges across input creases: one tet each
             t = time.perf_counter()
-            template, res, flips = creases.flip_template(template, res, v, f, device=device)
+            template, res, flips = creases.flip_template(template, res, v, f, device=device, tet_range=tet_range)
             timings["crease_flips"] = time.perf_counter() - t
             timings["crease_tets_added"], timings["crease_tets_removed"] = flips.added, flips.removed
         timings["fit_trimmed"] = bool(info.get("trimmed", trim is True and not info.get("untrimmed", False)))
@@ -573,7 +581,8 @@ def mesh_source(src: Source, opts: MeshOptions, *, target: int | None, deform: b
                 return mesh_surface(v, f, resolution=resolution, pitch=pitch, phase=phase, config=opts.deform,
                                     device=opts.device, seed=opts.seed, callback=callback, quality=quality,
                                     fit=fit, thin_parts=opts.thin_parts,
-                                    trim={"on": True, "off": False}.get(opts.trim, "auto" if target is None else False))
+                                    trim={"on": True, "off": False}.get(opts.trim, "auto" if target is None else False),
+                                    tet_range=None if target is None else _budget_range(target))
 
             res = run(pitch, phase, opts.fit)
             if (target is not None and res.timings.get("fit_fallback")

@@ -173,3 +173,36 @@ def test_face_owner_with_large_vertex_ids():
     assert _face_owner(tets, tris).tolist() == [1, 0, 2, 0]
     with pytest.raises(ValueError, match="face codes"):
         _face_owner(np.array([[0, 1, 2, 3_000_000]]), np.array([[0, 1, 2]]))
+
+
+def test_tet_range_holds_the_count(fitted):
+    """Under a tet budget the flips keep the count within the range they are given."""
+    v, f, tpl, res = fitted
+    cp = SurfaceClosestPoint(v, f, device="cpu")
+    n = len(tpl.mesh.tets)
+    free = flip_creases(res.points, tpl.mesh.tets, tpl.surface_faces, cp, tpl.cell_size)[3]
+    assert free.added - free.removed > 2  # the box only adds here
+    for hi in (n, n + 2):
+        tets, _, _, rep = flip_creases(res.points, tpl.mesh.tets, tpl.surface_faces, cp, tpl.cell_size,
+                                       tet_range=(n - 5, hi))
+        assert n - 5 <= len(tets) <= hi and rep.added - rep.removed == len(tets) - n
+
+
+def test_budget_path_passes_the_range(monkeypatch):
+    from nvmg_warp.options import MeshOptions
+    from nvmg_warp.pipeline import BUDGET_TOLERANCE, _budget_range, generate_sim_body
+
+    lo, hi = _budget_range(1000)
+    assert (lo, hi) == (900, 1100) and BUDGET_TOLERANCE == 0.10
+    seen = []
+    real = creases.flip_template
+
+    def spy(*args, **kw):  # records the range, then runs the real flips
+        seen.append(kw.get("tet_range"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(creases, "flip_template", spy)
+    v, f = box()
+    body = generate_sim_body((v, f), MeshOptions(target_tets=1000, device="cpu"), size=0.08)
+    assert seen and all(r == (900, 1100) for r in seen)
+    assert lo <= len(body.tets) <= hi
