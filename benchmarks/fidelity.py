@@ -287,8 +287,8 @@ def mesh_one(v, f, *, resolution, config, targets, thin, device, seed, peel=Fals
         fit_info = {k: info[k] for k in ("bridged", "trimmed") if k in info}  # --trim auto: its gate and choice
         from nvmg_warp import creases
 
-        if creases.ENABLED and not info["fallback"]:  # as pipeline.mesh_surface does
-            tpl, res, flips = creases.flip_template(tpl, res, v, f, device=device)
+        tpl, res, flips = creases.after_fit(tpl, res, info, v, f, device=device)  # as pipeline.mesh_surface does
+        if flips is not None:
             fit_info.update(flips_added=flips.added, flips_removed=flips.removed)
     elif targets in ("feature", "flat"):  # the levers of nvmg_warp.targets (peel by flat targets, features)
         from nvmg_warp.targets import deform_fitted, fit_template

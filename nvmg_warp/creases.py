@@ -70,22 +70,22 @@ def _tri_samples(points, tris):
 
 
 def _surface_edges(faces):
-    """Interior surface edges with their two faces: ``(a, b, f1, f2)`` rows where ``f1`` holds ``a -> b``."""
+    """Surface edges with their two faces (:func:`nvmg_warp.optim.adjacent_face_pairs`).
+
+    Returns ``(a, b, f1, f2)`` with ``a -> b`` in ``f1`` (then ``b -> a`` in ``f2`` on a consistently oriented
+    surface).
+    """
+    from .optim import adjacent_face_pairs
+
     f = np.asarray(faces, dtype=np.int64)
-    n = len(f)
-    src = f.ravel()
-    dst = np.roll(f, -1, axis=1).ravel()
-    face = np.repeat(np.arange(n), 3)
-    nv = int(f.max()) + 1
-    fwd = src * nv + dst
-    rev = dst * nv + src
-    order = np.argsort(fwd)
-    pos = np.searchsorted(fwd[order], rev)
-    pos = np.minimum(pos, len(fwd) - 1)
-    hit = fwd[order][pos] == rev
-    other = np.where(hit, face[order][pos], -1)
-    keep = hit & (src < dst)
-    return src[keep], dst[keep], face[keep], other[keep]
+    pairs = adjacent_face_pairs(f)
+    f1, f2 = pairs[:, 0], pairs[:, 1]
+    t1, t2 = f[f1], f[f2]
+    # the directed edge k -> k+1 of f1 whose two ends are both in f2
+    both = np.stack([(t2 == t1[:, k, None]).any(1) & (t2 == t1[:, (k + 1) % 3, None]).any(1) for k in range(3)], 1)
+    k = np.argmax(both, axis=1)
+    rows = np.arange(len(f1))
+    return t1[rows, k], t1[rows, (k + 1) % 3], f1, f2
 
 
 def _opposite(faces, fi, a, b):
@@ -180,14 +180,8 @@ def flip_creases(points, tets, surface_faces, closest_point, cell_size: float, *
         a, b, f1, f2 = _surface_edges(faces)
         c = _opposite(faces, f1, a, b)
         d = _opposite(faces, f2, a, b)
-        ok = c != d
+        ok = c != d  # f1 = (a, b, c), f2 = (b, a, d) cyclically
         a, b, f1, f2, c, d = (x[ok] for x in (a, b, f1, f2, c, d))
-        # orient each row so that f1 holds a -> b (then f1 = (a, b, c), f2 = (b, a, d) cyclically)
-        tri1 = faces[f1]
-        has_ab = ((tri1 == a[:, None]) & (np.roll(tri1, -1, axis=1) == b[:, None])).any(axis=1)
-        a, b = np.where(has_ab, a, b), np.where(has_ab, b, a)
-        c, d = np.where(has_ab, c, d), np.where(has_ab, d, c)
-        f1, f2 = np.where(has_ab, f1, f2), np.where(has_ab, f2, f1)
         if len(a) == 0:
             break
         # the fit score: squared distance of triangle samples to the input, old pair vs flipped pair
@@ -301,6 +295,18 @@ def flip_creases(points, tets, surface_faces, closest_point, cell_size: float, *
         report.removed += len(drop_tets)
         report.rounds = r + 1
     return tets.astype(np.int32), faces.astype(np.int32), source, report
+
+
+def after_fit(template, result, info: dict, vertices, faces, *, device=None, tet_range=None):
+    """What :func:`nvmg_warp.pipeline.mesh_surface` runs after ``targets.fit_surface``.
+
+    :func:`flip_template` when :data:`ENABLED` and the fit did not fall back to the plain stage.
+
+    Returns ``(template, result, report)``; ``report`` is None when nothing ran.
+    """
+    if not ENABLED or info.get("fallback"):
+        return template, result, None
+    return flip_template(template, result, vertices, faces, device=device, tet_range=tet_range)
 
 
 def flip_template(template, result, vertices, faces, *, device=None, **kw):

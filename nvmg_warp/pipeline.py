@@ -165,9 +165,9 @@ def mesh_surface(vertices, faces, *, resolution: int | None = 32, pitch: float |
         timings["template+deform"] = time.perf_counter() - t
         from . import creases
 
-        if creases.ENABLED and not info["fallback"]:  # surface edges across input creases: one tet each
-            t = time.perf_counter()
-            template, res, flips = creases.flip_template(template, res, v, f, device=device, tet_range=tet_range)
+        t = time.perf_counter()  # surface edges across input creases: one tet each
+        template, res, flips = creases.after_fit(template, res, info, v, f, device=device, tet_range=tet_range)
+        if flips is not None:
             timings["crease_flips"] = time.perf_counter() - t
             timings["crease_tets_added"], timings["crease_tets_removed"] = flips.added, flips.removed
         timings["fit_trimmed"] = bool(info.get("trimmed", trim is True and not info.get("untrimmed", False)))
