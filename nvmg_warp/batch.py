@@ -47,7 +47,8 @@ from .optim import (
     scheduled_terms_and_direction,
 )
 
-__all__ = ["BatchProblem", "batch_eligible", "deform_batch", "mesh_files_batch", "mesh_surfaces_batch"]
+__all__ = ["BatchProblem", "batch_eligible", "deform_batch", "mesh_files_batch", "mesh_surfaces_batch",
+           "mesh_voxels_batch"]
 
 
 class BatchProblem(DeformProblem):
@@ -260,12 +261,37 @@ def _as_closest(cp, device):
                       f"(device BVH targets), got {type(cp).__name__}")
 
 
+def _host_batch_targets(prob: BatchProblem, closest, q_points: wp.array, *, relaxed: bool) -> None:
+    """Targets of every shape from a host predictor answering for all shapes at once (one call a step).
+
+    Each shape's query points go to its input frame and its targets back to its cell frame with the single
+    problem's arithmetic (:func:`nvmg_warp.optim._host_targets`), so each shape sees what it would alone.
+    """
+    q = q_points.numpy()
+    if not relaxed:
+        q = q[prob.surface_vertices_np]
+    rows = [prob.surface_rows(b) for b in range(prob.shape_count)]
+    world = [np.asarray(q[r], dtype=np.float64) * prob.cell_sizes[b] + prob.centers[b] for b, r in enumerate(rows)]
+    h = closest(world)
+    local = np.zeros((len(q), 3), dtype=np.float32)
+    for b, r in enumerate(rows):
+        hb = np.asarray(h[b], dtype=np.float64)
+        if hb.shape != world[b].shape:
+            raise ConfigError(f"deform_batch: the batched closest point gave shape {b} targets of shape {hb.shape}, "
+                              f"expected {world[b].shape}")
+        local[r] = ((hb - prob.centers[b]) / prob.cell_sizes[b]).astype(np.float32)
+    prob.targets.assign(local)
+
+
 def _batch_loop(prob: BatchProblem, cfg: DeformConfig, seeds: Sequence[int], closest, *, capture: bool) -> str:
     """All ``cfg.steps`` steps of every shape, every per-step scalar read from device tables.
 
     The same launches, in the same order and with the same scalars, as
     :func:`nvmg_warp.optim._scheduled_loop` of each shape alone; the per-shape scalars (noise seed and
-    scale) are (steps, B) tables.  Returns ``"cuda-graph"`` or ``"scheduled"``.
+    scale) are (steps, B) tables.  ``closest``: B device BVH targets, or one host predictor for all shapes
+    (``batched``, e.g. :class:`~nvmg_warp.neural_closest.NeuralClosestBatch`: asked once a step, as
+    :func:`nvmg_warp.optim.deform`'s plain loop asks a host callable; no CUDA graph then).  Returns
+    ``"cuda-graph"`` or ``"scheduled"``.
     """
     c = cfg
     B, dev = prob.shape_count, prob.device
@@ -284,12 +310,14 @@ def _batch_loop(prob: BatchProblem, cfg: DeformConfig, seeds: Sequence[int], clo
     k_sched = wp.array(k_tab, dtype=float, device=dev)
     seed_sched = wp.array(seed_tab, dtype=wp.int32, device=dev)
     counter = wp.zeros(1, dtype=wp.int32, device=dev)
-    # each shape's BVH and frame: q = scale * x + shift in the BVH's centred frame (as device_targets computes)
-    mesh_ids = wp.array(np.array([cp.mesh.id for cp in closest], dtype=np.uint64), dtype=wp.uint64, device=dev)
-    scales = wp.array(prob.cell_sizes.astype(np.float32), dtype=float, device=dev)
-    shifts = wp.array(np.array([prob.centers[b] - closest[b].center for b in range(B)], dtype=np.float32),
-                      dtype=wp.vec3, device=dev)
-    margins = wp.array(np.array([1e-5 * cp.extent for cp in closest], dtype=np.float32), dtype=float, device=dev)
+    host = bool(getattr(closest, "batched", False))
+    if not host:
+        # each shape's BVH and frame: q = scale * x + shift in the BVH's centred frame (as device_targets computes)
+        mesh_ids = wp.array(np.array([cp.mesh.id for cp in closest], dtype=np.uint64), dtype=wp.uint64, device=dev)
+        scales = wp.array(prob.cell_sizes.astype(np.float32), dtype=float, device=dev)
+        shifts = wp.array(np.array([prob.centers[b] - closest[b].center for b in range(B)], dtype=np.float32),
+                          dtype=wp.vec3, device=dev)
+        margins = wp.array(np.array([1e-5 * cp.extent for cp in closest], dtype=np.float32), dtype=float, device=dev)
     S = len(prob.surface_vertices_np)
     relax = cfg.relaxation > 0 and S > 0
     q_points, q_ids = (prob.queries, prob.query_ids) if relax else (prob.x, prob.surface_vertices)
@@ -299,8 +327,11 @@ def _batch_loop(prob: BatchProblem, cfg: DeformConfig, seeds: Sequence[int], clo
         if relax:
             projection.launch_relaxed_queries(x, prob.surface_vertices, prob.off_s, prob.nb_s, cfg.relaxation,
                                               prob.relaxation_weights, prob.queries)
-        kb.launch_surface_targets_seg(mesh_ids, q_points, q_ids, prob.shape_of_surface, scales, shifts, margins,
-                                      hinted, prob.targets)
+        if host:
+            _host_batch_targets(prob, closest, q_points, relaxed=relax)
+        else:
+            kb.launch_surface_targets_seg(mesh_ids, q_points, q_ids, prob.shape_of_surface, scales, shifts, margins,
+                                          hinted, prob.targets)
         prob.grad.zero_()
         if S:
             wp.launch(kb.eval_gaussian_noise_seg, dim=S,
@@ -320,7 +351,7 @@ def _batch_loop(prob: BatchProblem, cfg: DeformConfig, seeds: Sequence[int], clo
         wp.copy(x, prob.x_trial)
         wp.launch(update.eval_advance_step, dim=1, inputs=[], outputs=[counter], device=dev)
 
-    return run_scheduled_steps(one_step, len(steps), capture=capture, device=dev)
+    return run_scheduled_steps(one_step, len(steps), capture=capture and not host, device=dev)
 
 
 def _snap(prob: BatchProblem, templates, closest, cfg: DeformConfig) -> list:
@@ -333,11 +364,13 @@ def _snap(prob: BatchProblem, templates, closest, cfg: DeformConfig) -> list:
     B = prob.shape_count
     x_all = prob.x.numpy()
     dloc = np.zeros((prob.vertex_count, 3), dtype=np.float32)
+    svs = [np.asarray(templates[b].surface_vertices, dtype=np.int64) for b in range(B)]
+    xss = [np.asarray(x_all[prob.shape_rows(b)][svs[b]], dtype=np.float64) * prob.cell_sizes[b] + prob.centers[b]
+           for b in range(B)]
+    hs = closest(xss) if getattr(closest, "batched", False) else [closest[b](xss[b]) for b in range(B)]
     for b in range(B):
-        rows = prob.shape_rows(b)
-        sv = np.asarray(templates[b].surface_vertices, dtype=np.int64)
-        xs = np.asarray(x_all[rows][sv], dtype=np.float64) * prob.cell_sizes[b] + prob.centers[b]
-        h = np.asarray(closest[b](xs), dtype=np.float64)
+        rows, sv, xs = prob.shape_rows(b), svs[b], xss[b]
+        h = np.asarray(hs[b], dtype=np.float64)
         to_local = lambda w: (np.asarray(w, dtype=np.float64) - prob.centers[b]) / prob.cell_sizes[b]  # noqa: E731
         d = np.zeros((rows.stop - rows.start, 3), dtype=np.float32)
         d[sv] = (to_local(h) - to_local(xs)).astype(np.float32)
@@ -367,8 +400,9 @@ def deform_batch(templates: Sequence, closest_points: Sequence, *, config: Defor
     Args:
         templates: B templates (``nvmg_warp.tetra.Template`` or anything with its attributes).
         closest_points: B targets: :class:`~nvmg_warp.closest.SurfaceClosestPoint` on ``device`` or
-            ``(vertices, faces)`` surfaces (a BVH is built for each); the exact closest point only (a
-            neural predictor or a host callable has no batched form).
+            ``(vertices, faces)`` surfaces (a BVH is built for each); or one host predictor for all B
+            shapes, marked ``batched`` (:class:`~nvmg_warp.neural_closest.NeuralClosestBatch`: B point sets
+            (S_b, 3) [input frames] -> B target sets), asked once a step for every shape together.
         config: Weights and schedule shared by every shape.
         device: Warp device.
         seeds: Noise seed of each shape (a sequence of B ints) or one int for all.
@@ -390,15 +424,16 @@ def deform_batch(templates: Sequence, closest_points: Sequence, *, config: Defor
     cfg = config if config is not None else DeformConfig()
     t0 = time.perf_counter()
     B = len(templates)
+    host = bool(getattr(closest_points, "batched", False))
     if len(closest_points) != B:
         raise ConfigError(f"deform_batch: {B} templates but {len(closest_points)} closest points")
     seeds = [int(seeds)] * B if isinstance(seeds, (int, np.integer)) else [int(s) for s in seeds]
     if len(seeds) != B:
         raise ConfigError(f"deform_batch: {B} templates but {len(seeds)} seeds")
     prob = BatchProblem(templates, cfg, device, topologies=topologies)
-    closest = [_as_closest(cp, prob.device) for cp in closest_points]
+    closest = closest_points if host else [_as_closest(cp, prob.device) for cp in closest_points]
     rw = []
-    for b, cp in enumerate(closest):
+    for b, cp in enumerate(closest_points.members if host else closest):
         w = getattr(cp, "relaxation_weights", None)
         n = int(prob.surface_offsets[b + 1] - prob.surface_offsets[b])
         rw.append(np.asarray(w, dtype=np.float32) if w is not None and len(w) == n else np.ones(n, np.float32))
@@ -455,6 +490,66 @@ def _mesh_result(template, result, target, offset, timings: dict, t0: float):
     timings["total"] = time.perf_counter() - t0
     return MeshResult(mesh=mesh, template=template, report=None, timings=timings,
                       target=(target[0] + offset, target[1]))
+
+
+def mesh_voxels_batch(grids: Sequence, *, config: DeformConfig | None = None, device=None,
+                      seeds: Sequence[int] | int = 0, closest_weights=None, closest_rotation=None,
+                      timings: dict | None = None) -> list:
+    """Mesh B occupancy grids with the neural closest points as one batched deformation (issue 14, goal 3).
+
+    What :func:`nvmg_warp.pipeline.mesh_voxels` does with ``closest="neural"`` for each grid -- Kuhn template,
+    the network conditioned on the grid as given, the deformation -- with the B templates in one
+    :func:`deform_batch` and the network's queries of every shape in one decode a step
+    (:class:`~nvmg_warp.neural_closest.NeuralClosestBatch`). On the CPU backend each shape's points are the
+    bytes of :func:`~nvmg_warp.optim.deform`'s one-thread loop (``threads=1``) on that grid alone; on a GPU
+    they agree to float32 round-off.
+
+    Args:
+        grids: B :class:`~nvmg_warp.voxelize.VoxelGrid` objects.
+        config: Deformation weights and schedule (shared).
+        device: Warp device; the network runs on its torch twin.
+        seeds: Projection-noise seed of each shape, or one for all.
+        closest_weights: Checkpoint of the predictor (``None``: the shipped one).
+        closest_rotation: Signed permutation (3, 3) from the grids' frame to the network's (one for all).
+        timings: If a dict, filled with the batch's phases [s]: ``template``, ``closest_encode``, ``deform``
+            (and :func:`deform_batch`'s ``setup``, ``loop``, ``snap``, ``check``).
+
+    Returns:
+        One :class:`~nvmg_warp.pipeline.MeshResult` per grid (no quality report; ``timings`` hold each shape's
+        share of the batch's phases and ``batch`` = B).
+    """
+    from .neural_closest import NeuralClosestBatch, torch_device_for
+    from .pipeline import _deform_template
+    from .tetra import voxels_to_tets
+    from .voxelize import VoxelGrid
+
+    grids = list(grids)
+    if not grids:
+        raise InvalidMeshError("mesh_voxels_batch: no grids")
+    for b, g in enumerate(grids):
+        if not isinstance(g, VoxelGrid):
+            raise ConfigError(f"mesh_voxels_batch: grid {b} is a {type(g).__name__}, expected a VoxelGrid")
+    cfg = config if config is not None else DeformConfig()
+    B = len(grids)
+    t0 = time.perf_counter()
+    templates = [voxels_to_tets(g) for g in grids]
+    t1 = time.perf_counter()
+    # conditioned on the grids as given (the diffusion model's kind), not the cleaned template grids
+    closest = NeuralClosestBatch.from_grids(grids, closest_weights, device=torch_device_for(device),
+                                            rotation=closest_rotation)
+    t2 = time.perf_counter()
+    phases: dict = {}
+    results = deform_batch(templates, closest, config=cfg, device=device, seeds=seeds, timings=phases)
+    t3 = time.perf_counter()
+    if timings is not None:
+        timings.update(template=t1 - t0, closest_encode=t2 - t1, deform=t3 - t2, **phases)
+    out = []
+    for tpl, res in zip(templates, results):
+        share = {"template": (t1 - t0) / B, "closest_encode": (t2 - t1) / B, "deform": (t3 - t2) / B, "batch": B}
+        out.append(_deform_template(tpl, closest, None, config=cfg, device=device, seed=0, callback=None,
+                                    quality=False, timings=share, t0=time.perf_counter() - (t3 - t0) / B,
+                                    result=res))
+    return out
 
 
 def mesh_surfaces_batch(surfaces: Sequence, *, resolution: int | None = 32, pitch: float | None = None,

@@ -22,6 +22,8 @@ from .errors import CheckpointError, InvalidVoxelError
 DEFAULT_WEIGHTS = Path(__file__).parent / "assets" / "closest_fp16.pt"
 #: Default ``reuse_tolerance`` of :class:`NeuralClosestPoint` [voxels] (chosen in benchmarks/closest_predictor.py).
 DEFAULT_REUSE_TOLERANCE = 0.1
+#: ``features`` of a :class:`NeuralClosestPoint` that :class:`NeuralClosestBatch` encodes and sets afterwards
+_DEFERRED = object()
 
 
 def default_closest_weights() -> Path:
@@ -76,7 +78,8 @@ class NeuralClosestPoint:
     """
 
     def __init__(self, model, occupancy, origin, pitch: float, *, device: str | None = None,
-                 batch_size: int = 65536, rotation=None, reuse_tolerance: float | None = None):
+                 batch_size: int = 65536, rotation=None, reuse_tolerance: float | None = None,
+                 features: list | None = None):
         import torch
 
         from .networks.closest_net import ClosestPointNet, load_closest_net, occupancy_to_input
@@ -119,6 +122,16 @@ class NeuralClosestPoint:
         #: points sent through the network / asked for, over this object's life
         self.queries = 0
         self.requests = 0
+        #: the padded, rotated (R, R, R) bool cube the network reads
+        self.cube = full
+        if features is _DEFERRED:  # NeuralClosestBatch encodes every grid in one call, then sets these
+            self._feats = None
+            return
+        if features is not None:  # encoded elsewhere
+            if len(features) != len(self.model.blocks) + 1 or any(int(f.shape[0]) != 1 for f in features):
+                raise ValueError("features: expected the encoder's list of (1, C, ...) grids of this one grid")
+            self._feats = list(features)
+            return
         with torch.no_grad(), _deterministic_threads(self.device):
             x = occupancy_to_input(torch.from_numpy(full)[None].to(self.device))
             self._feats = self.model.encode(x)
@@ -157,35 +170,186 @@ class NeuralClosestPoint:
         Points within ``reuse_tolerance`` of where they were on the previous call (same count) get
         their previous prediction back (see the class docstring).
         """
-        p = np.asarray(points, dtype=np.float64)
-        if p.ndim != 2 or p.shape[1] != 3:
-            raise ValueError(f"expected (S, 3) points, got {p.shape}")
+        p = _as_points(points)
+        out, moved = self._plan(p)
+        query = p if moved is None else p[moved]
+        return self._commit(p, out, moved, self.offsets(query) if len(query) else np.zeros((0, 3)))
+
+    def _plan(self, p: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """What a call at ``p`` (S, 3) must send through the network.
+
+        Returns ``(out, moved)``: ``moved is None`` -- every point (``out`` None); else the kept predictions
+        ``out`` (S, 3) (moved along with each point's tangential motion) and the indices ``moved`` of the
+        points that moved farther than the tolerance since their last prediction.
+        """
         self.requests += len(p)
         last = self._last_points
-        if self.reuse_tolerance > 0 and last is not None and last.shape == p.shape:
-            delta = p - last
-            moved = np.flatnonzero((delta ** 2).sum(1) > self.reuse_tolerance ** 2)
-            # a kept prediction follows the point's tangential motion: the closest-point map of a plane
-            # is I - n n^T, n the unit offset direction (exact for flat parts, first order elsewhere)
-            n = last - self._last_targets
-            norm = np.linalg.norm(n, axis=1, keepdims=True)
-            n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 1e-12 * self.scale)
-            out = self._last_targets + delta - n * (n * delta).sum(1, keepdims=True)
-            if len(moved):
-                # the offset is added in float64 so far-from-origin frames keep their precision
-                out[moved] = p[moved] + self.offsets(p[moved])
-                last = last.copy()
-                last[moved] = p[moved]
-                base = self._last_targets.copy()
-                base[moved] = out[moved]
-                self._last_targets = base
-            self.queries += len(moved)
-            self._last_points = last  # the points last predicted, with their predictions
+        if not (self.reuse_tolerance > 0 and last is not None and last.shape == p.shape):
+            return None, None
+        delta = p - last
+        moved = np.flatnonzero((delta ** 2).sum(1) > self.reuse_tolerance ** 2)
+        # a kept prediction follows the point's tangential motion: the closest-point map of a plane
+        # is I - n n^T, n the unit offset direction (exact for flat parts, first order elsewhere)
+        n = last - self._last_targets
+        norm = np.linalg.norm(n, axis=1, keepdims=True)
+        n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 1e-12 * self.scale)
+        return self._last_targets + delta - n * (n * delta).sum(1, keepdims=True), moved
+
+    def _commit(self, p: np.ndarray, out: np.ndarray | None, moved: np.ndarray | None,
+                offsets: np.ndarray) -> np.ndarray:
+        """Finish a call planned by :meth:`_plan` with the network's ``offsets`` of the points it named."""
+        if moved is None:
+            out = p + offsets
+            self.queries += len(p)
+            self._last_points, self._last_targets = p.copy(), out.copy()
             return out
-        out = p + self.offsets(p)
-        self.queries += len(p)
-        self._last_points, self._last_targets = p.copy(), out.copy()
+        if len(moved):
+            # the offset is added in float64 so far-from-origin frames keep their precision
+            out[moved] = p[moved] + offsets
+            last = self._last_points.copy()
+            last[moved] = p[moved]
+            base = self._last_targets.copy()
+            base[moved] = out[moved]
+            self._last_points, self._last_targets = last, base  # the points last predicted, with their predictions
+        self.queries += len(moved)
         return out
+
+
+def _as_points(points) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"expected (S, 3) points, got {p.shape}")
+    return p
+
+
+class NeuralClosestBatch:
+    """The closest-point predictors of B grids behind one network call: what a batched deformation asks.
+
+    ``members[b]`` is the :class:`NeuralClosestPoint` of grid ``b`` (usable alone, with its own reuse state);
+    a call with B point sets plans every member's reuse, sends all the points that must be predicted through
+    the network together (one decode of shape (B', N_max, 3), zero-padded), and finishes each member. The
+    grids are encoded in batches too. A point's prediction does not depend on what else is in the call (the
+    decoder is per point), so each member answers as it would alone, up to float32 round-off where a batched
+    convolution or matrix product sums in another order.
+
+    Args:
+        model: A ``ClosestPointNet`` or a checkpoint path.
+        grids: B ``(occupancy, origin, pitch)`` tuples (or :class:`~nvmg_warp.voxelize.VoxelGrid` objects), as
+            :class:`NeuralClosestPoint` takes them.
+        device: Torch device (``None``: CUDA when available).
+        rotation: One signed permutation for every grid, or a sequence of B (``None``: the network's frame).
+        reuse_tolerance: As :class:`NeuralClosestPoint` [voxels].
+        encode_batch: Grids per encoder call (``None``: 16 on CUDA; 1 on the CPU, where a batched 3-D
+            convolution sums in another order than one grid alone, so that each member's predictions are
+            then the very bytes of a :class:`NeuralClosestPoint` of its grid alone).
+        max_points: Query rows (B' x N_max, padding included) per decoder call.
+    """
+
+    #: deform_batch's mark of a host predictor answering for all shapes at once
+    batched = True
+
+    def __init__(self, model, grids, *, device: str | None = None, rotation=None, reuse_tolerance: float | None = None,
+                 encode_batch: int | None = None, max_points: int = 1 << 19):
+        import torch
+
+        from .networks.closest_net import ClosestPointNet, load_closest_net, occupancy_to_input
+
+        grids = list(grids)
+        if not grids:
+            raise InvalidVoxelError("NeuralClosestBatch: no grids")
+        dev = torch.device(torch_device_for(None if device is None else str(device)))
+        if isinstance(model, (str, os.PathLike)):
+            model = load_closest_net(model, device=dev)
+        if not isinstance(model, ClosestPointNet):
+            raise TypeError(f"model: expected a ClosestPointNet or a checkpoint path, got {type(model).__name__}")
+        model = model.to(dev).float().eval()
+        r = None if rotation is None else np.asarray(rotation)
+        rots = list(r) if r is not None and r.ndim == 3 else [rotation] * len(grids)
+        if len(rots) != len(grids):
+            raise ValueError(f"rotation: expected one matrix or {len(grids)}, got {len(rots)}")
+        # each member places (pads, rotates) its own grid; the cubes are then encoded together
+        members = []
+        for g, rot in zip(grids, rots):
+            occ, origin, pitch = (g.occupancy, g.origin, g.pitch) if hasattr(g, "occupancy") else tuple(g)
+            members.append(NeuralClosestPoint(model, occ, origin, pitch, device=str(dev), rotation=rot,
+                                              reuse_tolerance=reuse_tolerance, features=_DEFERRED))
+        self.encode_batch = (16 if dev.type == "cuda" else 1) if encode_batch is None else max(1, int(encode_batch))
+        stacked: list[list] = []
+        with torch.no_grad(), _deterministic_threads(dev):
+            for s in range(0, len(members), self.encode_batch):
+                cubes = np.stack([m.cube for m in members[s:s + self.encode_batch]])
+                stacked.append(model.encode(occupancy_to_input(torch.from_numpy(cubes).to(dev))))
+        #: the feature grids of all B grids, (B, C, ...) per level; each member's are views of its row
+        self.features = [torch.cat([c[k] for c in stacked]) if len(stacked) > 1 else stacked[0][k]
+                         for k in range(len(stacked[0]))]
+        for b, m in enumerate(members):
+            m._feats = [f[b:b + 1] for f in self.features]
+        self.members: list[NeuralClosestPoint] = members
+        self.model, self.device = model, dev
+        self.max_points = max(1, int(max_points))
+        #: network calls made (each one decode over several shapes)
+        self.calls = 0
+
+    def __len__(self) -> int:
+        return len(self.members)
+
+    def __call__(self, points) -> list[np.ndarray]:
+        """B point sets ``(S_b, 3)`` [world units, each in its grid's frame] -> B closest-point sets (S_b, 3)."""
+        pts = [_as_points(p) for p in points]
+        if len(pts) != len(self.members):
+            raise ValueError(f"expected {len(self.members)} point sets, got {len(pts)}")
+        plans = [m._plan(p) for m, p in zip(self.members, pts)]
+        queries = [p if mv is None else p[mv] for p, (_, mv) in zip(pts, plans)]
+        offsets = self.offsets(queries)
+        return [m._commit(p, out, mv, off) for m, p, (out, mv), off in zip(self.members, pts, plans, offsets)]
+
+    def offsets(self, queries: list[np.ndarray]) -> list[np.ndarray]:
+        """Each member's predicted ``closest - point`` [world units] of its query points, through batched decodes."""
+        import torch
+
+        out = [np.zeros((len(q), 3)) for q in queries]
+        todo = [b for b, q in enumerate(queries) if len(q)]
+        us = {b: (self.members[b].to_normalized(queries[b]) @ self.members[b].rotation.T).astype(np.float32)
+              for b in todo}
+        if not todo:
+            return out
+        lengths = {b: len(us[b]) for b in todo}
+        if len(todo) * max(lengths.values()) <= self.max_points:
+            groups = [todo]  # one decode, in member order (all members: no gather of the feature grids)
+        else:  # longest first, so each decode pads its rows to similar lengths
+            todo.sort(key=lambda b: -lengths[b])
+            groups, i = [], 0
+            while i < len(todo):
+                size = max(1, self.max_points // lengths[todo[i]])
+                groups.append(todo[i:i + size])
+                i += size
+        with torch.no_grad():
+            for group in groups:
+                n_max = max(lengths[b] for b in group)
+                if n_max > self.max_points:  # one member alone is too long: its own chunks
+                    out[group[0]] = self.members[group[0]].offsets(queries[group[0]])
+                    continue
+                q = np.zeros((len(group), n_max, 3), dtype=np.float32)
+                for r, b in enumerate(group):
+                    q[r, :lengths[b]] = us[b]
+                if group == list(range(len(self.members))):
+                    feats = self.features
+                else:
+                    idx = torch.as_tensor(group, device=self.device)
+                    feats = [f.index_select(0, idx) for f in self.features]
+                res = self.model.decode(feats, torch.from_numpy(q).to(self.device)).double().cpu().numpy()
+                self.calls += 1
+                for r, b in enumerate(group):
+                    m = self.members[b]
+                    out[b] = (res[r, :lengths[b]] @ m.rotation) * m.scale
+        return out
+
+    @classmethod
+    def from_grids(cls, grids, weights: str | os.PathLike | None = None, *, device: str | None = None,
+                   **kwargs) -> NeuralClosestBatch:
+        """Adapter for :class:`~nvmg_warp.voxelize.VoxelGrid` objects (``weights=None``: the shipped file)."""
+        path = default_closest_weights() if weights is None else weights
+        return cls(path, grids, device=device, **kwargs)
 
 
 @contextlib.contextmanager

@@ -35,7 +35,8 @@ from .topology import DEFAULT_MIN_VOLUME_RATIO, prepare_sim_mesh, resample_grid,
 from .voxelize import VoxelGrid, voxelize_mesh
 
 __all__ = ["MeshResult", "Source", "mesh_source", "mesh_surface", "mesh_voxels", "smooth_voxel_surface",
-           "fit_tet_budget", "load_source", "generate_sim_body", "sim_quality", "VOXEL_SUFFIXES", "BUDGET_TOLERANCE",
+           "fit_tet_budget", "load_source", "generate_sim_body", "generate_sim_bodies", "sim_quality", "VOXEL_SUFFIXES",
+           "BUDGET_TOLERANCE",
            "MAX_BODY_EXTENT_M", "MAX_BODY_MASS_KG"]
 
 #: Voxel-grid file suffixes (everything else a source file may be is a surface).
@@ -780,7 +781,7 @@ def generate_sim_body(source, options: MeshOptions | None = None, *, name: str |
         InvertedTetError: Inverted or sliver tets survive meshing.
         ExportError: MuJoCo rejects the body (``check=True``).
     """
-    from .sim import DEFAULT_TARGET_TETS, SimBody
+    from .sim import DEFAULT_TARGET_TETS
 
     opts = _apply_overrides(options or MeshOptions(), overrides).validate()
     t_start = time.perf_counter()
@@ -791,6 +792,108 @@ def generate_sim_body(source, options: MeshOptions | None = None, *, name: str |
         target = DEFAULT_TARGET_TETS
     res, template, info = mesh_source(src, opts, target=target, deform=deform, quality=False,
                                        callback=callback, closest_point=closest_point)
+    return _assemble_sim_body(src, opts, res, template, info, target=target, name=name, deform=deform,
+                              min_volume_ratio=min_volume_ratio, check=check, t_start=t_start)
+
+
+#: Shapes per batched neural deformation in :func:`generate_sim_bodies` on a CUDA device (``NVMG_GEN_BATCH``
+#: overrides it on any device; 1 meshes shape by shape). On a CPU the default is 1: 8 generated grids on 2
+#: cores took 8.2 s shape by shape (two threads a step) against 10.9 s batched (one thread).
+GPU_GENERATE_BATCH = 16
+
+
+def generate_batch_size(device: str | None) -> int:
+    """Shapes per batched neural deformation on ``device`` (see :data:`GPU_GENERATE_BATCH`)."""
+    env = os.environ.get("NVMG_GEN_BATCH", "").strip()
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise ConfigError(f"NVMG_GEN_BATCH must be an integer >= 1, got {env!r}") from None
+        if n < 1:
+            raise ConfigError(f"NVMG_GEN_BATCH must be an integer >= 1, got {env!r}")
+        return n
+    return GPU_GENERATE_BATCH if str(device or "cpu").startswith("cuda") else 1
+
+
+def _batchable(src: Source, opts: MeshOptions, deform: bool) -> bool:
+    """A grid meshed as given with the neural closest points: what :func:`mesh_source` sends to ``mesh_voxels``."""
+    if not (deform and src.kind == "grid" and opts.closest == "neural" and opts.target_tets is None):
+        return False
+    return opts.resolution is None or int(opts.resolution) == int(max(src.grid.occupancy.shape))
+
+
+def generate_sim_bodies(sources, options: MeshOptions | None = None, *, names=None, check: bool = True,
+                        deform: bool = True, min_volume_ratio: float = DEFAULT_MIN_VOLUME_RATIO,
+                        batch: int | None = None, **overrides) -> list:
+    """:func:`generate_sim_body` of many sources; grids for the neural closest points meshed in batches.
+
+    Grids meshed as given with ``closest="neural"`` (generated shapes) go through one
+    :func:`~nvmg_warp.batch.mesh_voxels_batch` per ``batch`` shapes: one deformation of all their templates, one
+    network call a step for all of them. Every other source is meshed alone. Each body is what
+    :func:`generate_sim_body` gives for its source: on the CPU backend byte for byte that of the one-thread
+    deformation loop, on a GPU to float32 round-off.
+
+    Args:
+        sources: Sources as :func:`generate_sim_body` takes them.
+        options: As :func:`generate_sim_body`, for every body.
+        check: As :func:`generate_sim_body` (MuJoCo compile check of each body).
+        deform: As :func:`generate_sim_body`.
+        min_volume_ratio: As :func:`generate_sim_body`.
+        **overrides: As :func:`generate_sim_body`.
+        names: Body names (default: each source's).
+        batch: Shapes per batch (``None``: :func:`generate_batch_size` of the device; 1: shape by shape).
+
+    Returns:
+        The bodies, in the order of ``sources``.
+    """
+    opts = _apply_overrides(options or MeshOptions(), overrides).validate()
+    sources = list(sources)
+    names = [None] * len(sources) if names is None else list(names)
+    if len(names) != len(sources):
+        raise ConfigError(f"generate_sim_bodies: {len(sources)} sources but {len(names)} names")
+    size = generate_batch_size(opts.device) if batch is None else int(batch)
+    if size < 1:
+        raise ConfigError(f"batch must be >= 1, got {batch!r}")
+    t_start = time.perf_counter()
+    srcs = [s if isinstance(s, Source) else load_source(s, seed=opts.seed, device=opts.device) for s in sources]
+    bodies: list = [None] * len(srcs)
+    group = [i for i, s in enumerate(srcs) if _batchable(s, opts, deform)] if size > 1 else []
+    for lo in range(0, len(group), size):
+        idx = group[lo:lo + size]
+        if len(idx) == 1:
+            continue  # alone below
+        from .batch import mesh_voxels_batch
+
+        results = mesh_voxels_batch([srcs[i].grid for i in idx], config=opts.deform, device=opts.device,
+                                    seeds=opts.seed, closest_weights=opts.closest_weights,
+                                    closest_rotation=_one_rotation([srcs[i] for i in idx]))
+        for i, res in zip(idx, results):
+            info = {"resolution": int(max(res.template.grid.occupancy.shape)), "closest": "neural"}
+            bodies[i] = _assemble_sim_body(srcs[i], opts, res, res.template, info, target=None, name=names[i],
+                                           deform=True, min_volume_ratio=min_volume_ratio, check=check,
+                                           t_start=t_start)
+    for i, src in enumerate(srcs):
+        if bodies[i] is None:
+            bodies[i] = generate_sim_body(src, opts, name=names[i], check=check, deform=deform,
+                                          min_volume_ratio=min_volume_ratio)
+    return bodies
+
+
+def _one_rotation(srcs: list[Source]):
+    rots = {None if s.closest_rotation is None else tuple(map(tuple, np.asarray(s.closest_rotation, dtype=int)))
+            for s in srcs}
+    if len(rots) != 1:
+        raise ConfigError("generate_sim_bodies: a batch of grids in different frames (closest_rotation)")
+    return srcs[0].closest_rotation
+
+
+def _assemble_sim_body(src: Source, opts: MeshOptions, res: MeshResult | None, template: Template, info: dict, *,
+                       target: int | None, name: str | None, deform: bool, min_volume_ratio: float, check: bool,
+                       t_start: float):
+    """The :class:`~nvmg_warp.sim.SimBody` of a meshed source: placement, units check, sim preparation, quality."""
+    from .sim import SimBody
+
     points_in = res.mesh.points if res is not None else template.mesh.points
     tets = template.mesh.tets
     a, b = frame_transform(points_in, opts)

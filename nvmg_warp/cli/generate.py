@@ -96,18 +96,32 @@ def _options(args) -> MeshOptions:
     return opts
 
 
-def _sim_body(grid: np.ndarray, name: str, opts: MeshOptions):
-    """The :class:`~nvmg_warp.sim.SimBody` of one generated grid (not written, not checked)."""
-    from nvmg_warp.pipeline import Z_UP_TO_Y_UP, Source, generate_sim_body, y_up_to_z_up
+def _grid_source(grid: np.ndarray, name: str, opts: MeshOptions):
+    """The z-up :class:`~nvmg_warp.pipeline.Source` of one generated (y-up) grid."""
+    from nvmg_warp.pipeline import Z_UP_TO_Y_UP, Source, y_up_to_z_up
     from nvmg_warp.voxelize import VoxelGrid
 
-    # the shape data (and so the samples) are y-up; MuJoCo is z-up: (x, y, z) -> (x, -z, y)
-    src = Source("grid", name, grid=VoxelGrid.unit(y_up_to_z_up(grid)), closest_rotation=Z_UP_TO_Y_UP)
     if opts.resolution is not None and opts.resolution != int(max(grid.shape)):
         raise ConfigError(f"--resolution {opts.resolution}: generated grids are {int(max(grid.shape))}^3; "
                           "use --target-tets to resample them")
+    # the shape data (and so the samples) are y-up; MuJoCo is z-up: (x, y, z) -> (x, -z, y)
+    return Source("grid", name, grid=VoxelGrid.unit(y_up_to_z_up(grid)), closest_rotation=Z_UP_TO_Y_UP)
+
+
+def _sim_body(grid: np.ndarray, name: str, opts: MeshOptions):
+    """The :class:`~nvmg_warp.sim.SimBody` of one generated grid (not written, not checked)."""
+    from nvmg_warp.pipeline import generate_sim_body
+
     # the compile check runs beside the file writing (write_sim_outputs), not before it
-    return generate_sim_body(src, opts, name=name, check=False)
+    return generate_sim_body(_grid_source(grid, name, opts), opts, name=name, check=False)
+
+
+def _sim_bodies(grids, names: list[str], opts: MeshOptions, batch: int) -> list:
+    """The bodies of several generated grids, ``batch`` at a time (:func:`~nvmg_warp.pipeline.generate_sim_bodies`)."""
+    from nvmg_warp.pipeline import generate_sim_bodies
+
+    srcs = [_grid_source(g, n, opts) for g, n in zip(grids, names)]
+    return generate_sim_bodies(srcs, opts, names=names, check=False, batch=batch)
 
 
 def _save_body(body, name: str, outdir: Path, opts: MeshOptions) -> dict:
@@ -220,11 +234,15 @@ def _mesh_grids(grids, cat: str, outdir: Path, opts: MeshOptions | None, writers
     ``(entries, fn(*args))``.
     """
     from nvmg_warp._io import write_atomic
+    from nvmg_warp.pipeline import generate_batch_size
 
     entries: list[dict] = []
     pending: list[tuple[dict, object]] = []
     threaded = opts is not None and pool is not None and writers > 0 and len(grids) > 1
     side = pool.submit(*side_job) if threaded and side_job is not None else None
+    # on a GPU the grids are meshed `batch` at a time (one deformation, one network call a step for all)
+    batch = generate_batch_size(opts.device) if opts is not None and len(grids) > 1 else 1
+    todo: list[tuple[int, dict]] = []
     for i, g in enumerate(grids):
         path = write_atomic(outdir / f"{cat}_{i}.npy", lambda p, g=g: np.save(p, g))
         entry = {"npy": str(path), "filled_voxels": int(g.sum())}
@@ -232,16 +250,23 @@ def _mesh_grids(grids, cat: str, outdir: Path, opts: MeshOptions | None, writers
         if g.sum() == 0:
             print(f"warning: {path.name} is empty", file=sys.stderr)
             continue
-        if opts is None:
-            continue
-        if not threaded:
-            entry.update(_for_sim(g, f"{cat}_{i}", outdir, opts))
-            continue
-        while len(pending) > writers:  # bound the bodies held in memory
-            done_entry, fut = pending.pop(0)
-            done_entry.update(fut.result())
-        body = _sim_body(g, f"{cat}_{i}", opts)
-        pending.append((entry, pool.submit(_save_body, body, f"{cat}_{i}", outdir, opts)))
+        if opts is not None:
+            todo.append((i, entry))
+    for lo in range(0, len(todo), batch):
+        chunk = todo[lo:lo + batch]
+        names = [f"{cat}_{i}" for i, _ in chunk]
+        if batch > 1:
+            bodies = _sim_bodies([grids[i] for i, _ in chunk], names, opts, batch)
+        for k, ((i, entry), name) in enumerate(zip(chunk, names)):
+            if not threaded:
+                body = bodies[k] if batch > 1 else _sim_body(grids[i], name, opts)
+                entry.update(_save_body(body, name, outdir, opts))
+                continue
+            while len(pending) > max(writers, batch):  # bound the bodies held in memory
+                done_entry, fut = pending.pop(0)
+                done_entry.update(fut.result())
+            body = bodies[k] if batch > 1 else _sim_body(grids[i], name, opts)
+            pending.append((entry, pool.submit(_save_body, body, name, outdir, opts)))
     side_result = None
     if side_job is not None:
         side_result = side.result() if side is not None else side_job[0](*side_job[1:])
