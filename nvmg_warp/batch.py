@@ -516,7 +516,7 @@ def mesh_voxels_batch(grids: Sequence, *, config: DeformConfig | None = None, de
 
     Returns:
         One :class:`~nvmg_warp.pipeline.MeshResult` per grid (no quality report; ``timings`` hold each shape's
-        share of the batch's phases and ``batch`` = B).
+        share of the batch's phases, ``batch`` = B, and the whole batch's ``batch_setup``, ``batch_loop``, ...).
     """
     from .neural_closest import NeuralClosestBatch, torch_device_for
     from .pipeline import _deform_template
@@ -545,7 +545,8 @@ def mesh_voxels_batch(grids: Sequence, *, config: DeformConfig | None = None, de
         timings.update(template=t1 - t0, closest_encode=t2 - t1, deform=t3 - t2, **phases)
     out = []
     for tpl, res in zip(templates, results):
-        share = {"template": (t1 - t0) / B, "closest_encode": (t2 - t1) / B, "deform": (t3 - t2) / B, "batch": B}
+        share = {"template": (t1 - t0) / B, "closest_encode": (t2 - t1) / B, "deform": (t3 - t2) / B, "batch": B,
+                 **{f"batch_{k}": v for k, v in phases.items()}}  # the whole batch's deform_batch phases
         out.append(_deform_template(tpl, closest, None, config=cfg, device=device, seed=0, callback=None,
                                     quality=False, timings=share, t0=time.perf_counter() - (t3 - t0) / B,
                                     result=res))

@@ -62,10 +62,14 @@ def face_components(tets: np.ndarray) -> np.ndarray:
     t = np.asarray(tets, dtype=np.int64)
     faces = np.sort(t[:, TET_FACES].reshape(-1, 3), axis=1)
     owner = np.repeat(np.arange(len(t)), 4)
-    _, inv = np.unique(faces, axis=0, return_inverse=True)
-    inv = inv.ravel()
-    order = np.argsort(inv, kind="stable")
-    inv_s, own_s = inv[order], owner[order]
+    if len(t) and 0 <= faces.min() and faces.max() < (1 << 21):
+        # one int64 key per face (three 21-bit ids): a 1-D sort instead of np.unique(axis=0)'s lexsort
+        # (0.16 s -> 0.01 s on a 22k-tet body); the labels depend only on which tets share a face
+        key = (faces[:, 0] << 42) | (faces[:, 1] << 21) | faces[:, 2]
+    else:
+        key = np.unique(faces, axis=0, return_inverse=True)[1].ravel()
+    order = np.argsort(key, kind="stable")
+    inv_s, own_s = key[order], owner[order]
     pair = inv_s[1:] == inv_s[:-1]
     a, b = own_s[:-1][pair], own_s[1:][pair]
     g = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(t), len(t)))

@@ -39,7 +39,6 @@ def save():
 
 def library():
     """Sampling + meshing in this process, batch 1 against batch n (no file writing)."""
-    import numpy as np
 
     from nvmg_warp.generate import generate_voxels
     from nvmg_warp.options import MeshOptions
@@ -75,7 +74,8 @@ def library():
                "inverted": int(sum(b.quality["inverted_tets"] for b in bodies)),
                "min_tet_volume_m3": min(b.quality["min_tet_volume_m3"] for b in bodies),
                "max_point_diff_vs_batch1_m": diff,
-               "deform_s_per_shape": [round(b.meta["timings"].get("deform", 0), 4) for b in bodies[:4]]}
+               "deform_s_per_shape": [round(b.meta["timings"].get("deform", 0), 4) for b in bodies[:4]],
+               "timings_0": bodies[0].meta["timings"]}
         print(json.dumps(row), flush=True)
         report["library"].append(row)
         save()
@@ -84,6 +84,7 @@ def library():
 def cli(label, batch):
     env = dict(os.environ)
     env["NVMG_GEN_BATCH"] = str(batch)
+    env.setdefault("NVMG_WRITER_POOL", "process")  # the nvmg-warp command's default on 16 cores
     tl = os.path.join(out, f"timeline_{len(report['cli'])}_{label}.json")
     d = tempfile.mkdtemp(prefix="gbb_")
     t0 = time.perf_counter()

@@ -16,8 +16,8 @@ torch = pytest.importorskip("torch")
 from nvmg_warp.batch import deform_batch, mesh_voxels_batch  # noqa: E402
 from nvmg_warp.config import DeformConfig  # noqa: E402
 from nvmg_warp.errors import ConfigError  # noqa: E402
-from nvmg_warp.neural_closest import NeuralClosestBatch, NeuralClosestPoint, default_closest_weights  # noqa: E402
 from nvmg_warp.networks.closest_net import load_closest_net  # noqa: E402
+from nvmg_warp.neural_closest import NeuralClosestBatch, NeuralClosestPoint, default_closest_weights  # noqa: E402
 from nvmg_warp.optim import deform  # noqa: E402
 from nvmg_warp.tetra import voxels_to_tets  # noqa: E402
 from nvmg_warp.voxelize import VoxelGrid  # noqa: E402

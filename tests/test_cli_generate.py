@@ -163,6 +163,9 @@ def test_writers_env_is_validated(monkeypatch):
         default_writers()
     monkeypatch.delenv("NVMG_WRITERS")
     assert 1 <= default_writers() <= 8
+    monkeypatch.setattr("os.cpu_count", lambda: 16)
+    assert default_writers("thread") == 8 and default_writers("process") == 15
+    monkeypatch.undo()
     from nvmg_warp.cli.generate import writer_pool_kind
 
     monkeypatch.setenv("NVMG_WRITER_POOL", "fork")

@@ -42,3 +42,23 @@ def test_generate_sim_body_warns_about_dropped_part():
     with pytest.warns(PartsDroppedWarning, match="largest of 2 face-connected parts"):
         body = generate_sim_body(trimesh.util.concatenate([big, small]), target_tets=600, check=False)
     assert body.quality["preparation"]["dropped_tets"] > 0
+
+
+def test_face_components_packed_keys_match_the_row_unique_path():
+    """Face-connected labels from packed int64 face keys equal those of np.unique(axis=0), including parts that
+    touch only at an edge or a corner (separate parts), and ids past the packing's 21 bits take the old path."""
+    import numpy as np
+
+    from nvmg_warp import topology
+
+    # two tets sharing a face (one part); one sharing only an edge with them; one apart; one sharing a corner
+    tets = np.array([[0, 1, 2, 3], [1, 2, 3, 4], [3, 4, 5, 6], [7, 8, 9, 10], [10, 11, 12, 13]], dtype=np.int64)
+    fast = topology.face_components(tets)
+    assert fast[0] == fast[1] and len(set(fast.tolist())) == 4
+
+    def same_partition(a, b):
+        pairs = set(zip(a.tolist(), b.tolist()))
+        return len(pairs) == len(set(a.tolist())) == len(set(b.tolist()))
+
+    big = tets + (1 << 21)  # past the packing: the np.unique(axis=0) path
+    assert same_partition(fast, topology.face_components(big))

@@ -148,8 +148,15 @@ def _for_sim(grid: np.ndarray, name: str, outdir: Path, opts: MeshOptions) -> di
     return _save_body(_sim_body(grid, name, opts), name, outdir, opts)
 
 
-def default_writers() -> int:
-    """Writers of sim bodies beside the meshing: ``$NVMG_WRITERS`` or cores - 1 (1..8); 0 writes inline."""
+def default_writers(kind: str = "thread") -> int:
+    """Writers of sim bodies beside the meshing: ``$NVMG_WRITERS``, else cores - 1 (at most 8 / 15); 0 inline.
+
+    At most 8 threads (they share the GIL) or 15 processes (``kind``).
+
+    15 processes: on a GPU the 16 bodies of a batch are meshed together and then all written at once; on an
+    H100 host of 16 cores (session 13, ``generate -n 16 --for-sim``) 15 writer processes took 14.0 / 14.9 s,
+    8 took 14.7 / 15.4 s.
+    """
     env = os.environ.get("NVMG_WRITERS")
     if env:
         try:
@@ -159,7 +166,7 @@ def default_writers() -> int:
         if n < 0:
             raise ConfigError(f"NVMG_WRITERS={env!r} must be >= 0 (0: write on the main thread)")
         return n
-    return max(1, min(8, (os.cpu_count() or 2) - 1))
+    return max(1, min(15 if kind == "process" else 8, (os.cpu_count() or 2) - 1))
 
 
 WRITER_POOLS = ("thread", "process")
@@ -337,8 +344,9 @@ def run(args: argparse.Namespace) -> int:
     steps = args.steps if args.sampler != "ddpm" else 1000
     summary = {"categories": {}, "sampler": args.sampler, "steps": steps,
                "seed": seed, "device": device}
-    writers = default_writers() if opts is not None and args.n > 1 else 0
-    pool = _writer_pool(writers, writer_pool_kind()) if writers else None  # before the prefetch thread starts
+    kind = writer_pool_kind()
+    writers = default_writers(kind) if opts is not None and args.n > 1 else 0
+    pool = _writer_pool(writers, kind) if writers else None  # before the prefetch thread starts
     # the meshing/export modules import on the other core while the model samples
     prefetch = prefetch_modules() if opts is not None else None
     try:
