@@ -309,17 +309,26 @@ SIM_MODULES = ("scipy.ndimage", "scipy.spatial", "nvmg_warp.pipeline", "nvmg_war
                "nvmg_warp.export.raster", "PIL.ImageDraw", "warp")
 
 
-def prefetch_modules(modules: Sequence[str] = SIM_MODULES):
+#: Warp kernel modules of the CPU ``--for-sim`` path from a generated grid (deformation, quality): loaded (on a
+#: fresh install: compiled, 6.4 s of CPU) by the prefetch thread while the model samples.
+SIM_KERNELS = tuple(f"nvmg_warp.kernels.{m}" for m in ("barrier", "distortion", "projection", "smoothness", "update",
+                                                       "tetquality", "selfint"))
+
+
+def prefetch_modules(modules: Sequence[str] = SIM_MODULES, *, kernels: Sequence[str] = (),
+                     kernel_device: str | None = "cpu"):
     """Import ``modules`` on a background thread (returned, started; ``join()`` it before using them).
 
     While the diffusion model samples on one core the import of the meshing and export stack (about
     1-2 s of CPU: scipy, mujoco, meshio) runs on the other one (the convolutions release the
     GIL), and Warp is initialised there; see :func:`nvmg_warp._prefetch.prefetch_imports`, which this
-    calls. ``None`` when there is nothing to import or ``NVMG_PREFETCH=0``.
+    calls. ``kernels``: Warp kernel modules loaded (compiled on a cold cache) there too, when
+    ``kernel_device`` is the CPU (e.g. :data:`SIM_KERNELS`). ``None`` when there is nothing to do or
+    ``NVMG_PREFETCH=0``.
     """
     from ._prefetch import prefetch_imports
 
-    return prefetch_imports(modules, name="nvmg-prefetch")
+    return prefetch_imports(modules, name="nvmg-prefetch", kernels=kernels, kernel_device=kernel_device)
 
 
 def render_voxels(

@@ -91,3 +91,23 @@ def test_prefetch_imports_in_the_background_and_swallows_failures(tmp_path, monk
     missing = [name for name in SIM_MODULES if importlib.util.find_spec(name) is None]
     assert not missing, missing  # every module it prefetches for --for-sim exists
 
+
+
+def test_prefetch_loads_the_sim_kernels_on_the_cpu_and_skips_a_cuda_caller():
+    """generate --for-sim's prefetch thread loads (on a fresh install: compiles) the CPU kernels of the
+    deformation and quality before the meshing needs them; for a CUDA caller it leaves them alone."""
+    import warp as wp  # noqa: F401
+    from warp._src.context import get_module
+
+    from nvmg_warp.generate import SIM_KERNELS, prefetch_modules
+
+    for name in SIM_KERNELS:
+        importlib.import_module(name)
+        get_module(name).unload()
+    thread = prefetch_modules([], kernels=SIM_KERNELS, kernel_device="cuda:0")
+    thread.join(timeout=120)
+    assert all(not get_module(n).execs for n in SIM_KERNELS)  # a CUDA caller: nothing loaded for the CPU
+    thread = prefetch_modules([], kernels=(*SIM_KERNELS, "nvmg_prefetch_no_such_kernels"), kernel_device="cpu")
+    thread.join(timeout=600)
+    assert not thread.is_alive()
+    assert all(get_module(n).execs for n in SIM_KERNELS)

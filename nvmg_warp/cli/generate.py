@@ -309,7 +309,7 @@ def _run_image(args, opts: MeshOptions | None, seed: int, device: str) -> int:
 def run(args: argparse.Namespace) -> int:
     """Generate, save, preview (and optionally mesh) the shapes; returns the exit code."""
     from nvmg_warp.export.bundle import prepare_output_dir
-    from nvmg_warp.generate import available_categories, prefetch_modules
+    from nvmg_warp.generate import SIM_KERNELS, available_categories, prefetch_modules
 
     opts = _options(args) if args.for_sim else None
     if not args.for_sim:
@@ -347,8 +347,11 @@ def run(args: argparse.Namespace) -> int:
     kind = writer_pool_kind()
     writers = default_writers(kind) if opts is not None and args.n > 1 else 0
     pool = _writer_pool(writers, kind) if writers else None  # before the prefetch thread starts
-    # the meshing/export modules import on the other core while the model samples
-    prefetch = prefetch_modules() if opts is not None else None
+    # the meshing/export modules import on the other core while the model samples; on a CPU the deformation's
+    # Warp kernels load there first (a fresh install compiles them meanwhile: the first run 14.5 -> ~11 s).
+    # Started after torch's import (available_categories): beside it the warm run was ~0.5 s slower.
+    kernels = SIM_KERNELS if os.environ.get("NVMG_PREFETCH_KERNELS", "1") != "0" else ()
+    prefetch = prefetch_modules(kernels=kernels, kernel_device=opts.device) if opts is not None else None
     try:
         return _generate_categories(args, cats, outdir, opts, seed, device, summary, prefetch, writers, pool)
     finally:
