@@ -21,6 +21,7 @@ sum the gradient in any order (as they do for one shape), so they agree to float
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Sequence
@@ -283,6 +284,32 @@ def _host_batch_targets(prob: BatchProblem, closest, q_points: wp.array, *, rela
     prob.targets.assign(local)
 
 
+def _device_batch_targets(prob: BatchProblem, closest, q_points: wp.array, plan: dict, *, relaxed: bool) -> None:
+    """Targets of every shape from the batched predictor on the device arrays themselves.
+
+    Torch views of Warp memory, on Warp's stream: no host copy a step (``NVMG_GPU_TARGETS``, the default on CUDA).
+    """
+    import torch
+
+    with torch.cuda.stream(wp.stream_to_torch(prob.device)) if prob.device.is_cuda else contextlib.nullcontext():
+        x = wp.to_torch(q_points)
+        if not relaxed:
+            x = x[plan["surface_rows"]]
+        closest.predict_local(x, plan, out=wp.to_torch(prob.targets))
+
+
+def _device_targets_on(prob: BatchProblem, closest) -> bool:
+    """Whether the batched predictor answers on the device arrays (:func:`_device_batch_targets`)."""
+    import os
+
+    env = os.environ.get("NVMG_GPU_TARGETS", "").strip()
+    if env not in ("", "0", "1"):
+        raise ConfigError(f"NVMG_GPU_TARGETS must be 0 or 1, got {env!r}")
+    want = prob.device.is_cuda if env == "" else env == "1"
+    return want and hasattr(closest, "predict_local") and str(getattr(closest, "device", "")).split(":")[0] == \
+        ("cuda" if prob.device.is_cuda else "cpu")
+
+
 def _batch_loop(prob: BatchProblem, cfg: DeformConfig, seeds: Sequence[int], closest, *, capture: bool) -> str:
     """All ``cfg.steps`` steps of every shape, every per-step scalar read from device tables.
 
@@ -311,6 +338,13 @@ def _batch_loop(prob: BatchProblem, cfg: DeformConfig, seeds: Sequence[int], clo
     seed_sched = wp.array(seed_tab, dtype=wp.int32, device=dev)
     counter = wp.zeros(1, dtype=wp.int32, device=dev)
     host = bool(getattr(closest, "batched", False))
+    on_device = host and _device_targets_on(prob, closest)
+    if on_device:
+        import torch
+
+        plan = closest.local_plan(prob.shape_of_surface_np, prob.local_surface_index.numpy(), prob.cell_sizes,
+                                  prob.centers)
+        plan["surface_rows"] = torch.as_tensor(prob.surface_vertices_np, device=plan["shape"].device)
     if not host:
         # each shape's BVH and frame: q = scale * x + shift in the BVH's centred frame (as device_targets computes)
         mesh_ids = wp.array(np.array([cp.mesh.id for cp in closest], dtype=np.uint64), dtype=wp.uint64, device=dev)
@@ -327,7 +361,9 @@ def _batch_loop(prob: BatchProblem, cfg: DeformConfig, seeds: Sequence[int], clo
         if relax:
             projection.launch_relaxed_queries(x, prob.surface_vertices, prob.off_s, prob.nb_s, cfg.relaxation,
                                               prob.relaxation_weights, prob.queries)
-        if host:
+        if on_device:
+            _device_batch_targets(prob, closest, q_points, plan, relaxed=relax)
+        elif host:
             _host_batch_targets(prob, closest, q_points, relaxed=relax)
         else:
             kb.launch_surface_targets_seg(mesh_ids, q_points, q_ids, prob.shape_of_surface, scales, shifts, margins,
@@ -501,8 +537,10 @@ def mesh_voxels_batch(grids: Sequence, *, config: DeformConfig | None = None, de
     the network conditioned on the grid as given, the deformation -- with the B templates in one
     :func:`deform_batch` and the network's queries of every shape in one decode a step
     (:class:`~nvmg_warp.neural_closest.NeuralClosestBatch`). On the CPU backend each shape's points are the
-    bytes of :func:`~nvmg_warp.optim.deform`'s one-thread loop (``threads=1``) on that grid alone; on a GPU
-    they agree to float32 round-off.
+    bytes of :func:`~nvmg_warp.optim.deform`'s one-thread loop (``threads=1``) on that grid alone. On a GPU the
+    network reads the device arrays directly and predicts every surface point each step (no reuse of
+    predictions that barely moved, ``NVMG_GPU_TARGETS=0`` keeps the host path and its reuse), so the points
+    differ from the CPU's by that reuse's effect as well as float32 round-off.
 
     Args:
         grids: B :class:`~nvmg_warp.voxelize.VoxelGrid` objects.

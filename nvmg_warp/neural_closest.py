@@ -344,6 +344,56 @@ class NeuralClosestBatch:
                     out[b] = (res[r, :lengths[b]] @ m.rotation) * m.scale
         return out
 
+    def local_plan(self, row_shape: np.ndarray, row_index: np.ndarray, cell_sizes: np.ndarray,
+                   centers: np.ndarray) -> dict:
+        """Per-row constants of :meth:`predict_local` for S query rows of a concatenated problem.
+
+        Args:
+            row_shape: (S,) member of each row.
+            row_index: (S,) each row's index among its member's rows (unique within a member).
+            cell_sizes: (B,) [world units]: row ``r`` of member ``b`` is at world
+                ``x_local * cell_sizes[b] + centers[b]`` (the frames of :class:`~nvmg_warp.batch.BatchProblem`).
+            centers: (B, 3) [world].
+        """
+        import torch
+
+        b = np.asarray(row_shape, dtype=np.int64)
+        scale = np.array([m.scale for m in self.members], dtype=np.float64)
+        net_c = np.stack([m.center for m in self.members])
+        rot = np.stack([m.rotation for m in self.members])
+        cell = np.asarray(cell_sizes, dtype=np.float64)
+        # u = (x * a + t) R^T into the network's frame; the target back in cells: x + (o R) * k
+        a, t, k = cell / scale, (np.asarray(centers, dtype=np.float64) - net_c) / scale[:, None], scale / cell
+        dev = self.device
+        f32 = dict(dtype=torch.float32, device=dev)
+        return {"shape": torch.as_tensor(b, device=dev), "index": torch.as_tensor(np.asarray(row_index, np.int64),
+                                                                               device=dev),
+                "a": torch.as_tensor(a[b][:, None], **f32), "t": torch.as_tensor(t[b], **f32),
+                "k": torch.as_tensor(k[b][:, None], **f32), "rot": torch.as_tensor(rot[b], **f32),
+                "n_max": int(np.bincount(b, minlength=len(self.members)).max()) if len(b) else 0}
+
+    def predict_local(self, x_local, plan: dict, out=None):
+        """Predicted closest points of every row, in and out of the cell frames of :meth:`local_plan`.
+
+        Torch tensors on this predictor's device, (S, 3) float32; no host copy and no reuse: every point is
+        predicted (what a GPU affords each step; the reuse of :meth:`__call__` saves network calls on a CPU).
+        ``out``: a (S, 3) float32 tensor to write into.
+        """
+        import torch
+
+        with torch.no_grad():
+            x = x_local.float()
+            u = torch.bmm((x * plan["a"] + plan["t"])[:, None, :], plan["rot"].transpose(1, 2))[:, 0]
+            q = torch.zeros((len(self.members), max(plan["n_max"], 1), 3), dtype=torch.float32, device=self.device)
+            q[plan["shape"], plan["index"]] = u
+            o = self.model.decode(self.features, q)[plan["shape"], plan["index"]]
+            self.calls += 1
+            res = x + torch.bmm(o[:, None, :], plan["rot"])[:, 0] * plan["k"]
+            if out is None:
+                return res
+            out.copy_(res)
+            return out
+
     @classmethod
     def from_grids(cls, grids, weights: str | os.PathLike | None = None, *, device: str | None = None,
                    **kwargs) -> NeuralClosestBatch:

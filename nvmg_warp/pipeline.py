@@ -832,7 +832,8 @@ def generate_sim_bodies(sources, options: MeshOptions | None = None, *, names=No
     :func:`~nvmg_warp.batch.mesh_voxels_batch` per ``batch`` shapes: one deformation of all their templates, one
     network call a step for all of them. Every other source is meshed alone. Each body is what
     :func:`generate_sim_body` gives for its source: on the CPU backend byte for byte that of the one-thread
-    deformation loop, on a GPU to float32 round-off.
+    deformation loop; on a GPU every surface point is predicted each step (see
+    :func:`~nvmg_warp.batch.mesh_voxels_batch`).
 
     Args:
         sources: Sources as :func:`generate_sim_body` takes them.
@@ -868,11 +869,20 @@ def generate_sim_bodies(sources, options: MeshOptions | None = None, *, names=No
         results = mesh_voxels_batch([srcs[i].grid for i in idx], config=opts.deform, device=opts.device,
                                     seeds=opts.seed, closest_weights=opts.closest_weights,
                                     closest_rotation=_one_rotation([srcs[i] for i in idx]))
-        for i, res in zip(idx, results):
+        def assemble(k: int, res: MeshResult):
+            i = idx[k]
             info = {"resolution": int(max(res.template.grid.occupancy.shape)), "closest": "neural"}
-            bodies[i] = _assemble_sim_body(srcs[i], opts, res, res.template, info, target=None, name=names[i],
-                                           deform=True, min_volume_ratio=min_volume_ratio, check=check,
-                                           t_start=t_start)
+            return _assemble_sim_body(srcs[i], opts, res, res.template, info, target=None, name=names[i],
+                                      deform=True, min_volume_ratio=min_volume_ratio, check=check, t_start=t_start)
+
+        # the bodies' assembly (weld, parts, quality: numpy sorts and Warp CPU launches, which release the GIL)
+        # on a few threads: 8 bodies on 2 cores 0.31-0.45 -> 0.24-0.28 s, the same bodies
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=max(1, min(len(idx), os.cpu_count() or 1, 8)),
+                                thread_name_prefix="nvmg-assemble") as ex:
+            for i, body in zip(idx, ex.map(assemble, range(len(idx)), results)):
+                bodies[i] = body
     for i, src in enumerate(srcs):
         if bodies[i] is None:
             bodies[i] = generate_sim_body(src, opts, name=names[i], check=check, deform=deform,

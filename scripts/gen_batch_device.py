@@ -5,9 +5,10 @@ Run on the device from the repository root (Warp and the small wheels installed,
     python3 scripts/gen_batch_device.py OUT [N] [ROUNDS]
 
 1. In one warm process (the library, as a robotics script calls it): ``generate_voxels`` of N chairs, then
-   ``generate_sim_bodies`` of them with ``batch=1`` and ``batch=N``, alternated (after one warm-up of each, which
-   compiles the CUDA kernels); per run the seconds of sampling and meshing, the tets, the smallest det ratio,
-   and the largest point difference between the two (float32 round-off expected on a GPU).
+   ``generate_sim_bodies`` of them with ``batch=1``, ``batch=N`` and ``batch=N`` with ``NVMG_GPU_TARGETS=0``
+   (host targets, with reuse), alternated (after one warm-up of each, which compiles the CUDA kernels); per
+   run the seconds of sampling and meshing, the tets, the smallest tet volume, and the largest distance from
+   a batched body's vertex to the batch-1 body's nearest vertex.
 2. The CLI as a user runs it, a fresh process each run: ``generate --category chair -n N --for-sim --device
    cuda:0`` with ``NVMG_GEN_BATCH=1`` and ``=N``, alternated, ROUNDS each (writer processes, the default on 16
    cores); wall of the whole process, a timeline of the main process (scripts/gen_timeline.py), the MuJoCo
@@ -47,8 +48,11 @@ def library():
 
     opts = MeshOptions(device=dev, closest="neural", resolution=32).validate()
     points = {}
-    for label, batch in (("warmup1", 1), ("warmup16", n), ("batch1", 1), (f"batch{n}", n), ("batch1b", 1),
-                         (f"batch{n}b", n)):
+    runs = [("warmup1", 1, ""), ("warmup16", n, ""), ("warmup16host", n, "0")]
+    for r in "ab":
+        runs += [(f"batch1{r}", 1, ""), (f"batch{n}{r}", n, ""), (f"batch{n}host{r}", n, "0")]
+    for label, batch, gpu_targets in runs:
+        os.environ["NVMG_GPU_TARGETS"] = gpu_targets  # "": the default (on CUDA: on), "0": host targets
         if dev.startswith("cuda"):
             import torch
 
@@ -60,16 +64,17 @@ def library():
                 for i, g in enumerate(grids)]
         bodies = generate_sim_bodies(srcs, opts, names=[s.name for s in srcs], check=False, batch=batch)
         t2 = time.perf_counter()
-        key = "1" if batch == 1 else "n"
+        key = "1" if batch == 1 else "n" + gpu_targets
         pts = [b.points for b in bodies]
         diff = None
-        if key == "n" and "1" in points:
+        if key != "1" and "1" in points:
             # the sim preparation welds vertices in coordinate order, so compare point sets, not rows
             from scipy.spatial import cKDTree
 
             diff = max(float(cKDTree(a).query(b)[0].max()) for a, b in zip(points["1"], pts))
         points.setdefault(key, pts)
-        row = {"label": label, "batch": batch, "sampling_s": t1 - t0, "meshing_s": t2 - t1, "total_s": t2 - t0,
+        row = {"label": label, "batch": batch, "gpu_targets": gpu_targets or "default", "sampling_s": t1 - t0,
+               "meshing_s": t2 - t1, "total_s": t2 - t0,
                "tets": int(sum(b.tet_count for b in bodies)),
                "inverted": int(sum(b.quality["inverted_tets"] for b in bodies)),
                "min_tet_volume_m3": min(b.quality["min_tet_volume_m3"] for b in bodies),
@@ -84,6 +89,7 @@ def library():
 def cli(label, batch):
     env = dict(os.environ)
     env["NVMG_GEN_BATCH"] = str(batch)
+    env.pop("NVMG_GPU_TARGETS", None)  # the command's default
     env.setdefault("NVMG_WRITER_POOL", "process")  # the nvmg-warp command's default on 16 cores
     tl = os.path.join(out, f"timeline_{len(report['cli'])}_{label}.json")
     d = tempfile.mkdtemp(prefix="gbb_")

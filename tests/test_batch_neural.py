@@ -171,3 +171,21 @@ def test_generate_cli_batched_writes_what_shape_by_shape_writes(tmp_path, monkey
                 (tmp_path / "2" / f"bench_{i}{suffix}").read_bytes(), (i, suffix)
         q = json.loads((tmp_path / "2" / f"bench_{i}.quality.json").read_text())
         assert q["sim"]["meta"]["compile_check"]["finite"]
+
+
+def test_device_tensor_targets_equal_the_host_targets_without_reuse(model, monkeypatch):
+    """The path a GPU takes (the predictor on torch views of the Warp arrays, every point each step), forced on
+    the CPU backend, gives the host path's points with reuse off, to float32 round-off of the frame maps."""
+    grids = _grids()
+    tpls = [voxels_to_tets(g) for g in grids]
+    out = {}
+    for env in ("0", "1"):
+        monkeypatch.setenv("NVMG_GPU_TARGETS", env)
+        nb = NeuralClosestBatch(model, grids, device="cpu", reuse_tolerance=0.0)
+        out[env] = deform_batch(tpls, nb, config=CFG, seeds=1)
+        assert nb.calls == CFG.steps
+    for a, b, g in zip(out["0"], out["1"], grids):
+        assert np.abs(a.points - b.points).max() < 1e-5 * g.pitch
+    monkeypatch.setenv("NVMG_GPU_TARGETS", "yes")
+    with pytest.raises(ConfigError, match="NVMG_GPU_TARGETS"):
+        deform_batch(tpls, NeuralClosestBatch(model, grids, device="cpu"), config=CFG)
