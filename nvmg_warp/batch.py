@@ -31,7 +31,7 @@ import numpy as np
 import warp as wp
 
 from .config import DeformConfig
-from .errors import ConfigError, InvalidMeshError, InvertedTetError
+from .errors import ConfigError, InvalidMeshError, InvertedTetError, NvmgError
 from .kernels import batch as kb
 from .kernels import projection, update
 from .optim import (
@@ -570,7 +570,12 @@ def mesh_voxels_batch(grids: Sequence, *, config: DeformConfig | None = None, de
     cfg = config if config is not None else DeformConfig()
     B = len(grids)
     t0 = time.perf_counter()
-    templates = [voxels_to_tets(g) for g in grids]
+    templates = []
+    for b, g in enumerate(grids):
+        try:
+            templates.append(voxels_to_tets(g))
+        except NvmgError as exc:  # name the grid: the batch stops at the first bad one
+            raise type(exc)(f"grid {b} of the batch: {exc}") from exc
     t1 = time.perf_counter()
     # conditioned on the grids as given (the diffusion model's kind), not the cleaned template grids
     closest = NeuralClosestBatch.from_grids(grids, closest_weights, device=torch_device_for(device),

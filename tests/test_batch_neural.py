@@ -124,6 +124,17 @@ def test_generate_sim_bodies_batches_neural_grids_and_meshes_the_rest_alone(monk
         generate_sim_bodies(srcs, opts, names=["a"], check=False)
 
 
+def test_mesh_voxels_batch_names_the_bad_grid():
+    from nvmg_warp.errors import InvalidVoxelError
+
+    grids = _grids()
+    with pytest.raises(InvalidVoxelError, match="grid 1 of the batch: voxel grid is empty"):
+        mesh_voxels_batch([grids[0], VoxelGrid.unit(np.zeros((6, 6, 6), dtype=bool)), grids[2]], config=CFG,
+                          device="cpu")
+    with pytest.raises(ConfigError, match="grid 1 is a ndarray"):
+        mesh_voxels_batch([grids[0], np.ones((4, 4, 4), dtype=bool)], config=CFG, device="cpu")
+
+
 def test_batched_closest_point_of_the_wrong_shape_is_an_error():
     grids = _grids()[:2]
 
