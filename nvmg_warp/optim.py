@@ -685,15 +685,10 @@ def _deform_threads(threads: int | None) -> int:
     interleave at a small cost).
     """
     if threads is None:
-        env = os.environ.get("NVMG_DEFORM_THREADS", "").strip()
-        if env:
-            try:
-                threads = int(env)
-            except ValueError:
-                from .errors import ConfigError
+        from ._env import env_int
 
-                raise ConfigError(f"NVMG_DEFORM_THREADS must be an integer, got {env!r}") from None
-        else:
+        threads = env_int("NVMG_DEFORM_THREADS", minimum=0, meaning=" (threads; 0 or 1: the plain loop)")
+        if threads is None:
             threads = 2
     return 2 if int(threads) >= 2 else 1
 

@@ -804,14 +804,10 @@ GPU_GENERATE_BATCH = 16
 
 def generate_batch_size(device: str | None) -> int:
     """Shapes per batched neural deformation on ``device`` (see :data:`GPU_GENERATE_BATCH`)."""
-    env = os.environ.get("NVMG_GEN_BATCH", "").strip()
-    if env:
-        try:
-            n = int(env)
-        except ValueError:
-            raise ConfigError(f"NVMG_GEN_BATCH must be an integer >= 1, got {env!r}") from None
-        if n < 1:
-            raise ConfigError(f"NVMG_GEN_BATCH must be an integer >= 1, got {env!r}")
+    from ._env import env_int
+
+    n = env_int("NVMG_GEN_BATCH", minimum=1, meaning=": shapes per batch")
+    if n is not None:
         return n
     return GPU_GENERATE_BATCH if str(device or "cpu").startswith("cuda") else 1
 

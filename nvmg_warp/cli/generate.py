@@ -157,14 +157,10 @@ def default_writers(kind: str = "thread") -> int:
     H100 host of 16 cores (session 13, ``generate -n 16 --for-sim``) 15 writer processes took 14.0 / 14.9 s,
     8 took 14.7 / 15.4 s.
     """
-    env = os.environ.get("NVMG_WRITERS")
-    if env:
-        try:
-            n = int(env)
-        except ValueError:
-            raise ConfigError(f"NVMG_WRITERS={env!r} is not an integer") from None
-        if n < 0:
-            raise ConfigError(f"NVMG_WRITERS={env!r} must be >= 0 (0: write on the main thread)")
+    from nvmg_warp._env import env_int
+
+    n = env_int("NVMG_WRITERS", minimum=0, meaning=" (0: write on the main thread)")
+    if n is not None:
         return n
     return max(1, min(15 if kind == "process" else 8, (os.cpu_count() or 2) - 1))
 
