@@ -590,7 +590,8 @@ def mesh_voxels_batch(grids: Sequence, *, config: DeformConfig | None = None, de
     for tpl, res in zip(templates, results):
         share = {"template": (t1 - t0) / B, "closest_encode": (t2 - t1) / B, "deform": (t3 - t2) / B, "batch": B,
                  **{f"batch_{k}": v for k, v in phases.items()}}  # the whole batch's deform_batch phases
-        out.append(_deform_template(tpl, closest, None, config=cfg, device=device, seed=0, callback=None,
+        # the result is given, so nothing is deformed again; t0 makes its "total" this shape's share
+        out.append(_deform_template(tpl, None, None, config=cfg, device=device, seed=0, callback=None,
                                     quality=False, timings=share, t0=time.perf_counter() - (t3 - t0) / B,
                                     result=res))
     return out

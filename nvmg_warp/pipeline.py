@@ -35,9 +35,8 @@ from .topology import DEFAULT_MIN_VOLUME_RATIO, prepare_sim_mesh, resample_grid,
 from .voxelize import VoxelGrid, voxelize_mesh
 
 __all__ = ["MeshResult", "Source", "mesh_source", "mesh_surface", "mesh_voxels", "smooth_voxel_surface",
-           "fit_tet_budget", "load_source", "generate_sim_body", "generate_sim_bodies", "sim_quality", "VOXEL_SUFFIXES",
-           "BUDGET_TOLERANCE",
-           "MAX_BODY_EXTENT_M", "MAX_BODY_MASS_KG"]
+           "fit_tet_budget", "load_source", "generate_sim_body", "generate_sim_bodies", "generate_batch_size",
+           "sim_quality", "VOXEL_SUFFIXES", "BUDGET_TOLERANCE", "MAX_BODY_EXTENT_M", "MAX_BODY_MASS_KG"]
 
 #: Voxel-grid file suffixes (everything else a source file may be is a surface).
 VOXEL_SUFFIXES = (".npy", ".binvox", ".vox")
