@@ -854,16 +854,20 @@ def generate_sim_bodies(sources, options: MeshOptions | None = None, *, names=No
     t_start = time.perf_counter()
     srcs = [s if isinstance(s, Source) else load_source(s, seed=opts.seed, device=opts.device) for s in sources]
     bodies: list = [None] * len(srcs)
-    group = [i for i, s in enumerate(srcs) if _batchable(s, opts, deform)] if size > 1 else []
-    for lo in range(0, len(group), size):
-        idx = group[lo:lo + size]
+    # batches of grids in one frame (a batch shares the network's rotation), in source order
+    frames: dict = {}
+    for i, s in enumerate(srcs):
+        if size > 1 and _batchable(s, opts, deform):
+            frames.setdefault(_rotation_key(s.closest_rotation), []).append(i)
+    chunks = [g[lo:lo + size] for g in frames.values() for lo in range(0, len(g), size)]
+    for idx in chunks:
         if len(idx) == 1:
             continue  # alone below
         from .batch import mesh_voxels_batch
 
         results = mesh_voxels_batch([srcs[i].grid for i in idx], config=opts.deform, device=opts.device,
                                     seeds=opts.seed, closest_weights=opts.closest_weights,
-                                    closest_rotation=_one_rotation([srcs[i] for i in idx]))
+                                    closest_rotation=srcs[idx[0]].closest_rotation)
         def assemble(k: int, res: MeshResult):
             i = idx[k]
             info = {"resolution": int(max(res.template.grid.occupancy.shape)), "closest": "neural"}
@@ -885,12 +889,11 @@ def generate_sim_bodies(sources, options: MeshOptions | None = None, *, names=No
     return bodies
 
 
-def _one_rotation(srcs: list[Source]):
-    rots = {None if s.closest_rotation is None else tuple(map(tuple, np.asarray(s.closest_rotation, dtype=int)))
-            for s in srcs}
-    if len(rots) != 1:
-        raise ConfigError("generate_sim_bodies: a batch of grids in different frames (closest_rotation)")
-    return srcs[0].closest_rotation
+def _rotation_key(rotation) -> tuple | None:
+    """A hashable form of a grid's ``closest_rotation`` (a signed permutation, or ``None``)."""
+    if rotation is None:
+        return None
+    return tuple(map(tuple, np.rint(np.asarray(rotation, dtype=np.float64)).astype(int)))
 
 
 def _assemble_sim_body(src: Source, opts: MeshOptions, res: MeshResult | None, template: Template, info: dict, *,

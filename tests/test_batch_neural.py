@@ -120,6 +120,15 @@ def test_generate_sim_bodies_batches_neural_grids_and_meshes_the_rest_alone(monk
         one = generate_sim_body(src, opts, name=body.name, check=False)
         np.testing.assert_array_equal(one.points, body.points)
         np.testing.assert_array_equal(one.tets, body.tets)
+    # grids in two frames go in two batches, each with its own rotation for the network
+    zup = ((1, 0, 0), (0, 0, 1), (0, -1, 0))
+    mixed = [srcs[0], Source("grid", "r1", grid=grids[1], closest_rotation=zup), srcs[2],
+             Source("grid", "r3", grid=grids[0], closest_rotation=zup)]
+    calls.clear()
+    bodies = generate_sim_bodies(mixed, opts, check=False, batch=4)
+    assert sorted(calls) == [2, 2]
+    for src, body in zip(mixed, bodies):
+        np.testing.assert_array_equal(generate_sim_body(src, opts, check=False).points, body.points)
     with pytest.raises(ConfigError, match="names"):
         generate_sim_bodies(srcs, opts, names=["a"], check=False)
 
