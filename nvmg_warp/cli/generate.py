@@ -227,7 +227,8 @@ def _mesh_grids(grids, cat: str, outdir: Path, opts: MeshOptions | None, writers
                 side_job=None) -> tuple[list[dict], object]:
     """Write each grid's ``.npy`` and, with ``opts``, mesh it and write its sim set; entries in grid order.
 
-    The meshing (Warp, torch) stays on this thread, one shape after the other; each body's writing and
+    The meshing (Warp, torch) stays on this thread, one shape after the other (on a GPU ``NVMG_GEN_BATCH``
+    shapes at a time, :func:`~nvmg_warp.pipeline.generate_sim_bodies`); each body's writing and
     MuJoCo compile check go to ``pool`` (``writers`` threads or processes; ``mj_step`` and the file I/O
     release the GIL), so shape i+1 is meshed while shape i is written. At most ``writers + 1`` bodies are
     held at once. The first failure (in grid order) is raised once every started write has ended; nothing
