@@ -11,7 +11,7 @@ B grids (held-out training grids from ``--grids`` if the file exists, else proce
 - ``batched``: one :func:`nvmg_warp.batch.deform_batch` with a ``NeuralClosestBatch``.
 
 Prints seconds of each and the largest point difference of the batch to the one-thread loop (0 expected).
-Session 13, 2 cores, 8 grids: per shape 8.2 s, batched 10.9 s.
+Session 13, 2 cores, 8 grids: per shape 7.9-8.6 s (one thread 8.1-9.5 s), batched 10.2-12.1 s.
 """
 
 from __future__ import annotations
