@@ -209,3 +209,14 @@ def test_device_tensor_targets_equal_the_host_targets_without_reuse(model, monke
     monkeypatch.setenv("NVMG_GPU_TARGETS", "yes")
     with pytest.raises(ConfigError, match="NVMG_GPU_TARGETS"):
         deform_batch(tpls, NeuralClosestBatch(model, grids, device="cpu"), config=CFG)
+
+
+def test_generate_cli_refuses_a_bad_batch_setting_before_writing_anything(tmp_path, monkeypatch, capsys):
+    from nvmg_warp.cli import main
+
+    monkeypatch.setenv("NVMG_GEN_BATCH", "x")
+    rc = main(["generate", "--category", "chair", "-n", "2", "--steps", "2", "--no-redraw", "--for-sim",
+               "-o", str(tmp_path / "out")])
+    assert rc == 2
+    assert "NVMG_GEN_BATCH" in capsys.readouterr().err
+    assert not list((tmp_path / "out").glob("*"))  # no grid, no preview

@@ -343,6 +343,10 @@ def run(args: argparse.Namespace) -> int:
                "seed": seed, "device": device}
     kind = writer_pool_kind()
     writers = default_writers(kind) if opts is not None and args.n > 1 else 0
+    if opts is not None:
+        from nvmg_warp.pipeline import generate_batch_size
+
+        generate_batch_size(opts.device)  # a bad NVMG_GEN_BATCH fails here, before any sampling or file
     pool = _writer_pool(writers, kind) if writers else None  # before the prefetch thread starts
     # the meshing/export modules import on the other core while the model samples; on a CPU the deformation's
     # Warp kernels load there first (a fresh install compiles them meanwhile: the first run 14.5 -> ~11 s).
