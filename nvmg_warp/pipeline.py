@@ -797,7 +797,8 @@ def generate_sim_body(source, options: MeshOptions | None = None, *, name: str |
 
 #: Shapes per batched neural deformation in :func:`generate_sim_bodies` on a CUDA device (``NVMG_GEN_BATCH``
 #: overrides it on any device; 1 meshes shape by shape). On a CPU the default is 1: 8 generated grids on 2
-#: cores took 8.2 s shape by shape (two threads a step) against 10.9 s batched (one thread).
+#: cores took 7.9-8.6 s shape by shape (two threads a step) against 10.2-12.1 s batched (one thread, padded
+#: decodes; benchmarks/gen_batch_cpu.py).
 GPU_GENERATE_BATCH = 16
 
 
